@@ -1,0 +1,1 @@
+"""The study layer: protocol, storage, export and analysis (no viser, no app)."""

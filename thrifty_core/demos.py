@@ -1,0 +1,100 @@
+"""Collect offline demonstrations with a scripted supervisor (the paper's D_h)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable
+
+from thrifty_core.datasets import MODE_OFFLINE, Episode, EpisodeRecorder, write_dataset
+from thrifty_core.errors import ThriftyError
+from thrifty_core.tasks import Task, make_task
+
+# Seed ranges keep data sets apart: evaluation episodes use seeds 0..; online training episodes
+# SEED_ONLINE..; offline demos SEED_DEMOS.. (so a policy is never tested on its demo scenes).
+SEED_DEMOS = 100_000
+SEED_ONLINE = 200_000
+
+
+@dataclass
+class DemoStats:
+    attempted: int
+    succeeded: int
+    transitions: int
+
+
+def run_supervisor_episode(task: Task, supervisor, seed: int, robot: int = -1) -> Episode:
+    """One episode driven entirely by ``supervisor`` (every step labelled offline, -1)."""
+    obs = task.reset(seed=seed)
+    supervisor.reset()
+    rec = EpisodeRecorder(seed=seed, robot=robot)
+    done = success = False
+    while not done:
+        state = task.get_state()
+        action = supervisor.act(obs)
+        nxt, success, done, info = task.step(action)
+        rec.add(obs, info["executed_action"], nxt, MODE_OFFLINE, state)
+        obs = nxt
+    return rec.finish(success)
+
+
+def collect_demos(
+    task_name: str,
+    episodes: int,
+    *,
+    mode: str = "keys",
+    seed: int = SEED_DEMOS,
+    max_attempts: int | None = None,
+    task_options: dict | None = None,
+    progress: Callable[[int, int, int], None] | None = None,
+) -> tuple[list[Episode], DemoStats, Task]:
+    """Run the scripted supervisor until ``episodes`` successful demos exist.
+
+    Failed attempts are not kept (the paper's demos are successful ones) but are counted.
+    ``progress(successes, attempts, transitions)`` is called after every attempt.
+    """
+    from thrifty_core.supervisors import make_supervisor
+
+    if episodes < 1:
+        raise ThriftyError(f"--episodes must be >= 1, got {episodes}")
+    max_attempts = max_attempts or max(episodes * 3, episodes + 10)
+    task = make_task(task_name, **(task_options or {}))
+    sup = make_supervisor(task.spec, mode=mode)
+    kept: list[Episode] = []
+    attempts = 0
+    transitions = 0
+    while len(kept) < episodes:
+        if attempts >= max_attempts:
+            raise ThriftyError(
+                f"only {len(kept)} of {episodes} demos succeeded in {attempts} attempts; "
+                "the supervisor is failing on this task"
+            )
+        ep = run_supervisor_episode(task, sup, seed + attempts)
+        attempts += 1
+        if ep.success:
+            kept.append(ep)
+            transitions += len(ep)
+        if progress:
+            progress(len(kept), attempts, transitions)
+    return kept, DemoStats(attempts, len(kept), transitions), task
+
+
+def write_demos(
+    out: str | Path,
+    task_name: str,
+    episodes: int,
+    *,
+    mode: str = "keys",
+    seed: int = SEED_DEMOS,
+    task_options: dict | None = None,
+    progress: Callable[[int, int, int], None] | None = None,
+) -> DemoStats:
+    eps, stats, task = collect_demos(
+        task_name, episodes, mode=mode, seed=seed, task_options=task_options, progress=progress
+    )
+    env_args = dict(task.spec.env_kwargs)
+    env_args.update({"task": task_name, "supervisor_mode": mode, "seed_start": seed})
+    write_dataset(out, eps, env_args=env_args, obs_layout=task.spec.obs_layout,
+                  source=f"scripted:{mode}")
+    task.close()
+    return stats

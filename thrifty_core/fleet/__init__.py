@@ -1,0 +1,34 @@
+"""The fleet: N robots, a gating controller, a FIFO help queue, and drivers that run them."""
+
+from thrifty_core.fleet.core import (
+    Command,
+    Controller,
+    Fleet,
+    FleetCounters,
+    Label,
+    Mode,
+    Reset,
+    RobotDecision,
+    RobotState,
+    Step,
+)
+from thrifty_core.fleet.driver import LocalBackend, Responder, run_headless
+from thrifty_core.fleet.queue import HelpQueue, QueueEntry
+
+__all__ = [
+    "Command",
+    "Controller",
+    "Fleet",
+    "FleetCounters",
+    "HelpQueue",
+    "Label",
+    "LocalBackend",
+    "Mode",
+    "QueueEntry",
+    "Reset",
+    "Responder",
+    "RobotDecision",
+    "RobotState",
+    "Step",
+    "run_headless",
+]
