@@ -98,9 +98,213 @@ class ConvertDemos:
         return 0
 
 
+@dataclass
+class StudyCreate:
+    """Create a study database (one SQLite file) from a config (default: the paper's design)."""
+
+    db: Path
+    config: Path | None = None
+    """Study config (TOML; see study/default_study.toml)."""
+
+    def run(self) -> int:
+        from study.api import create_study
+
+        print(create_study(self.db, self.config))
+        return 0
+
+
+@dataclass
+class StudyAdd:
+    """Add a participant (a random ID unless --id is given)."""
+
+    db: Path
+    id: str | None = None
+    note: str = ""
+
+    def run(self) -> int:
+        from study.api import add_participant
+
+        print(add_participant(self.db, self.id, self.note))
+        return 0
+
+
+@dataclass
+class StudyProgress:
+    """Show the study's progress, or one participant's."""
+
+    db: Path
+    participant: str | None = None
+
+    def run(self) -> int:
+        from study.api import show_progress
+
+        print(show_progress(self.db, self.participant))
+        return 0
+
+
+@dataclass
+class StudyAbort:
+    """Abort a participant's current step (it is kept, flagged aborted)."""
+
+    db: Path
+    participant: str
+    reason: str
+
+    def run(self) -> int:
+        from study.api import abort_step
+
+        print(abort_step(self.db, self.participant, self.reason))
+        return 0
+
+
+@dataclass
+class StudyCmd:
+    """Experimenter commands for a study database."""
+
+    action: Annotated[
+        Union[
+            Annotated[StudyCreate, tyro.conf.subcommand("create")],
+            Annotated[StudyAdd, tyro.conf.subcommand("add")],
+            Annotated[StudyProgress, tyro.conf.subcommand("progress")],
+            Annotated[StudyAbort, tyro.conf.subcommand("abort")],
+        ],
+        tyro.conf.OmitSubcommandPrefixes,
+        tyro.conf.OmitArgPrefixes,
+    ]
+
+    def run(self) -> int:
+        return self.action.run()
+
+
+@dataclass
+class Export:
+    """Export a study to CSV files and robomimic-style HDF5 (columns in docs/DATA.md)."""
+
+    study: Path
+    """The study's SQLite file."""
+    out: Path
+    """A new (or empty) folder."""
+    overwrite: bool = False
+
+    def run(self) -> int:
+        from study.api import export
+
+        print(f"exported to {export(self.study, self.out, self.overwrite)}")
+        return 0
+
+
+@dataclass
+class Report:
+    """Write the study report (Markdown + PNG figures: wall clock, TLX, successes, pairs)."""
+
+    study: Path
+    out: Path
+    overwrite: bool = False
+
+    def run(self) -> int:
+        from study.api import report
+
+        print(f"report in {report(self.study, self.out, self.overwrite)}")
+        return 0
+
+
+AlgoName = Literal["thrifty", "thrifty-no-novelty", "thrifty-no-risk", "safedagger", "lazydagger", "hgdagger", "bc"]
+
+
+@dataclass
+class Experiment:
+    """Run Algorithm 1 headless with the scripted supervisor (resumable; see docs/RESULTS.md)."""
+
+    algo: AlgoName
+    out: Path
+    """Run folder. Re-running the same command resumes an interrupted run."""
+    task: TaskName = "peg"
+    online_steps: int = 10_000
+    """Online env steps (human + robot) in total; iterations end at episode boundaries."""
+    iteration_steps: int = 2_000
+    """Env steps per iteration (retrain pi_r and Q after each)."""
+    seed: int = 0
+    demos: int = 30
+    """Offline demos (BC gets 50% more on peg, 2x on stack, as in the paper)."""
+    eval_episodes: int = 100
+    """Autonomous episodes of the final policy (Auto Succ.)."""
+    q_rollouts: int = 10
+    """Autonomous episodes added to D_r for Q after every iteration."""
+    alpha_h: float = 0.01
+    """ThriftyDAgger's context-switch budget (switches per autonomous step)."""
+    supervisor_mode: Literal["keys", "continuous"] = "keys"
+    policy_steps: int | None = None
+    """Override the ensemble's 5 x 500 gradient steps (quick runs)."""
+    q_steps: int | None = None
+    """Override the Q-function's gradient steps (quick runs)."""
+    demos_file: Path | None = None
+    """Reuse demos from an HDF5 file (thrifty-study demos) instead of collecting them."""
+
+    def run(self) -> int:
+        from thrifty_core.experiment import Experiment as Run, ExperimentConfig
+
+        cfg = ExperimentConfig(
+            algo=self.algo, task=self.task, online_steps=self.online_steps,
+            iteration_steps=self.iteration_steps, seed=self.seed, demos=self.demos,
+            supervisor_mode=self.supervisor_mode, q_rollouts=self.q_rollouts,
+            eval_episodes=self.eval_episodes, alpha_h=self.alpha_h, policy_steps=self.policy_steps,
+            q_steps=self.q_steps, demos_file=str(self.demos_file) if self.demos_file else None,
+        )
+        bars: dict[str, object] = {}
+
+        def progress(stage: str, done: int, total: int) -> None:
+            bar = bars.get(stage)
+            if bar is None or getattr(bar, "total", None) != total or done < bar.n:
+                if bar is not None:
+                    bar.close()
+                bar = bars[stage] = _progress_bar(total, stage)
+            bar.update(done - bar.n)
+
+        try:
+            summary = Run(cfg, self.out, progress=progress,
+                          log=lambda m: print(m, file=sys.stderr)).run()
+        finally:
+            for bar in bars.values():
+                bar.close()
+        from thrifty_core.tables import aggregate, markdown
+
+        print(markdown(aggregate([summary])), end="")
+        print(f"results in {self.out}/summary.json")
+        return 0
+
+
+@dataclass
+class Table:
+    """Print appendix tables 4/5 (Markdown) from experiment folders and write them as CSV."""
+
+    dirs: tyro.conf.Positional[list[Path]]
+    """Experiment folders (each with a summary.json)."""
+    csv: Path | None = None
+    """Also write the table as CSV here."""
+
+    def run(self) -> int:
+        from thrifty_core.tables import aggregate, csv_text, load_summaries, markdown
+
+        if not self.dirs:
+            raise ThriftyError("give at least one experiment folder")
+        rows = aggregate(load_summaries(self.dirs))
+        print(markdown(rows), end="")
+        if self.csv is not None:
+            tmp = self.csv.with_suffix(self.csv.suffix + ".tmp")
+            tmp.write_text(csv_text(rows))
+            tmp.replace(self.csv)
+            print(f"wrote {self.csv}")
+        return 0
+
+
 Command = Union[
     Annotated[Demos, tyro.conf.subcommand("demos")],
     Annotated[ConvertDemos, tyro.conf.subcommand("convert-demos")],
+    Annotated[Experiment, tyro.conf.subcommand("experiment")],
+    Annotated[Table, tyro.conf.subcommand("table")],
+    Annotated[StudyCmd, tyro.conf.subcommand("study")],
+    Annotated[Export, tyro.conf.subcommand("export")],
+    Annotated[Report, tyro.conf.subcommand("report")],
 ]
 
 
@@ -114,6 +318,9 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("thrifty-study: interrupted", file=sys.stderr)
         return 130
+    except BrokenPipeError:  # output piped into `head` and the like
+        sys.stderr.close()
+        return 0
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -7,7 +7,9 @@ Layout written by :class:`DatasetWriter` (and by the study export)::
       demo_0/                  attrs: num_samples, success, seed (or -1), robot (or -1)
         obs        (N, D)      float64, flat observation in the task's order (see obs_layout)
         next_obs   (N, D)      float64, the observation after each step
-        actions    (N, 5)      float64, executed 5-D actions
+        actions    (N, 5)      float64, the actor's 5-D action (the label: what the supervisor or
+                                        the robot chose, before any injected noise)
+        executed_actions (N, 5) float64, optional: what the simulator executed (after noise)
         rewards    (N,)        float64, 1.0 on the step that reaches the goal, else 0
         dones      (N,)        uint8,   1 on the episode's last step
         action_mode (N,)       int8,    -1 offline demo, 0 robot (autonomous), 1 human intervention
@@ -52,6 +54,7 @@ class Episode:
     seed: int = -1
     robot: int = -1
     attrs: dict[str, Any] = field(default_factory=dict)
+    executed: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         self.obs = np.asarray(self.obs, dtype=np.float64)
@@ -62,7 +65,9 @@ class Episode:
         if self.states is None:
             self.states = np.zeros((n, 0))
         self.states = np.asarray(self.states, dtype=np.float64)
-        for name in ("actions", "next_obs", "action_mode", "states"):
+        if self.executed is not None:
+            self.executed = np.asarray(self.executed, dtype=np.float64)
+        for name in ("actions", "next_obs", "action_mode", "states") + (("executed",) if self.executed is not None else ()):
             if len(getattr(self, name)) != n:
                 raise DatasetError(
                     f"episode arrays disagree in length: obs has {n} rows, {name} has "
@@ -98,6 +103,7 @@ class EpisodeRecorder:
         self._next: list[np.ndarray] = []
         self._mode: list[int] = []
         self._states: list[np.ndarray] = []
+        self._executed: list[np.ndarray] = []
 
     def add(
         self,
@@ -106,6 +112,7 @@ class EpisodeRecorder:
         next_obs: np.ndarray,
         mode: int,
         state: np.ndarray | None = None,
+        executed: np.ndarray | None = None,
     ) -> None:
         self._obs.append(np.asarray(obs, dtype=np.float64))
         self._act.append(np.asarray(action, dtype=np.float64))
@@ -113,6 +120,8 @@ class EpisodeRecorder:
         self._mode.append(int(mode))
         if state is not None:
             self._states.append(np.asarray(state, dtype=np.float64))
+        if executed is not None:
+            self._executed.append(np.asarray(executed, dtype=np.float64))
 
     def __len__(self) -> int:
         return len(self._obs)
@@ -130,6 +139,7 @@ class EpisodeRecorder:
             states=states,
             seed=self.seed,
             robot=self.robot,
+            executed=np.stack(self._executed) if len(self._executed) == len(self._obs) else None,
         )
 
 
@@ -171,6 +181,8 @@ def write_dataset(
                 g.create_dataset("dones", data=ep.dones)
                 g.create_dataset("action_mode", data=ep.action_mode)
                 g.create_dataset("states", data=ep.states)
+                if ep.executed is not None:
+                    g.create_dataset("executed_actions", data=ep.executed)
                 g.attrs["num_samples"] = len(ep)
                 g.attrs["success"] = bool(ep.success)
                 g.attrs["seed"] = int(ep.seed)
@@ -257,6 +269,7 @@ def load_dataset(path: str | os.PathLike[str]) -> Dataset:
                     states=g["states"][()] if "states" in g else None,
                     seed=int(g.attrs.get("seed", -1)),
                     robot=int(g.attrs.get("robot", -1)),
+                    executed=g["executed_actions"][()] if "executed_actions" in g else None,
                 )
             except KeyError as exc:
                 raise DatasetError(f"dataset {path}: {name} lacks a required array ({exc})") from None

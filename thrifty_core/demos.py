@@ -6,6 +6,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable
 
+import numpy as np
+
 from thrifty_core.datasets import MODE_OFFLINE, Episode, EpisodeRecorder, write_dataset
 from thrifty_core.errors import ThriftyError
 from thrifty_core.tasks import Task, make_task
@@ -31,9 +33,9 @@ def run_supervisor_episode(task: Task, supervisor, seed: int, robot: int = -1) -
     done = success = False
     while not done:
         state = task.get_state()
-        action = supervisor.act(obs)
+        action = np.asarray(supervisor.act(obs), dtype=np.float64)
         nxt, success, done, info = task.step(action)
-        rec.add(obs, info["executed_action"], nxt, MODE_OFFLINE, state)
+        rec.add(obs, action, nxt, MODE_OFFLINE, state, executed=info["executed_action"])
         obs = nxt
     return rec.finish(success)
 

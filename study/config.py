@@ -1,0 +1,347 @@
+"""Study configuration: conditions, practice, ordering, NASA-TLX mode, Concentration sizes.
+
+A config is a TOML file (stdlib ``tomllib``) or a JSON file with the same structure.
+``study/default_study.toml`` is the paper's design (appendix 7.4). Every problem raises one
+:class:`~study.errors.ConfigError` naming the file and the field, e.g.
+``my.toml: field conditions[2].algorithm: unknown algorithm 'thrify' (choose from ...)``.
+
+Unknown keys are errors too (a typo must not silently fall back to a default).
+"""
+
+from __future__ import annotations
+
+import json
+import tomllib
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+from study.errors import ConfigError
+
+CONFIG_FORMAT = 1  # the ``format`` key of a config file
+
+ALGORITHMS: tuple[str, ...] = (
+    "thrifty",
+    "lazydagger",
+    "safedagger",
+    "hgdagger",
+    "thrifty-no-novelty",
+    "thrifty-no-risk",
+    "bc",
+)
+# Algorithms whose gate is the robot's own (they ask for help); HG-DAgger's gate is the human.
+ROBOT_GATED_ALGORITHMS = frozenset(
+    {"thrifty", "lazydagger", "safedagger", "thrifty-no-novelty", "thrifty-no-risk"}
+)
+HUMAN_GATED_ALGORITHMS = frozenset({"hgdagger"})
+GATINGS = ("robot", "human")
+ORDERINGS = ("latin", "random")
+TLX_MODES = ("paper", "per_condition", "full")
+
+DEFAULT_CONFIG_PATH = Path(__file__).with_name("default_study.toml")
+
+
+@dataclass(frozen=True)
+class TaskConfig:
+    """What the fleet runs (passed on to ``thrifty_core.tasks.make_task``)."""
+
+    name: str = "peg"
+    action_scale: float = 2.0
+    noise_std: float = 0.02
+    horizon: int | None = None  # None: the task's own horizon
+
+
+@dataclass(frozen=True)
+class ConditionConfig:
+    """One experimental condition (one algorithm run for ``fleet_steps`` fleet steps)."""
+
+    name: str
+    algorithm: str
+    gating: str
+    fleet_steps: int = 350
+    robots: int = 3
+    online_learning: bool = False
+    cards: int = 24  # Concentration game size during the condition (robot-gated)
+
+
+@dataclass(frozen=True)
+class PracticeConfig:
+    """The practice steps before the conditions, in this order (each may be switched off)."""
+
+    concentration: bool = True  # one Concentration game of ``concentration.practice_cards``
+    operator_demo: bool = True  # the experimenter performs one robot-gated episode
+    robot_gated_episode: bool = True  # the participant performs one robot-gated episode
+    robot_gated_algorithm: str = "thrifty"
+    human_gated_exploration: bool = True  # free exploration of the human-gated interface
+    human_gated_algorithm: str = "hgdagger"
+    robots: int = 3
+
+
+@dataclass(frozen=True)
+class ConcentrationConfig:
+    """Concentration (Memory) game sizes: even numbers of cards."""
+
+    practice_cards: int = 12
+    study_cards: int = 24  # the default ``cards`` of every condition
+
+
+@dataclass(frozen=True)
+class TLXConfig:
+    """``paper``: mental demand + frustration, 1-5, for every condition after all conditions.
+    ``per_condition``: the same two scales right after each condition.
+    ``full``: the six NASA-TLX subscales, 0-100 in steps of 5, right after each condition,
+    optionally with the 15 pairwise comparisons (weights)."""
+
+    mode: str = "paper"
+    pairwise_weights: bool = False
+
+
+@dataclass(frozen=True)
+class StudyConfig:
+    name: str
+    conditions: tuple[ConditionConfig, ...]
+    description: str = ""
+    ordering: str = "latin"
+    seed: int = 0
+    target_participants: int = 10
+    task: TaskConfig = TaskConfig()
+    practice: PracticeConfig = PracticeConfig()
+    concentration: ConcentrationConfig = ConcentrationConfig()
+    tlx: TLXConfig = TLXConfig()
+    source: str = "<dict>"  # where it was read from (for messages); not stored in to_dict
+
+    def condition(self, name: str) -> ConditionConfig:
+        for c in self.conditions:
+            if c.name == name:
+                return c
+        raise ConfigError(f"{self.source}: no condition named {name!r}")
+
+    def to_dict(self) -> dict[str, Any]:
+        """The normalized config (all defaults filled in); ``config_from_dict`` reads it back."""
+        return {
+            "format": CONFIG_FORMAT,
+            "study": {
+                "name": self.name,
+                "description": self.description,
+                "ordering": self.ordering,
+                "seed": self.seed,
+                "target_participants": self.target_participants,
+            },
+            "task": {k: v for k, v in asdict(self.task).items() if v is not None},
+            "concentration": asdict(self.concentration),
+            "practice": asdict(self.practice),
+            "tlx": asdict(self.tlx),
+            "conditions": [asdict(c) for c in self.conditions],
+        }
+
+
+# --------------------------------------------------------------------------- parsing helpers
+class _Reader:
+    """Reads typed fields out of nested dicts, naming ``file: field a.b[2].c`` on errors."""
+
+    def __init__(self, source: str) -> None:
+        self.source = source
+
+    def fail(self, field: str, problem: str) -> ConfigError:
+        return ConfigError(f"{self.source}: field {field}: {problem}")
+
+    def table(self, d: dict[str, Any], key: str, prefix: str) -> dict[str, Any]:
+        v = d.get(key, {})
+        if not isinstance(v, dict):
+            raise self.fail(prefix + key, f"must be a table, got {type(v).__name__}")
+        return v
+
+    def check_keys(self, d: dict[str, Any], allowed: set[str], prefix: str) -> None:
+        for k in d:
+            if k not in allowed:
+                raise self.fail(
+                    prefix + k, f"unknown key (allowed: {', '.join(sorted(allowed))})"
+                )
+
+    def get(self, d: dict[str, Any], key: str, kind: type, default: Any, prefix: str) -> Any:
+        field = prefix + key
+        if key not in d:
+            if default is _REQUIRED:
+                raise self.fail(field, "missing (required)")
+            return default
+        v = d[key]
+        if kind is bool:
+            if not isinstance(v, bool):
+                raise self.fail(field, f"must be true or false, got {v!r}")
+        elif kind is int:
+            if isinstance(v, bool) or not isinstance(v, int):
+                raise self.fail(field, f"must be an integer, got {v!r}")
+        elif kind is float:
+            if isinstance(v, bool) or not isinstance(v, (int, float)):
+                raise self.fail(field, f"must be a number, got {v!r}")
+            v = float(v)
+        elif kind is str:
+            if not isinstance(v, str):
+                raise self.fail(field, f"must be a string, got {v!r}")
+        return v
+
+    def choice(self, d, key, choices, default, prefix) -> str:
+        v = self.get(d, key, str, default, prefix)
+        if v not in choices:
+            raise self.fail(prefix + key, f"{v!r} is not one of {', '.join(choices)}")
+        return v
+
+    def positive(self, d, key, default, prefix, *, even: bool = False, minimum: int = 1) -> int:
+        v = self.get(d, key, int, default, prefix)
+        if v < minimum:
+            raise self.fail(prefix + key, f"must be >= {minimum}, got {v}")
+        if even and v % 2:
+            raise self.fail(prefix + key, f"must be even (cards come in pairs), got {v}")
+        return v
+
+
+_REQUIRED = object()
+
+
+def default_gating(algorithm: str) -> str:
+    return "human" if algorithm in HUMAN_GATED_ALGORITHMS else "robot"
+
+
+def config_from_dict(raw: dict[str, Any], source: str = "<dict>") -> StudyConfig:
+    """Validate a parsed config (TOML/JSON structure) and fill in defaults."""
+    r = _Reader(source)
+    if not isinstance(raw, dict):
+        raise ConfigError(f"{source}: the top level must be a table/object")
+    r.check_keys(raw, {"format", "study", "task", "defaults", "practice", "concentration",
+                       "tlx", "conditions"}, "")
+    fmt = r.get(raw, "format", int, CONFIG_FORMAT, "")
+    if fmt != CONFIG_FORMAT:
+        raise r.fail("format", f"this version reads config format {CONFIG_FORMAT}, got {fmt}")
+
+    st = r.table(raw, "study", "")
+    r.check_keys(st, {"name", "description", "ordering", "seed", "target_participants"}, "study.")
+    name = r.get(st, "name", str, _REQUIRED, "study.")
+    if not name.strip():
+        raise r.fail("study.name", "must not be empty")
+    description = r.get(st, "description", str, "", "study.")
+    ordering = r.choice(st, "ordering", ORDERINGS, "latin", "study.")
+    seed = r.get(st, "seed", int, 0, "study.")
+    target = r.positive(st, "target_participants", 10, "study.")
+
+    tk = r.table(raw, "task", "")
+    r.check_keys(tk, {"name", "action_scale", "noise_std", "horizon"}, "task.")
+    task_name = r.choice(tk, "name", ("peg", "stack"), "peg", "task.")
+    action_scale = r.get(tk, "action_scale", float, 2.0, "task.")
+    if not action_scale > 0:
+        raise r.fail("task.action_scale", f"must be > 0, got {action_scale}")
+    noise_std = r.get(tk, "noise_std", float, 0.02, "task.")
+    if not noise_std >= 0:
+        raise r.fail("task.noise_std", f"must be >= 0, got {noise_std}")
+    horizon = r.positive(tk, "horizon", None, "task.") if "horizon" in tk else None
+    task = TaskConfig(task_name, action_scale, noise_std, horizon)
+
+    cc = r.table(raw, "concentration", "")
+    r.check_keys(cc, {"practice_cards", "study_cards"}, "concentration.")
+    practice_cards = r.positive(cc, "practice_cards", 12, "concentration.", even=True, minimum=2)
+    study_cards = r.positive(cc, "study_cards", 24, "concentration.", even=True, minimum=2)
+
+    df = r.table(raw, "defaults", "")
+    r.check_keys(df, {"fleet_steps", "robots", "online_learning"}, "defaults.")
+    d_steps = r.positive(df, "fleet_steps", 350, "defaults.")
+    d_robots = r.positive(df, "robots", 3, "defaults.")
+    d_online = r.get(df, "online_learning", bool, False, "defaults.")
+
+    pr = r.table(raw, "practice", "")
+    r.check_keys(pr, {"concentration", "operator_demo", "robot_gated_episode",
+                      "robot_gated_algorithm", "human_gated_exploration",
+                      "human_gated_algorithm", "robots"}, "practice.")
+    p_rg_alg = r.choice(pr, "robot_gated_algorithm", ALGORITHMS, "thrifty", "practice.")
+    if p_rg_alg not in ROBOT_GATED_ALGORITHMS:
+        raise r.fail("practice.robot_gated_algorithm", f"{p_rg_alg!r} is not robot-gated")
+    p_hg_alg = r.choice(pr, "human_gated_algorithm", ALGORITHMS, "hgdagger", "practice.")
+    if p_hg_alg in ROBOT_GATED_ALGORITHMS:
+        raise r.fail("practice.human_gated_algorithm", f"{p_hg_alg!r} is robot-gated")
+    practice = PracticeConfig(
+        concentration=r.get(pr, "concentration", bool, True, "practice."),
+        operator_demo=r.get(pr, "operator_demo", bool, True, "practice."),
+        robot_gated_episode=r.get(pr, "robot_gated_episode", bool, True, "practice."),
+        robot_gated_algorithm=p_rg_alg,
+        human_gated_exploration=r.get(pr, "human_gated_exploration", bool, True, "practice."),
+        human_gated_algorithm=p_hg_alg,
+        robots=r.positive(pr, "robots", d_robots, "practice."),
+    )
+
+    tl = r.table(raw, "tlx", "")
+    r.check_keys(tl, {"mode", "pairwise_weights"}, "tlx.")
+    tlx_mode = r.choice(tl, "mode", TLX_MODES, "paper", "tlx.")
+    weights = r.get(tl, "pairwise_weights", bool, False, "tlx.")
+    if weights and tlx_mode != "full":
+        raise r.fail("tlx.pairwise_weights", "pairwise weights need tlx.mode = \"full\"")
+    tlx = TLXConfig(tlx_mode, weights)
+
+    conds_raw = raw.get("conditions")
+    if conds_raw is None:
+        raise r.fail("conditions", "missing (required: a list of [[conditions]] tables)")
+    if not isinstance(conds_raw, list) or not conds_raw:
+        raise r.fail("conditions", "must be a non-empty list of tables")
+    conditions: list[ConditionConfig] = []
+    seen: set[str] = set()
+    for i, c in enumerate(conds_raw):
+        pre = f"conditions[{i}]."
+        if not isinstance(c, dict):
+            raise r.fail(f"conditions[{i}]", "must be a table")
+        r.check_keys(c, {"name", "algorithm", "gating", "fleet_steps", "robots",
+                         "online_learning", "cards"}, pre)
+        alg = r.choice(c, "algorithm", ALGORITHMS, _REQUIRED, pre)
+        cname = r.get(c, "name", str, alg, pre)
+        if not cname.strip() or len(cname) > 64:
+            raise r.fail(pre + "name", "must be 1-64 characters")
+        if cname in seen:
+            raise r.fail(pre + "name", f"duplicate condition name {cname!r}")
+        seen.add(cname)
+        gating = r.choice(c, "gating", GATINGS, default_gating(alg), pre)
+        if gating == "human" and alg in ROBOT_GATED_ALGORITHMS:
+            raise r.fail(pre + "gating", f"{alg} is a robot-gated algorithm")
+        if gating == "robot" and alg in HUMAN_GATED_ALGORITHMS:
+            raise r.fail(pre + "gating", f"{alg} is a human-gated algorithm")
+        conditions.append(
+            ConditionConfig(
+                name=cname,
+                algorithm=alg,
+                gating=gating,
+                fleet_steps=r.positive(c, "fleet_steps", d_steps, pre),
+                robots=r.positive(c, "robots", d_robots, pre),
+                online_learning=r.get(c, "online_learning", bool, d_online, pre),
+                cards=r.positive(c, "cards", study_cards, pre, even=True, minimum=2),
+            )
+        )
+    return StudyConfig(
+        name=name,
+        description=description,
+        ordering=ordering,
+        seed=seed,
+        target_participants=target,
+        task=task,
+        practice=practice,
+        concentration=ConcentrationConfig(practice_cards, study_cards),
+        tlx=tlx,
+        conditions=tuple(conditions),
+        source=source,
+    )
+
+
+def load_config(path: str | Path | None = None) -> StudyConfig:
+    """Read and validate a study config (``.toml`` or ``.json``); ``None``: the paper's design."""
+    p = Path(path) if path is not None else DEFAULT_CONFIG_PATH
+    try:
+        text = p.read_bytes()
+    except FileNotFoundError:
+        raise ConfigError(f"{p}: study config file not found") from None
+    except OSError as e:
+        raise ConfigError(f"{p}: cannot read study config: {e.strerror or e}") from None
+    if p.suffix.lower() == ".json":
+        try:
+            raw = json.loads(text.decode("utf-8"))
+        except (UnicodeDecodeError, json.JSONDecodeError) as e:
+            raise ConfigError(f"{p}: not valid JSON: {e}") from None
+    else:
+        try:
+            raw = tomllib.loads(text.decode("utf-8"))
+        except (UnicodeDecodeError, tomllib.TOMLDecodeError) as e:
+            raise ConfigError(f"{p}: not valid TOML: {e}") from None
+    return config_from_dict(raw, source=str(p))

@@ -1,0 +1,447 @@
+"""Export a study database to CSV files and a robomimic-style HDF5 file (docs/DATA.md).
+
+``export_study(db_path, out_dir)`` writes, into a new (or empty) folder:
+
+* ``participants.csv``, ``steps.csv``, ``conditions.csv``, ``events.csv``, ``tlx.csv``
+* ``transitions.hdf5``: every robot/human transition of the conditions, one demo per robot
+  episode, in the project's dataset layout (``thrifty_core.datasets``; ``load_dataset`` reads
+  it) plus study extras (event ids, fleet steps, executed actions, per-condition masks)
+* ``study_config.json`` (the config stored in the database) and ``manifest.json`` (counts)
+
+Everything is written into a temporary folder next to ``out_dir`` and renamed into place at the
+end, so an interrupted export never leaves a half-written folder.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import os
+import shutil
+import tempfile
+import time
+from collections.abc import Iterator
+from contextlib import contextmanager
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from study.errors import ExportError
+from study.metrics import ConditionMetrics, condition_metrics
+from study.protocol import Study
+from study.store import SOFTWARE, StoredEvent
+from thrifty_core.errors import DatasetError
+
+PARTICIPANTS_COLUMNS = [
+    "participant_id", "participant_index", "id_source", "condition_order", "state",
+    "steps_done", "steps_total", "aborted_steps", "created_wall", "note",
+]
+STEPS_COLUMNS = [
+    "participant_id", "step_index", "attempt", "kind", "condition", "position", "algorithm",
+    "gating", "status", "flags", "reason", "started_wall", "ended_wall", "duration_s",
+    "events", "run_id",
+]
+CONDITIONS_COLUMNS = [
+    "participant_id", "participant_index", "position", "condition", "algorithm", "gating",
+    "status", "flags", "attempts", "run_id", "fleet_steps", "robots", "robot_successes",
+    "pairs_found", "episodes", "help_requests", "interventions", "human_actions",
+    "robot_actions", "human_teleop_s", "total_s", "queue_wait_mean_s", "queue_wait_max_s",
+    "context_switches", "started_wall", "ended_wall",
+]
+EVENTS_COLUMNS = [
+    "event_id", "participant_id", "run_id", "step_kind", "condition", "attempt", "robot",
+    "type", "fleet_step", "t_mono", "t_wall", "data",
+]
+TLX_COLUMNS = [
+    "participant_id", "condition", "algorithm", "position", "mode", "scale", "value",
+    "weight", "run_id", "t_wall",
+]
+CSV_COLUMNS = {
+    "participants.csv": PARTICIPANTS_COLUMNS,
+    "steps.csv": STEPS_COLUMNS,
+    "conditions.csv": CONDITIONS_COLUMNS,
+    "events.csv": EVENTS_COLUMNS,
+    "tlx.csv": TLX_COLUMNS,
+}
+TRANSITIONS_FILE = "transitions.hdf5"
+ACTION_MODES = {"robot_action": 0, "human_action": 1}  # -1: offline (mode given in data)
+TASK_ENV_NAMES = {"peg": "NutAssemblyRound", "stack": "Stack"}
+
+
+# ------------------------------------------------------------------------------ helpers
+def _cell(v: Any) -> Any:
+    if v is None:
+        return ""
+    if isinstance(v, bool):
+        return int(v)
+    if isinstance(v, float):
+        return repr(v)
+    return v
+
+
+def _seconds(v: float | None) -> float | None:
+    return None if v is None else round(float(v), 6)
+
+
+@contextmanager
+def atomic_folder(out_dir: str | Path, overwrite: bool = False) -> Iterator[Path]:
+    """Yield a temp folder; on success it becomes ``out_dir`` (which must be absent or empty,
+    unless ``overwrite``); on failure it is removed and ``out_dir`` is untouched."""
+    out = Path(out_dir)
+    if out.exists():
+        if not out.is_dir():
+            raise ExportError(f"{out}: exists and is not a folder")
+        if any(out.iterdir()) and not overwrite:
+            raise ExportError(f"{out}: the folder is not empty; choose a new or empty folder")
+    try:
+        out.parent.mkdir(parents=True, exist_ok=True)
+        tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.tmp-", dir=out.parent))
+    except OSError as e:
+        raise ExportError(f"{out}: cannot create the output folder ({e.strerror or e})") from None
+    try:
+        yield tmp
+        os.chmod(tmp, 0o755)
+        if out.exists():
+            if any(out.iterdir()):
+                old = out.with_name(f".{out.name}.old-{os.getpid()}-{time.time_ns()}")
+                os.rename(out, old)
+                os.rename(tmp, out)
+                shutil.rmtree(old, ignore_errors=True)
+            else:
+                out.rmdir()
+                os.rename(tmp, out)
+        else:
+            os.rename(tmp, out)
+    except OSError as e:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise ExportError(f"{out}: writing failed ({e.strerror or e}); nothing was written") \
+            from None
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+
+
+def _write_csv(path: Path, columns: list[str], rows: Iterator[dict[str, Any]] | list) -> int:
+    n = 0
+    with open(path, "w", newline="", encoding="utf-8") as f:
+        w = csv.writer(f)
+        w.writerow(columns)
+        for r in rows:
+            w.writerow([_cell(r.get(c)) for c in columns])
+            n += 1
+    return n
+
+
+# ------------------------------------------------------------------------------ collection
+@dataclass
+class ConditionRow:
+    """One participant x condition (its latest attempt), with metrics."""
+
+    participant_id: str
+    participant_index: int
+    position: int
+    condition: str
+    algorithm: str
+    gating: str
+    status: str
+    flags: str
+    attempts: int
+    run_id: int
+    robots: int
+    started_wall: float | None
+    ended_wall: float | None
+    metrics: ConditionMetrics | None  # None for a condition that never started
+
+    def as_csv(self) -> dict[str, Any]:
+        d: dict[str, Any] = {k: getattr(self, k) for k in (
+            "participant_id", "participant_index", "position", "condition", "algorithm",
+            "gating", "status", "flags", "attempts", "run_id", "robots", "started_wall",
+            "ended_wall")}
+        if self.metrics is not None:
+            m = self.metrics.as_dict()
+            for k in ("human_teleop_s", "total_s", "queue_wait_mean_s", "queue_wait_max_s"):
+                m[k] = _seconds(m[k])
+            d.update(m)
+        return d
+
+
+def _all_runs(study: Study) -> list[dict[str, Any]]:
+    return study.store.query(
+        "SELECT r.*, p.participant_id AS pid, p.idx AS pidx FROM condition_run r "
+        "JOIN participant p ON p.id = r.participant ORDER BY p.idx, r.step_index, r.attempt")
+
+
+def collect_condition_rows(study: Study) -> list[ConditionRow]:
+    runs = _all_runs(study)
+    latest: dict[tuple[int, int], dict[str, Any]] = {}
+    attempts: dict[tuple[int, int], int] = {}
+    for r in runs:
+        if r["kind"] != "condition":
+            continue
+        key = (r["participant"], r["step_index"])
+        latest[key] = r  # ordered by attempt: the last one wins
+        attempts[key] = attempts.get(key, 0) + 1
+    out = []
+    for key, r in latest.items():
+        params = json.loads(r["params"])
+        metrics = None
+        if r["started_wall"] is not None:
+            metrics = condition_metrics(list(study.store.iter_events(r["id"])))
+        out.append(ConditionRow(
+            participant_id=r["pid"], participant_index=r["pidx"], position=r["position"],
+            condition=r["condition"], algorithm=r["algorithm"], gating=r["gating"],
+            status=r["status"], flags=r["flags"], attempts=attempts[key], run_id=r["id"],
+            robots=params.get("robots"), started_wall=r["started_wall"],
+            ended_wall=r["ended_wall"], metrics=metrics))
+    out.sort(key=lambda c: (c.participant_index, c.position))
+    return out
+
+
+# ------------------------------------------------------------------------------ HDF5
+@dataclass
+class _Transition:
+    event_id: int
+    fleet_step: int | None
+    obs: np.ndarray
+    action: np.ndarray
+    state: np.ndarray | None
+    executed: np.ndarray | None
+    mode: int
+
+
+def _episodes(events: list[StoredEvent]) -> tuple[list[dict[str, Any]], int]:
+    """Split a run's events into robot episodes; return (episodes, skipped transitions)."""
+    cur: dict[int, list[_Transition]] = {}
+    meta: dict[int, dict[str, Any]] = {}
+    count: dict[int, int] = {}
+    episodes: list[dict[str, Any]] = []
+    skipped = 0
+
+    def close(robot: int, how: str, success: bool | None = None,
+              final_obs: np.ndarray | None = None) -> None:
+        trs = cur.pop(robot, [])
+        m = meta.pop(robot, {})
+        if not trs:
+            return
+        succ = bool(success) if success is not None else bool(m.get("success"))
+        episodes.append({"robot": robot, "episode": count.get(robot, 0), "transitions": trs,
+                         "success": succ or bool(m.get("success")), "ended": how,
+                         "seed": m.get("seed"), "final_obs": final_obs})
+        count[robot] = count.get(robot, 0) + 1
+
+    for e in events:
+        r = -1 if e.robot is None else e.robot
+        arr = e.arrays or {}
+        if e.type in ACTION_MODES:
+            if "obs" not in arr or "action" not in arr:
+                skipped += 1
+                continue
+            mode = e.data.get("mode", ACTION_MODES[e.type])
+            if mode not in (-1, 0, 1):
+                mode = ACTION_MODES[e.type]
+            cur.setdefault(r, []).append(_Transition(
+                e.id, e.fleet_step, np.asarray(arr["obs"]), np.asarray(arr["action"]),
+                arr.get("state"), arr.get("executed"), int(mode)))
+        elif e.type == "success":
+            meta.setdefault(r, {})["success"] = True
+        elif e.type == "episode_end":
+            close(r, "episode_end", e.data.get("success"), arr.get("obs"))
+        elif e.type == "reset":
+            close(r, "reset")
+            meta[r] = {"seed": e.data.get("seed")}
+    for r in sorted(cur):
+        close(r, "condition_end")
+    return episodes, skipped
+
+
+def _task_defaults(study: Study) -> tuple[dict[str, Any], list[tuple[str, int]]]:
+    """env_args and obs layout from the study config (when the runs did not record them)."""
+    t = study.config.task
+    env_args: dict[str, Any] = {"env_name": TASK_ENV_NAMES.get(t.name, t.name), "task": t.name,
+                                "action_scale": t.action_scale, "noise_std": t.noise_std}
+    if t.horizon is not None:
+        env_args["horizon"] = t.horizon
+    layout: list[tuple[str, int]] = []
+    try:  # the task classes import robosuite lazily: reading their layout is cheap
+        from thrifty_core.tasks.robosuite_task import PROPRIO_LAYOUT
+
+        if t.name == "peg":
+            from thrifty_core.tasks.peg import PegInsertionTask as cls
+        else:
+            from thrifty_core.tasks.stack import BlockStackingTask as cls  # type: ignore
+        layout = [(str(k), int(w)) for k, w in cls.OBJECT_LAYOUT + PROPRIO_LAYOUT]
+    except Exception:  # pragma: no cover - layout is documentation only
+        layout = []
+    return env_args, layout
+
+
+def _env_args(study: Study, run_events: dict[int, list[StoredEvent]]
+              ) -> tuple[dict[str, Any], list[tuple[str, int]], str]:
+    """(env_args, obs_layout, where from): the first condition_start that names them."""
+    env_args, layout = _task_defaults(study)
+    source = "study config"
+    found_env = found_layout = False
+    for evs in run_events.values():
+        for e in evs:
+            if e.type != "condition_start":
+                continue
+            if not found_env:
+                v = e.data.get("env_kwargs", e.data.get("env_args"))
+                if isinstance(v, dict) and v:
+                    env_args = dict(v)
+                    env_args.setdefault("task", study.config.task.name)
+                    found_env, source = True, f"condition_start event {e.id}"
+            lay = e.data.get("obs_layout")
+            if not found_layout and isinstance(lay, list) and lay:
+                layout = [(str(k), int(w)) for k, w in lay]
+                found_layout = True
+    return env_args, layout, source
+
+
+def write_transitions(study: Study, path: Path) -> dict[str, int]:
+    """Write the HDF5 dataset (``thrifty_core.datasets`` layout, loadable with
+    ``load_dataset``) plus the study's extras; return counts."""
+    import h5py
+
+    from thrifty_core.datasets import Episode, write_dataset
+
+    runs = [r for r in _all_runs(study) if r["kind"] == "condition" and r["started_wall"]]
+    run_events = {r["id"]: list(study.store.iter_events(
+        r["id"], types=("condition_start", "robot_action", "human_action", "success",
+                        "episode_end", "reset"), arrays=True)) for r in runs}
+    episodes: list[Episode] = []
+    extras: list[dict[str, np.ndarray]] = []
+    masks: dict[str, list[str]] = {}
+    skipped = 0
+    for r in runs:
+        eps, sk = _episodes(run_events[r["id"]])
+        skipped += sk
+        for ep in eps:
+            trs: list[_Transition] = ep["transitions"]
+            try:
+                obs = np.stack([t.obs for t in trs])
+                nxt = np.empty_like(obs)
+                nxt[:-1] = obs[1:]
+                nxt[-1] = ep["final_obs"] if ep["final_obs"] is not None else obs[-1]
+                states = (np.stack([t.state for t in trs])
+                          if all(t.state is not None for t in trs) else None)
+                executed = (np.stack([t.executed for t in trs])
+                            if all(t.executed is not None for t in trs) else None)
+                episode = Episode(
+                    obs=obs, actions=np.stack([t.action for t in trs]), next_obs=nxt,
+                    action_mode=np.array([t.mode for t in trs], np.int8),
+                    success=bool(ep["success"]), states=states,
+                    seed=int(ep["seed"]) if isinstance(ep["seed"], int) else -1,
+                    robot=int(ep["robot"]),
+                    attrs={"participant_id": r["pid"], "condition": r["condition"],
+                           "algorithm": r["algorithm"], "gating": r["gating"],
+                           "run_id": r["id"], "attempt": r["attempt"],
+                           "run_status": r["status"], "episode": ep["episode"],
+                           "ended": ep["ended"]})
+            except (ValueError, DatasetError) as e:
+                raise ExportError(
+                    f"run {r['id']} robot {ep['robot']}: the transitions' arrays do not stack "
+                    f"(shapes differ within one episode, from event {trs[0].event_id}): {e}") \
+                    from None
+            masks.setdefault(r["condition"], []).append(f"demo_{len(episodes)}")
+            episodes.append(episode)
+            extra = {"event_ids": np.array([t.event_id for t in trs], np.int64),
+                     "fleet_steps": np.array([-1 if t.fleet_step is None else t.fleet_step
+                                              for t in trs], np.int64)}
+            if executed is not None:
+                extra["executed_actions"] = executed
+            extras.append(extra)
+    env_args, layout, source = _env_args(study, run_events)
+    write_dataset(path, episodes, env_args=env_args, obs_layout=layout,
+                  source=f"thrifty-study export of {study.name!r}")
+    with h5py.File(path, "a") as f:
+        data = f["data"]
+        data.attrs["study"] = study.name
+        data.attrs["env_args_source"] = source
+        data.attrs["action_mode_meaning"] = "-1 offline, 0 robot, 1 human"
+        for i, extra in enumerate(extras):
+            for k, v in extra.items():
+                data[f"demo_{i}"].create_dataset(k, data=v)
+        mg = f.create_group("mask")
+        for cond, names in masks.items():
+            mg.create_dataset(cond.replace("/", "_"), data=np.array(names, dtype="S"))
+    return {"demos": len(episodes), "samples": sum(len(e) for e in episodes),
+            "skipped_transitions": skipped}
+
+
+# ------------------------------------------------------------------------------ export
+def export_study(db_path: str | Path, out_dir: str | Path, *, overwrite: bool = False) -> Path:
+    """Export the study at ``db_path`` into ``out_dir`` (absent or empty); return ``out_dir``."""
+    out = Path(out_dir)
+    with Study.open(db_path) as study, atomic_folder(out, overwrite) as tmp:
+        counts: dict[str, Any] = {}
+        participants = study.participants()
+        by_pk = {p.row_id: p for p in participants}
+        progress = {p.participant_id: study.progress(p.participant_id) for p in participants}
+        prow = []
+        for p in participants:
+            pr = progress[p.participant_id]
+            prow.append({
+                "participant_id": p.participant_id, "participant_index": p.index,
+                "id_source": p.id_source, "condition_order": ";".join(p.order),
+                "state": pr.state, "steps_done": pr.done, "steps_total": pr.total,
+                "aborted_steps": sum(s.status == "aborted" for s in pr.steps),
+                "created_wall": p.created_wall, "note": p.note})
+        counts["participants.csv"] = _write_csv(tmp / "participants.csv",
+                                                PARTICIPANTS_COLUMNS, prow)
+
+        runs = _all_runs(study)
+        run_by_id = {r["id"]: r for r in runs}
+        nev = {r["run"]: r["n"] for r in study.store.query(
+            "SELECT condition_run AS run, COUNT(*) AS n FROM events GROUP BY condition_run")}
+        srows = []
+        for r in runs:
+            dur = None
+            if r["started_mono"] is not None and r["ended_mono"] is not None \
+                    and r["status"] != "interrupted":
+                dur = _seconds(r["ended_mono"] - r["started_mono"])
+            srows.append({**r, "participant_id": r["pid"], "duration_s": dur,
+                          "events": nev.get(r["id"], 0), "run_id": r["id"]})
+        counts["steps.csv"] = _write_csv(tmp / "steps.csv", STEPS_COLUMNS, srows)
+
+        crow = [c.as_csv() for c in collect_condition_rows(study)]
+        counts["conditions.csv"] = _write_csv(tmp / "conditions.csv", CONDITIONS_COLUMNS, crow)
+
+        def event_rows() -> Iterator[dict[str, Any]]:
+            for e in study.store.iter_events():
+                run = run_by_id.get(e.run) if e.run is not None else None
+                p = by_pk.get(e.participant) if e.participant is not None else None
+                yield {"event_id": e.id, "participant_id": p.participant_id if p else None,
+                       "run_id": e.run, "step_kind": run["kind"] if run else None,
+                       "condition": run["condition"] if run else None,
+                       "attempt": run["attempt"] if run else None, "robot": e.robot,
+                       "type": e.type, "fleet_step": e.fleet_step, "t_mono": e.t_mono,
+                       "t_wall": e.t_wall,
+                       "data": json.dumps(e.data, separators=(",", ":"), sort_keys=True)}
+        counts["events.csv"] = _write_csv(tmp / "events.csv", EVENTS_COLUMNS, event_rows())
+
+        trow = []
+        for r in study.store.query(
+                "SELECT t.*, p.participant_id AS pid, p.idx AS pidx FROM tlx t JOIN participant p "
+                "ON p.id = t.participant ORDER BY p.idx, t.id"):
+            crun = run_by_id.get(r["condition_run"]) if r["condition_run"] else None
+            cond = study.config.condition(r["condition"]) if r["condition"] in {
+                c.name for c in study.config.conditions} else None
+            trow.append({"participant_id": r["pid"], "condition": r["condition"],
+                         "algorithm": cond.algorithm if cond else None,
+                         "position": crun["position"] if crun else None, "mode": r["mode"],
+                         "scale": r["scale"], "value": r["value"], "weight": r["weight"],
+                         "run_id": r["condition_run"], "t_wall": r["t_wall"]})
+        counts["tlx.csv"] = _write_csv(tmp / "tlx.csv", TLX_COLUMNS, trow)
+
+        counts[TRANSITIONS_FILE] = write_transitions(study, tmp / TRANSITIONS_FILE)
+        (tmp / "study_config.json").write_text(
+            json.dumps(study.config.to_dict(), indent=2) + "\n", encoding="utf-8")
+        manifest = {"study": study.name, "database": str(Path(db_path).resolve()),
+                    "schema_version": study.store.schema_version(), "software": SOFTWARE,
+                    "exported_wall": time.time(), "rows": counts}
+        (tmp / "manifest.json").write_text(json.dumps(manifest, indent=2) + "\n",
+                                           encoding="utf-8")
+    return out

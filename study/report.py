@@ -1,0 +1,198 @@
+"""A Markdown report with PNG figures (matplotlib, Agg) from a study database.
+
+``write_report(db_path, out_dir)`` writes ``report.md``, ``summary.csv`` and the figures
+``wallclock.png`` (appendix Table 7 as bars), ``tlx.png`` (like Figure 4, right),
+``scores.png`` (robot successes, pairs found) and ``interventions.png``. Statistics are over
+participants whose condition run **completed** (latest attempt); the sd is the sample standard
+deviation and is "n/a" with fewer than two participants.
+"""
+
+from __future__ import annotations
+
+import csv
+import datetime as _dt
+from pathlib import Path
+from typing import Any
+
+from study.export import atomic_folder, collect_condition_rows
+from study.metrics import mean_sd
+from study.protocol import Study
+from study.tlx import SCALES
+
+FIGURES = ("wallclock.png", "tlx.png", "scores.png", "interventions.png")
+METRICS = (
+    ("human_teleop_s", "Human wall clock time (s)"),
+    ("total_s", "Total wall clock time (s)"),
+    ("robot_successes", "Robot successes"),
+    ("pairs_found", "Pairs found"),
+    ("interventions", "Interventions"),
+    ("help_requests", "Help requests"),
+    ("context_switches", "Context switches"),
+    ("human_actions", "Human actions"),
+    ("robot_actions", "Robot actions"),
+    ("queue_wait_mean_s", "Mean queue wait (s)"),
+)
+
+
+def fmt_mean_sd(values: list[float], digits: int = 1) -> str:
+    m, sd = mean_sd(values)
+    if m is None:
+        return "n/a"
+    sd_s = "n/a" if sd is None else f"{sd:.{digits}f}"
+    return f"{m:.{digits}f} ± {sd_s}"
+
+
+def _table(header: list[str], rows: list[list[str]]) -> list[str]:
+    out = ["| " + " | ".join(header) + " |", "|" + "|".join("---" for _ in header) + "|"]
+    out += ["| " + " | ".join(r) + " |" for r in rows]
+    return out
+
+
+def _bars(ax: Any, labels: list[str], series: list[tuple[str, list[list[float]]]],
+          ylabel: str) -> None:
+    """Grouped bars: one group per label, one bar per series; error bars = sd."""
+    import numpy as np
+
+    n = max(1, len(series))
+    width = 0.8 / n
+    x = np.arange(len(labels))
+    for i, (name, per_label) in enumerate(series):
+        means, sds = [], []
+        for vals in per_label:
+            m, sd = mean_sd(vals)
+            means.append(0.0 if m is None else m)
+            sds.append(0.0 if sd is None else sd)
+        ax.bar(x + (i - (n - 1) / 2) * width, means, width, yerr=sds, capsize=3, label=name)
+    ax.set_xticks(x)
+    ax.set_xticklabels(labels, rotation=15, ha="right")
+    ax.set_ylabel(ylabel)
+    if len(series) > 1:
+        ax.legend(fontsize=8)
+
+
+def write_report(db_path: str | Path, out_dir: str | Path, *, overwrite: bool = False) -> Path:
+    """Write the report folder (absent or empty unless ``overwrite``); return its path."""
+    import matplotlib
+
+    matplotlib.use("Agg", force=True)
+    import matplotlib.pyplot as plt
+
+    out = Path(out_dir)
+    with Study.open(db_path) as study, atomic_folder(out, overwrite) as tmp:
+        cfg = study.config
+        names = [c.name for c in cfg.conditions]
+        algo = {c.name: c.algorithm for c in cfg.conditions}
+        rows = collect_condition_rows(study)
+        done = [r for r in rows if r.status == "completed" and r.metrics is not None]
+        excluded = [r for r in rows if r.status not in ("completed", "pending")]
+        vals: dict[str, dict[str, list[float]]] = {n: {k: [] for k, _ in METRICS} for n in names}
+        for r in done:
+            md = r.metrics.as_dict()  # type: ignore[union-attr]
+            for k, _ in METRICS:
+                if md[k] is not None:
+                    vals[r.condition][k].append(float(md[k]))
+        tlx_rows = study.store.query("SELECT condition, scale, value, mode FROM tlx")
+        tlx_mode = cfg.tlx.mode
+        scales = ["mental_demand", "frustration"] if tlx_mode != "full" else list(SCALES)
+        tlx: dict[str, dict[str, list[float]]] = {n: {s: [] for s in scales} for n in names}
+        for t in tlx_rows:
+            if t["condition"] in tlx and t["scale"] in tlx[t["condition"]]:
+                tlx[t["condition"]][t["scale"]].append(float(t["value"]))
+        parts = study.study_progress()
+
+        lines = [f"# Study report: {study.name}", ""]
+        lines.append(f"Generated {_dt.datetime.now().astimezone().isoformat(timespec='seconds')}"
+                     f" from `{Path(db_path).name}`.")
+        finished = sum(p.state == "finished" for p in parts)
+        lines.append(f"Participants: {len(parts)} ({finished} finished). Statistics use "
+                     "completed condition runs only; values are mean ± sample sd over "
+                     "participants (n/a with fewer than 2).")
+        lines += ["", "## Conditions", ""]
+        lines += _table(["Condition", "Algorithm", "Gating", "Fleet steps", "Robots",
+                         "Completed runs"],
+                        [[c.name, c.algorithm, c.gating, str(c.fleet_steps), str(c.robots),
+                          str(len([r for r in done if r.condition == c.name]))]
+                         for c in cfg.conditions])
+        lines += ["", "## Wall clock time (appendix Table 7)", ""]
+        lines += _table(["Algorithm", "Human Wall Clock Time (s)", "Total Wall Clock Time (s)"],
+                        [[f"{n} ({algo[n]})", fmt_mean_sd(vals[n]["human_teleop_s"]),
+                          fmt_mean_sd(vals[n]["total_s"])] for n in names])
+        lines += ["", "![Wall clock time](wallclock.png)", "", "## Task scores", ""]
+        score_keys = ["robot_successes", "pairs_found", "interventions", "help_requests",
+                      "context_switches", "human_actions", "robot_actions", "queue_wait_mean_s"]
+        label = dict(METRICS)
+        lines += _table(["Condition"] + [label[k] for k in score_keys],
+                        [[n] + [fmt_mean_sd(vals[n][k]) for k in score_keys] for n in names])
+        lines += ["", "![Scores](scores.png)", "", "![Interventions](interventions.png)", ""]
+        rng = "1 (very low) - 5 (very high)" if tlx_mode != "full" else "0-100"
+        lines += [f"## NASA-TLX ({tlx_mode}; {rng})", ""]
+        if tlx_mode == "full":
+            lines.append("Performance is stored raw: 0 = perfect, 100 = failure (the standard's "
+                         "reversed anchors).")
+            lines.append("")
+        lines += _table(["Condition"] + [SCALES[s].label for s in scales],
+                        [[n] + [fmt_mean_sd(tlx[n][s]) for s in scales] for n in names])
+        lines += ["", "![NASA-TLX](tlx.png)", ""]
+        if excluded:
+            lines += ["## Excluded runs", ""]
+            lines += _table(["Participant", "Condition", "Status", "Flags", "Attempts"],
+                            [[r.participant_id, r.condition, r.status, r.flags or "-",
+                              str(r.attempts)] for r in excluded])
+            lines.append("")
+        restarted = [r for r in done if r.attempts > 1]
+        if restarted:
+            lines.append(f"{len(restarted)} completed run(s) were restarts of an interrupted "
+                         "attempt; only the final attempt is counted.")
+            lines.append("")
+        lines.append("Column definitions: docs/DATA.md.")
+        (tmp / "report.md").write_text("\n".join(lines) + "\n", encoding="utf-8")
+
+        with open(tmp / "summary.csv", "w", newline="", encoding="utf-8") as f:
+            w = csv.writer(f)
+            w.writerow(["condition", "algorithm", "metric", "n", "mean", "sd"])
+            for n in names:
+                for k, _ in METRICS:
+                    m, sd = mean_sd(vals[n][k])
+                    w.writerow([n, algo[n], k, len(vals[n][k]), "" if m is None else repr(m),
+                                "" if sd is None else repr(sd)])
+                for s in scales:
+                    m, sd = mean_sd(tlx[n][s])
+                    w.writerow([n, algo[n], f"tlx_{s}", len(tlx[n][s]),
+                                "" if m is None else repr(m), "" if sd is None else repr(sd)])
+
+        def save(fig: Any, name: str) -> None:
+            fig.tight_layout()
+            fig.savefig(tmp / name, dpi=110)
+            plt.close(fig)
+
+        fig, ax = plt.subplots(figsize=(7, 4))
+        _bars(ax, names, [("Human", [vals[n]["human_teleop_s"] for n in names]),
+                          ("Total", [vals[n]["total_s"] for n in names])], "Wall clock time (s)")
+        ax.set_title("Wall clock time per condition (mean ± sd)")
+        save(fig, "wallclock.png")
+
+        fig, ax = plt.subplots(figsize=(7, 4))
+        _bars(ax, names, [(SCALES[s].label, [tlx[n][s] for n in names]) for s in scales],
+              "Rating")
+        if tlx_mode != "full":
+            ax.set_ylim(0, 5.5)
+        ax.set_title("NASA-TLX (mean ± sd)")
+        save(fig, "tlx.png")
+
+        fig, axes = plt.subplots(1, 2, figsize=(10, 4))
+        _bars(axes[0], names, [("", [vals[n]["robot_successes"] for n in names])],
+              "Robot successes")
+        _bars(axes[1], names, [("", [vals[n]["pairs_found"] for n in names])], "Pairs found")
+        axes[0].set_title("Robot task successes")
+        axes[1].set_title("Concentration pairs found")
+        save(fig, "scores.png")
+
+        fig, axes = plt.subplots(1, 2, figsize=(10, 4))
+        _bars(axes[0], names, [("", [vals[n]["interventions"] for n in names])],
+              "Interventions")
+        _bars(axes[1], names, [("", [vals[n]["context_switches"] for n in names])],
+              "Context switches")
+        axes[0].set_title("Interventions")
+        axes[1].set_title("Context switches")
+        save(fig, "interventions.png")
+    return out

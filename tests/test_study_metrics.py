@@ -1,0 +1,86 @@
+"""Derived metrics from a hand-made event sequence with known answers."""
+
+import pytest
+
+from study.metrics import condition_metrics, mean_sd, union_length
+from thrifty_core.events import Emitter, FakeClock, ListSink
+
+
+def _run():
+    clock = FakeClock(100.0)
+    sink = ListSink()
+    em = Emitter(sink, clock)
+    at = lambda t: setattr(clock, "now", 100.0 + t)  # noqa: E731
+    at(0); em("condition_start", algorithm="thrifty")
+    at(1); em("robot_action", robot=0, fleet_step=0)
+    at(1); em("help_request", robot=0, fleet_step=0)
+    at(2); em("help_request", robot=1, fleet_step=1)
+    at(3); em("help_request", robot=0, fleet_step=1)  # duplicate while waiting: ignored
+    at(4); em("help_served", robot=0, fleet_step=2)   # wait 3
+    at(5); em("human_action", robot=0, fleet_step=2)
+    at(6); em("human_action", robot=0, fleet_step=3)
+    at(7); em("help_ended", robot=0, fleet_step=3)    # teleop 4..7
+    at(7); em("help_served", robot=1, fleet_step=3)   # wait 5
+    at(8); em("game_match", pairs=1)
+    at(9); em("success", robot=1, fleet_step=4)
+    at(9); em("episode_end", robot=1, fleet_step=4, success=True)
+    at(9); em("help_ended", robot=1, fleet_step=4, how="episode_end")  # teleop 7..9
+    at(10); em("help_request", robot=2, fleet_step=5)  # never served
+    at(11); em("takeover", robot=2, fleet_step=5)       # open until the end: 11..14
+    at(12); em("game_match", pairs=2)
+    at(12); em("robot_action", robot=1, fleet_step=6)
+    at(13); em("help_request", robot=1, fleet_step=7)
+    at(14); em("help_ended", robot=1, fleet_step=7, how="condition_end", served=False)
+    at(14); em("condition_end", reason="done", steps=350)
+    return sink.events
+
+
+def test_known_numbers():
+    m = condition_metrics(_run())
+    assert m.fleet_steps == 350
+    assert m.robot_successes == 1 and m.pairs_found == 2 and m.episodes == 1
+    assert m.help_requests == 5
+    assert m.interventions == 3  # 2 served + 1 takeover
+    assert m.human_actions == 2 and m.robot_actions == 2
+    assert m.human_teleop_s == pytest.approx(3 + 2 + 3)
+    assert m.total_s == pytest.approx(14.0)
+    assert m.queue_wait_mean_s == pytest.approx(4.0)
+    assert m.queue_wait_max_s == pytest.approx(5.0)
+    assert m.context_switches == 5  # 3 robot->human + 2 human->robot (unserved end: none)
+
+
+def test_without_end_events():
+    evs = [e for e in _run() if e.type not in ("condition_end", "condition_start")]
+    m = condition_metrics(evs)
+    assert m.fleet_steps == 8  # max fleet_step + 1
+    assert m.total_s == pytest.approx(14.0 - 1.0)
+    assert m.human_teleop_s == pytest.approx(3 + 2 + 3)  # takeover closes at the last event
+    assert m.context_switches == 5 and m.interventions == 3
+    empty = condition_metrics([])
+    assert empty.total_s is None and empty.queue_wait_mean_s is None and empty.fleet_steps == 0
+
+
+def test_union_and_stats():
+    assert union_length([(0, 2), (1, 3), (5, 6), (6, 6)]) == pytest.approx(4.0)
+    assert mean_sd([]) == (None, None)
+    assert mean_sd([3.0]) == (3.0, None)
+    m, sd = mean_sd([1.0, 2.0, 3.0, 4.0])
+    assert m == 2.5 and sd == pytest.approx(1.2909944)
+
+
+def test_repeated_takeover_counts_once():
+    clock = FakeClock()
+    sink = ListSink()
+    em = Emitter(sink, clock)
+    em("condition_start")
+    em("takeover", robot=0)
+    clock.advance(2)
+    em("takeover", robot=0)  # already under control
+    clock.advance(1)
+    em("handback", robot=0)
+    em("handback", robot=0)  # nothing open
+    clock.advance(1)
+    em("condition_end", reason="done")
+    m = condition_metrics(sink.events)
+    assert m.interventions == 1 and m.context_switches == 2
+    assert m.human_teleop_s == pytest.approx(3.0) and m.total_s == pytest.approx(4.0)

@@ -1,0 +1,278 @@
+"""Protocol state machine: order of steps, no skipping, abort, resume, IDs, TLX, progress."""
+
+import json
+import os
+import subprocess
+import sys
+
+import pytest
+
+from study.errors import ProtocolError, StoreError, TLXError
+from study.fake_driver import drive_session, small_config
+from study.latin import latin_order
+from study.protocol import PARTICIPANT_ID_RE, Study, random_participant_id
+from thrifty_core.events import FakeClock
+
+
+@pytest.fixture
+def study(tmp_path):
+    s = Study.create(tmp_path / "s.sqlite", small_config(5), FakeClock())
+    yield s
+    s.close()
+
+
+KINDS = ["practice_concentration", "practice_operator_demo", "practice_robot_gated",
+         "practice_human_gated", "condition", "condition", "condition", "condition", "tlx"]
+
+
+def test_session_plan_and_latin_orders(study):
+    names = [c.name for c in study.config.conditions]
+    pids = [study.add_participant(f"P{i}") for i in range(4)]
+    for i, pid in enumerate(pids):
+        steps = study.steps(pid)
+        assert [s.kind for s in steps] == KINDS
+        assert all(s.status == "pending" for s in steps)
+        conds = [s.condition for s in steps if s.kind == "condition"]
+        assert conds == [names[k] for k in latin_order(i, 4)]
+        assert [s.position for s in steps if s.kind == "condition"] == [1, 2, 3, 4]
+        assert study.participant(pid).order == tuple(conds)
+        tlx = steps[-1]
+        assert tlx.params["rates"] == conds and tlx.params["mode"] == "paper"
+    assert steps[0].params["cards"] == 12
+    assert steps[4].params["fleet_steps"] == 5 and steps[4].params["robots"] == 3
+    hg = next(s for s in steps if s.algorithm == "hgdagger" and s.kind == "condition")
+    assert hg.gating == "human" and "cards" not in hg.params
+
+
+def test_per_condition_and_practice_switches(tmp_path):
+    cfg = small_config(5, tlx_mode="full", pairwise=True, operator_demo=False,
+                       concentration=False)
+    with Study.create(tmp_path / "s.sqlite", cfg, FakeClock()) as s:
+        pid = s.add_participant("A")
+        kinds = [x.kind for x in s.steps(pid)]
+        assert kinds == ["practice_robot_gated", "practice_human_gated"] + \
+            ["condition", "tlx"] * 4
+        tlx = s.steps(pid)[3]
+        assert tlx.params["rates"] == [s.steps(pid)[2].condition]
+        assert tlx.params["scales"][3] == "performance" and tlx.params["pairwise"]
+        assert (tlx.params["low"], tlx.params["high"], tlx.params["step"]) == (0, 100, 5)
+
+
+def test_ids(study):
+    assert study.add_participant("P01") == "P01"
+    with pytest.raises(ProtocolError, match="already used"):
+        study.add_participant("P01")
+    with pytest.raises(ProtocolError, match="already used"):
+        study.add_participant("p01")  # case-insensitive
+    for bad in ("", "a b", "x" * 33, "é", "../x", 5):
+        with pytest.raises(ProtocolError, match="invalid"):
+            study.add_participant(bad)
+    rid = study.add_participant()
+    assert PARTICIPANT_ID_RE.match(rid) and rid != "P01"
+    assert [p.id_source for p in study.participants()] == ["typed", "random"]
+    assert [p.index for p in study.participants()] == [0, 1]
+    assert all(PARTICIPANT_ID_RE.match(random_participant_id()) for _ in range(50))
+    with pytest.raises(ProtocolError, match="no participant 'nobody'"):
+        study.progress("nobody")
+
+
+def test_cannot_skip(study):
+    pid = study.add_participant("A")
+    assert study.current_step(pid) is None
+    with pytest.raises(ProtocolError, match="no active step"):
+        study.complete(pid)
+    first = study.start(pid)
+    assert first.kind == "practice_concentration" and first.status == "active"
+    with pytest.raises(ProtocolError, match="already started"):
+        study.start(pid)
+    with pytest.raises(ProtocolError, match="still active"):
+        study.next(pid)
+    assert study.current_step(pid).run_id == first.run_id
+    study.complete(pid)
+    assert study.current_step(pid) is None
+    second = study.next(pid)
+    assert second.index == 1 and study.steps(pid)[0].status == "completed"
+
+
+def test_abort_flags_and_moves_on(study):
+    pid = study.add_participant("A")
+    study.start(pid)
+    a = study.abort(pid, "participant felt unwell")
+    assert a.status == "aborted" and a.flags == ("aborted",)
+    # nothing active: abort marks the next step aborted without running it
+    b = study.abort(pid, "no time")
+    assert b.index == 1 and set(b.flags) == {"aborted", "not_run"}
+    c = study.next(pid)
+    assert c.index == 2
+    st = study.steps(pid)
+    assert [s.status for s in st[:3]] == ["aborted", "aborted", "active"]
+    assert st[0].reason == "participant felt unwell"
+    n = study.withdraw(pid, "withdrew")
+    assert n == 7
+    p = study.progress(pid)
+    assert p.state == "finished" and p.done == 9
+    assert all("withdrawn" in s.flags for s in p.steps[2:])
+    with pytest.raises(ProtocolError, match="nothing to abort"):
+        study.abort(pid)
+    assert study.next(pid) is None
+
+
+def test_resume_restarts_interrupted_condition(tmp_path):
+    clock = FakeClock()
+    path = tmp_path / "s.sqlite"
+    s = Study.create(path, small_config(5), clock)
+    pid = s.add_participant("A")
+    drive_session(s, pid, clock, max_steps=4)  # the practice steps
+    cond = s.next(pid)
+    assert cond.kind == "condition"
+    em = s.emitter(pid)
+    em("condition_start", algorithm=cond.algorithm)
+    em("robot_action", robot=0, fleet_step=0)
+    s.close()  # "crash": the step stays active in the file
+    s2 = Study.open(path, clock)
+    assert s2.current_step(pid).run_id == cond.run_id
+    assert s2.progress(pid).stale  # its owner (a Study object of this process) is gone
+    step = s2.resume(pid)
+    assert step.kind == "condition" and step.attempt == 2 and step.status == "active"
+    assert step.index == cond.index and step.flags == ("restarted",)
+    old = s2.store.query("SELECT * FROM condition_run WHERE id = ?", [cond.run_id])[0]
+    assert old["status"] == "interrupted" and "interrupted" in old["flags"]
+    assert s2.store.event_count(cond.run_id) == 2  # kept
+    s2.emitter(pid)("condition_start", algorithm=cond.algorithm)
+    assert s2.store.event_count(step.run_id) == 1
+    with pytest.raises(ProtocolError, match="still active"):
+        s2.next(pid)
+    drive_session(s2, pid, clock)
+    p = s2.progress(pid)
+    assert p.state == "finished" and p.done == p.total == 9
+    assert s2.resume(pid) is None
+    s2.close()
+
+
+def test_resume_continues_practice_and_condition_on_request(study):
+    pid = study.add_participant("A")
+    study.start(pid)
+    s = study.resume(pid)  # practice: same attempt, flagged
+    assert s.attempt == 1 and s.flags == ("interrupted", "continued")
+    study.complete(pid)
+    for _ in range(3):
+        study.next(pid)
+        study.complete(pid)
+    cond = study.next(pid)
+    again = study.resume(pid, continue_condition=True)
+    assert again.run_id == cond.run_id and again.attempt == 1
+    assert set(again.flags) == {"interrupted", "continued"}
+
+
+def test_resume_refused_while_owner_alive(tmp_path):
+    path = tmp_path / "s.sqlite"
+    with Study.create(path, small_config(5), FakeClock()) as s:
+        pid = s.add_participant("A")
+        s.start(pid)
+        run = s.current_step(pid).run_id
+    child = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(30)"])
+    try:
+        with Study.open(path) as s:
+            s.store._conn.execute("UPDATE condition_run SET owner = ? WHERE id = ?",
+                                  (f"{os.uname().nodename}:{child.pid}:abc", run))
+            with pytest.raises(ProtocolError, match="being run by another process"):
+                s.resume(pid)
+            s.store._conn.execute("UPDATE condition_run SET owner = 'elsewhere:1:abc'")
+            with pytest.raises(ProtocolError, match="another machine"):
+                s.resume(pid)
+            assert s.resume(pid, force=True).run_id == run
+    finally:
+        child.kill()
+        child.wait()
+
+
+def test_tlx_step(study):
+    pid = study.add_participant("A")
+    clock = study.clock
+    drive_session(study, pid, clock, max_steps=8)
+    step = study.next(pid)
+    assert step.kind == "tlx"
+    with pytest.raises(ProtocolError, match="use submit_tlx"):
+        study.complete(pid)
+    good = {c: {"mental_demand": 2, "frustration": 4} for c in step.params["rates"]}
+    first = step.params["rates"][0]
+    with pytest.raises(TLXError, match="missing"):
+        study.submit_tlx(pid, {k: v for k, v in good.items() if k != first})
+    with pytest.raises(TLXError, match=f"{first}: TLX frustration must be an integer 1-5"):
+        study.submit_tlx(pid, {**good, first: {"mental_demand": 2, "frustration": 9}})
+    with pytest.raises(TLXError, match="not nope"):
+        study.submit_tlx(pid, {**good, "nope": {"mental_demand": 2, "frustration": 2}})
+    assert study.store.query("SELECT COUNT(*) AS n FROM tlx")[0]["n"] == 0  # nothing half-stored
+    done = study.submit_tlx(pid, good)
+    assert done.status == "completed"
+    assert study.tlx_answers(pid) == good
+    assert study.next(pid) is None
+    assert study.progress(pid).state == "finished"
+
+
+def test_tlx_aborted_condition_optional_and_wrong_step(study):
+    pid = study.add_participant("A")
+    study.start(pid)
+    with pytest.raises(ProtocolError, match="not a NASA-TLX step"):
+        study.submit_tlx(pid, {})
+    study.complete(pid)
+    for _ in range(7):
+        study.abort(pid, "skip")
+    step = study.next(pid)
+    assert step.kind == "tlx"
+    cond = [s for s in study.steps(pid) if s.kind == "condition"]
+    # three aborted, none completed: completing without answers is allowed
+    study.complete(pid)
+    assert study.progress(pid).state == "finished"
+    assert all(c.status == "aborted" for c in cond)
+
+
+def test_full_tlx_with_weights(tmp_path):
+    from study.tlx import PAIRS
+    cfg = small_config(5, tlx_mode="full", pairwise=True, operator_demo=False,
+                       concentration=False, robot_gated_episode=False,
+                       human_gated_exploration=False)
+    with Study.create(tmp_path / "s.sqlite", cfg, FakeClock()) as s:
+        pid = s.add_participant("A")
+        cond = s.start(pid)
+        s.complete(pid)
+        s.next(pid)
+        r = {"mental_demand": 50, "physical_demand": 5, "temporal_demand": 0,
+             "performance": 90, "effort": 60, "frustration": 100}
+        with pytest.raises(TLXError, match="pairwise comparisons are required"):
+            s.submit_tlx(pid, {cond.condition: r})
+        pw = {f"{a}|{b}": b for a, b in PAIRS}
+        s.submit_tlx(pid, {cond.condition: r}, {cond.condition: pw})
+        rows = s.store.query("SELECT scale, value, weight FROM tlx ORDER BY id")
+        assert [(x["scale"], x["value"], x["weight"]) for x in rows] == [
+            ("mental_demand", 50, 0), ("physical_demand", 5, 1), ("temporal_demand", 0, 2),
+            ("performance", 90, 3), ("effort", 60, 4), ("frustration", 100, 5)]
+        assert s.store.query("SELECT COUNT(*) AS n FROM tlx_pairwise")[0]["n"] == 15
+
+
+def test_events_routed_to_active_step(study):
+    pid = study.add_participant("A")
+    em = study.emitter(pid)
+    em("note", text="before start")
+    first = study.start(pid)
+    em("game_new", cards=12)
+    study.complete(pid)
+    em("note", text="between steps")
+    rows = study.store.query("SELECT type, participant, condition_run FROM events ORDER BY id")
+    assert [(r["type"], r["condition_run"]) for r in rows] == [
+        ("note", None), ("game_new", first.run_id), ("note", None)]
+    assert all(r["participant"] is not None for r in rows)
+    # the store's own sink refuses events for a step that has ended
+    with pytest.raises(StoreError, match="after its step"):
+        from thrifty_core.events import Event
+        study.store.record(Event("note", 0.0, 0.0), run=first.run_id, use_current=False)
+
+
+def test_progress_text(study):
+    pid = study.add_participant("A")
+    study.start(pid)
+    text = study.progress(pid).format()
+    assert "participant A (#0" in text and "0/9 steps done, in progress" in text
+    assert "active      Practice: Concentration (12 cards)" in text
+    data = json.loads(study.store.study_row()["config_json"])
+    assert data["study"]["name"] == study.name

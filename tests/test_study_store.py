@@ -1,0 +1,206 @@
+"""The SQLite store: durability settings, migrations, and clear errors for bad databases."""
+
+import sqlite3
+import threading
+
+import numpy as np
+import pytest
+
+from study.errors import StoreError
+from study.fake_driver import small_config
+from study.protocol import Study
+from study.store import MIGRATIONS, SCHEMA_VERSION, StudyStore, apply_migrations
+from thrifty_core.errors import ThriftyError
+from thrifty_core.events import Emitter, Event, FakeClock
+
+
+@pytest.fixture
+def path(tmp_path):
+    p = tmp_path / "s.sqlite"
+    Study.create(p, small_config(5)).close()
+    return p
+
+
+def test_pragmas_and_schema(path):
+    with StudyStore.open(path) as st:
+        c = st._conn
+        assert c.execute("PRAGMA journal_mode").fetchone()[0] == "wal"
+        assert c.execute("PRAGMA synchronous").fetchone()[0] == 2  # FULL
+        assert st.schema_version() == SCHEMA_VERSION == 2
+        versions = [r["version"] for r in st.query("SELECT version FROM schema_version")]
+        assert versions == [1, 2]
+        cols = {r["name"] for r in st.query("PRAGMA table_info(events)")}
+        assert cols == {"id", "participant", "condition_run", "type", "robot", "fleet_step",
+                        "t_mono", "t_wall", "data", "arrays"}
+
+
+def test_event_round_trip_and_append_only(path):
+    with StudyStore.open(path) as st:
+        em = Emitter(st, FakeClock(3.5))
+        obs = np.arange(51, dtype=np.float32)
+        em("human_action", robot=2, fleet_step=7, key="w", value=np.float64(np.nan),
+           n=np.int64(3), arrays={"obs": obs, "action": np.ones(5)})
+        eid = st.last_event_id
+        (ev,) = list(st.iter_events(arrays=True))
+        assert (ev.id, ev.type, ev.robot, ev.fleet_step, ev.t_mono) == (eid, "human_action", 2,
+                                                                         7, 3.5)
+        assert ev.t_wall == 3.5 + 1_700_000_000.0
+        assert ev.data == {"key": "w", "value": None, "n": 3}
+        assert ev.arrays["obs"].dtype == np.float32
+        np.testing.assert_array_equal(ev.arrays["obs"], obs)
+        with pytest.raises(sqlite3.IntegrityError, match="append-only"):
+            st._conn.execute("UPDATE events SET type = 'x'")
+        with pytest.raises(sqlite3.IntegrityError, match="append-only"):
+            st._conn.execute("DELETE FROM events")
+        with pytest.raises(StoreError, match="unknown event type"):
+            st.emit(Event("bogus", 0.0, 0.0))
+        with pytest.raises(StoreError, match="cannot be stored"):
+            st.emit(Event("note", 0.0, 0.0, data={"x": object()}))
+        assert st.event_count() == 1
+
+
+def test_threads(path):
+    with StudyStore.open(path) as st:
+        em = Emitter(st, FakeClock())
+        ids: list[int] = []
+        lock = threading.Lock()
+
+        def work(k):
+            for i in range(40):
+                em("robot_action", robot=k, fleet_step=i, arrays={"action": np.zeros(5)})
+                with lock:
+                    ids.append(st.last_event_id)
+
+        threads = [threading.Thread(target=work, args=(k,)) for k in range(4)]
+        for t in threads:
+            t.start()
+        for t in threads:
+            t.join()
+        assert st.event_count() == 160
+        per_robot = {}
+        for e in st.iter_events():
+            per_robot.setdefault(e.robot, []).append(e.fleet_step)
+        assert all(v == list(range(40)) for v in per_robot.values()) and len(per_robot) == 4
+
+
+def test_create_refuses_existing_and_missing_folder(path, tmp_path):
+    with pytest.raises(StoreError, match="already exists"):
+        Study.create(path, small_config(5))
+    with pytest.raises(StoreError, match="does not exist"):
+        Study.create(tmp_path / "no" / "s.sqlite", small_config(5))
+    with pytest.raises(StoreError, match="no study database"):
+        Study.open(tmp_path / "missing.sqlite")
+
+
+def test_newer_schema_refused(path):
+    c = sqlite3.connect(path)
+    c.execute("INSERT INTO schema_version VALUES (99, 'future', 0)")
+    c.commit()
+    c.close()
+    with pytest.raises(StoreError, match=r"newer thrifty-study \(schema version 99; this "
+                                         r"version reads up to 2\)"):
+        Study.open(path)
+
+
+def test_corrupt_and_foreign_files(tmp_path, path):
+    junk = tmp_path / "junk.sqlite"
+    junk.write_bytes(b"this is not a database at all" * 200)
+    with pytest.raises(StoreError, match="corrupt or not a SQLite file"):
+        Study.open(junk)
+    other = tmp_path / "other.sqlite"
+    c = sqlite3.connect(other)
+    c.execute("CREATE TABLE t (x)")
+    c.commit()
+    c.close()
+    with pytest.raises(StoreError, match="not a thrifty-study database"):
+        Study.open(other)
+    # damage pages inside a real study file
+    with Study.open(path) as s:
+        em = s.emitter()
+        for i in range(300):
+            em("note", text="x" * 200)
+        s.store._conn.execute("PRAGMA wal_checkpoint(TRUNCATE)")
+    raw = bytearray(path.read_bytes())
+    assert len(raw) > 8 * 4096
+    for off in range(4096 * 2, len(raw), 4096):
+        raw[off:off + 64] = b"\xff" * 64
+    path.write_bytes(bytes(raw))
+    with pytest.raises(StoreError) as ei:
+        Study.open(path)
+    assert "corrupt" in str(ei.value)
+    assert isinstance(ei.value, ThriftyError)
+
+
+def test_locked_database(path):
+    with StudyStore.open(path, busy_timeout_s=0.2) as st:
+        other = sqlite3.connect(path, isolation_level=None)
+        other.execute("BEGIN EXCLUSIVE")
+        try:
+            with pytest.raises(StoreError, match="locked by another program.*not done"):
+                st.emit(Event("note", 1.0, 2.0, data={"n": 1}))
+        finally:
+            other.execute("ROLLBACK")
+            other.close()
+        st.emit(Event("note", 1.0, 2.0, data={"n": 2}))
+        assert [e.data["n"] for e in st.iter_events()] == [2]
+
+
+def test_disk_full(path):
+    with StudyStore.open(path) as st:
+        pages = st._conn.execute("PRAGMA page_count").fetchone()[0]
+        st._conn.execute(f"PRAGMA max_page_count = {pages + 1}")
+        big = {"obs": np.zeros(20_000)}
+        with pytest.raises(StoreError, match="disk is full.*was not done"):
+            for _ in range(5):
+                st.emit(Event("robot_action", 0.0, 0.0, arrays=big))
+        n = st.event_count()
+    with StudyStore.open(path) as st:
+        assert st.event_count() == n  # what was acknowledged is there; nothing half-written
+
+
+def test_readonly(path):
+    with StudyStore.open(path, readonly=True) as st:
+        with pytest.raises(StoreError, match="read-only"):
+            st.emit(Event("note", 0.0, 0.0))
+
+
+def test_migration_from_version_1(tmp_path):
+    p = tmp_path / "old.sqlite"
+    c = sqlite3.connect(p, isolation_level=None)
+    assert apply_migrations(c, target=1) == 1
+    cols = {r[1] for r in c.execute("PRAGMA table_info(tlx)")}
+    assert "weight" not in cols
+    cfg = small_config(5)
+    import json
+    c.execute("INSERT INTO study VALUES (1, 'old', 0, ?, 'x', 'v0')",
+              (json.dumps(cfg.to_dict()),))
+    c.execute("INSERT INTO participant (participant_id, idx, id_source, condition_order, "
+              "created_wall) VALUES ('P1', 0, 'typed', '[]', 0)")
+    c.execute("INSERT INTO condition_run (participant, step_index, kind, status) "
+              "VALUES (1, 0, 'tlx', 'completed')")
+    c.execute("INSERT INTO events (participant, condition_run, type, t_mono, t_wall, data) "
+              "VALUES (1, 1, 'note', 1.0, 2.0, '{\"text\": \"old\"}')")
+    c.execute("INSERT INTO tlx (participant, condition, condition_run, tlx_run, mode, scale, "
+              "value, t_wall) VALUES (1, 'SafeDAgger', NULL, 1, 'paper', 'frustration', 4, 0)")
+    c.close()
+    with StudyStore.open(p) as st:
+        assert st.schema_version() == 2
+        assert [r["version"] for r in st.query("SELECT version FROM schema_version")] == [1, 2]
+        row = st.query("SELECT scale, value, weight FROM tlx")[0]
+        assert row == {"scale": "frustration", "value": 4, "weight": None}
+        assert st.query("SELECT COUNT(*) AS n FROM tlx_pairwise")[0]["n"] == 0
+        assert [e.data for e in st.iter_events()] == [{"text": "old"}]
+        idx = {r["name"] for r in st.query("SELECT name FROM sqlite_master WHERE type='index'")}
+        assert "events_by_type" in idx
+    backup = tmp_path / "old.sqlite.schema-v1.bak"
+    assert backup.is_file()
+    b = sqlite3.connect(backup)
+    assert b.execute("SELECT MAX(version) FROM schema_version").fetchone()[0] == 1
+    b.close()
+    with Study.open(p) as s:  # the migrated file works for the protocol too
+        assert [x.participant_id for x in s.participants()] == ["P1"]
+
+
+def test_migrations_are_ordered():
+    versions = [v for v, _, _ in MIGRATIONS]
+    assert versions == list(range(1, len(versions) + 1))

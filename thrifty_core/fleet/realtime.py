@@ -1,0 +1,219 @@
+"""The live driver: a fleet thread that runs worker processes in (scaled) real time.
+
+One thread owns the :class:`~thrifty_core.fleet.core.Fleet`. Other threads (the UI, the key
+bridge, a simulated participant) never touch it directly: they post requests with
+:meth:`RealtimeDriver.submit` and the thread applies them between worker replies, so the fleet
+needs no lock of its own. The thread blocks in ``multiprocessing.connection.wait`` on the
+workers' pipes and a wake-up pipe, so a key press is handled within microseconds of arriving and
+its step starts at once, while robots that are not waiting for a human never wait for the UI.
+
+Time: a fleet time step starts when every autonomous robot has finished its previous env step
+and at least ``env_step_seconds / speed`` has passed since the previous one started (speed 0 =
+as fast as the simulators go). Autonomous steps are paced in the workers at
+``1 / (control_freq * speed)`` per control step; human steps run unpaced.
+"""
+
+from __future__ import annotations
+
+import logging
+import queue
+import threading
+import time
+from dataclasses import dataclass, field
+from multiprocessing.connection import Pipe, wait
+from typing import Any, Callable
+
+import numpy as np
+
+from thrifty_core.datasets import MODE_ROBOT
+from thrifty_core.fleet.core import Command, Fleet, Reset, Step
+from thrifty_core.fleet.workers import ProcessRobot, WorkerError
+
+log = logging.getLogger(__name__)
+
+
+@dataclass
+class StepTiming:
+    """Per human step: when the driver got the request and when its command ran."""
+
+    robot: int
+    t_submit: float
+    t_first_control: float
+    t_done: float
+
+
+@dataclass
+class DriverStats:
+    ticks: int = 0
+    control_steps: int = 0
+    human_latency: list[StepTiming] = field(default_factory=list)
+    errors: list[str] = field(default_factory=list)
+
+
+class RealtimeDriver:
+    """Runs a :class:`Fleet` on :class:`ProcessRobot` workers in a background thread."""
+
+    def __init__(
+        self,
+        fleet: Fleet,
+        robots: list[ProcessRobot],
+        *,
+        speed: float = 1.0,
+        on_error: Callable[[str], None] | None = None,
+        keep_latency: int = 10_000,
+    ) -> None:
+        if len(robots) != len(fleet.robots):
+            raise ValueError("one worker per fleet robot")
+        if speed < 0:
+            raise ValueError("speed must be >= 0 (0 = as fast as possible)")
+        self.fleet = fleet
+        self.robots = robots
+        self.speed = float(speed)
+        spec = robots[0].spec
+        self.env_step_seconds = spec.env_step_seconds if spec else 0.55
+        self.control_period = (1.0 / (spec.control_freq * speed)) if (spec and speed > 0) else 0.0
+        self.tick_period = self.env_step_seconds / speed if speed > 0 else 0.0
+        self._inbox: queue.Queue = queue.Queue()
+        self._wake_r, self._wake_w = Pipe(duplex=False)
+        self._inflight: dict[int, tuple[Command, np.ndarray | None, float]] = {}
+        self._thread: threading.Thread | None = None
+        self._stop = threading.Event()
+        self._done = threading.Event()
+        self.stats = DriverStats()
+        self._keep_latency = keep_latency
+        self.on_error = on_error
+        self._last_tick_at = -1e18
+        self.lock = threading.RLock()  # held while the fleet changes (readers may take it)
+
+    # ------------------------------------------------------------------ control
+    def start(self) -> "RealtimeDriver":
+        self._thread = threading.Thread(target=self._run, name="fleet-driver", daemon=True)
+        self._thread.start()
+        return self
+
+    def submit(self, fn: Callable[[Fleet], list[Command] | tuple | None]) -> None:
+        """Run ``fn(fleet)`` on the fleet thread; it may return commands to execute."""
+        self._inbox.put((fn, time.monotonic()))
+        try:
+            self._wake_w.send_bytes(b"!")
+        except OSError:  # pragma: no cover - driver already closed
+            pass
+
+    def key(self, robot: int, key: str, on_result: Callable[[str], None] | None = None) -> None:
+        """Convenience: a teleop key for ``robot`` (result string passed to ``on_result``)."""
+
+        def apply(fleet: Fleet):
+            cmds, outcome = fleet.human_key(robot, key)
+            if on_result is not None:
+                on_result(outcome)
+            return cmds
+
+        self.submit(apply)
+
+    def stop(self, reason: str = "aborted", timeout: float = 10.0) -> None:
+        """End the condition (if still running) and stop the thread."""
+        self.submit(lambda fleet: fleet.finish(reason))
+        self._stop.set()
+        try:
+            self._wake_w.send_bytes(b"!")
+        except OSError:
+            pass
+        if self._thread is not None:
+            self._thread.join(timeout)
+
+    def wait(self, timeout: float | None = None) -> bool:
+        """Block until the condition has finished; True if it did."""
+        return self._done.wait(timeout)
+
+    @property
+    def running(self) -> bool:
+        return self._thread is not None and self._thread.is_alive()
+
+    # ------------------------------------------------------------------ loop
+    def _run(self) -> None:
+        try:
+            with self.lock:
+                self._dispatch(self.fleet.start())
+            while not (self.fleet.finished and not self._inflight):
+                timeout = self._time_to_tick()
+                conns = [r.connection for i, r in enumerate(self.robots) if i in self._inflight]
+                ready = wait(conns + [self._wake_r], timeout=timeout)
+                if self._wake_r in ready:
+                    while self._wake_r.poll():
+                        self._wake_r.recv_bytes()
+                with self.lock:
+                    self._drain_inbox()
+                    self._collect()
+                    if not self._stop.is_set() and self.fleet.ready_for_tick() and self._time_to_tick() == 0:
+                        self._last_tick_at = time.monotonic()
+                        self.stats.ticks += 1
+                        self._dispatch(self.fleet.tick())
+        except BaseException as exc:  # a worker died or the fleet raised: stop cleanly, tell the UI
+            msg = f"{type(exc).__name__}: {exc}"
+            log.exception("fleet driver stopped")
+            self.stats.errors.append(msg)
+            try:
+                with self.lock:
+                    self.fleet.emit("error", message=msg)
+                    self.fleet.finish("error")
+            except BaseException:  # pragma: no cover - the sink itself may be what failed
+                log.exception("could not record the driver error")
+            if self.on_error is not None:
+                self.on_error(msg)
+        finally:
+            self._done.set()
+
+    def _time_to_tick(self) -> float | None:
+        """Seconds until the next fleet step may start; None = only a worker reply can help."""
+        if self.fleet.finished or self._stop.is_set():
+            return None if self._inflight else 0.0
+        if not self.fleet.ready_for_tick():
+            return None if self._inflight else 0.05
+        return max(0.0, self._last_tick_at + self.tick_period - time.monotonic())
+
+    def _drain_inbox(self) -> None:
+        while True:
+            try:
+                fn, t_submit = self._inbox.get_nowait()
+            except queue.Empty:
+                return
+            out = fn(self.fleet)
+            cmds = out[0] if isinstance(out, tuple) else out
+            if cmds:
+                self._dispatch(list(cmds), t_submit=t_submit)
+
+    def _collect(self) -> None:
+        for i in list(self._inflight):
+            reply = self.robots[i].poll()
+            if reply is None:
+                continue
+            cmd, obs_before, t_submit = self._inflight.pop(i)
+            kind = reply[0]
+            if kind == "reset_done":
+                self._dispatch(self.fleet.reset_done(cmd, reply[1]))
+            elif kind == "step_done":
+                _, obs, success, done, info, state = reply
+                self.stats.control_steps += 1 + self.robots[i].spec.settle_steps
+                if isinstance(cmd, Step) and cmd.mode != MODE_ROBOT:
+                    lat = self.stats.human_latency
+                    lat.append(StepTiming(i, t_submit, info["t_first_control"], info["t_done"]))
+                    if len(lat) > self._keep_latency:
+                        del lat[: len(lat) // 2]
+                self._dispatch(self.fleet.step_done(cmd, obs_before, state, obs, success, done, info))
+            else:
+                raise WorkerError(f"unexpected worker reply {kind!r}")
+
+    def _dispatch(self, cmds: list[Command], t_submit: float | None = None) -> None:
+        now = time.monotonic()
+        for cmd in cmds:
+            robot = self.robots[cmd.robot]
+            if isinstance(cmd, Reset):
+                robot.send("reset", cmd.seed)
+                self._inflight[cmd.robot] = (cmd, None, now)
+            elif isinstance(cmd, Step):
+                period = self.control_period if cmd.mode == MODE_ROBOT else 0.0
+                obs_before = self.fleet.robots[cmd.robot].obs
+                robot.send("step", cmd.action, period)
+                self._inflight[cmd.robot] = (cmd, obs_before, t_submit if t_submit is not None else now)
+            else:  # pragma: no cover
+                raise TypeError(f"unknown command {cmd!r}")

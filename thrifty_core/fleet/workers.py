@@ -1,0 +1,318 @@
+"""One simulator per worker process, so three robots use both cores.
+
+The main process keeps the fleet logic, the policy and the UI; each :class:`ProcessRobot`
+owns a child process running one task. Commands go over a pipe; after every control step the
+child writes the robot's body poses into shared memory (:class:`PoseBuffer`), so the viewer can
+stream intermediate poses while an env step (1 command + 10 settle control steps) is running.
+
+Autonomous steps can be *paced*: the child sleeps so each control step takes at least
+``control_period`` seconds (1/20 s at real time), which makes motion in the browser smooth and
+real-time. Human steps run unpaced so a key press executes at once.
+"""
+
+from __future__ import annotations
+
+import multiprocessing as mp
+import os
+import time
+import traceback
+from dataclasses import dataclass
+from multiprocessing import shared_memory
+from typing import Any
+
+import numpy as np
+
+from thrifty_core.errors import ThriftyError
+
+
+class PoseBuffer:
+    """Body poses (xpos, xquat) in shared memory, with a sequence counter (seqlock).
+
+    Layout (float64): ``[seq, control_steps, xpos (nbody*3), xquat (nbody*4)]``. The writer
+    makes ``seq`` odd while writing and even when done; readers retry on a torn read.
+    """
+
+    HEADER = 2
+
+    def __init__(self, nbody: int, name: str | None = None, create: bool = False) -> None:
+        self.nbody = nbody
+        size = (self.HEADER + nbody * 7) * 8
+        self._mmap = None
+        if create:
+            self.shm = shared_memory.SharedMemory(create=True, size=size)
+            buf = self.shm.buf
+        else:
+            # Attach without SharedMemory: on Python < 3.13 attaching registers the segment with
+            # the (shared) resource tracker, which then unlinks or double-frees the owner's one.
+            import mmap
+
+            self.shm = None
+            with open(f"/dev/shm/{name.lstrip('/')}", "r+b") as fh:
+                self._mmap = mmap.mmap(fh.fileno(), size)
+            buf = memoryview(self._mmap)
+        self._name = name if not create else self.shm.name
+        self.arr = np.ndarray((self.HEADER + nbody * 7,), dtype=np.float64, buffer=buf)
+        if create:
+            self.arr[:] = 0.0
+            self.arr[self.HEADER + nbody * 3 :: 4] = 1.0  # identity quaternions (w first)
+
+    @property
+    def name(self) -> str:
+        return self._name
+
+    def resize(self, nbody: int) -> None:
+        """View only the first ``nbody`` bodies (the owner allocates before it knows)."""
+        self.nbody = nbody
+        buf = self.shm.buf if self.shm is not None else memoryview(self._mmap)
+        self.arr = np.ndarray((self.HEADER + nbody * 7,), dtype=np.float64, buffer=buf)
+
+    def write(self, xpos: np.ndarray, xquat: np.ndarray, control_steps: int) -> None:
+        a = self.arr
+        a[0] += 1.0
+        a[1] = control_steps
+        n = self.nbody
+        a[self.HEADER : self.HEADER + n * 3] = xpos.reshape(-1)
+        a[self.HEADER + n * 3 :] = xquat.reshape(-1)
+        a[0] += 1.0
+
+    def read(self, retries: int = 5) -> tuple[np.ndarray, np.ndarray, int, int]:
+        """Return (xpos (nbody,3), xquat (nbody,4) wxyz, sequence, control_steps)."""
+        n = self.nbody
+        for _ in range(retries):
+            s1 = self.arr[0]
+            snap = self.arr.copy()
+            if s1 == self.arr[0] and int(s1) % 2 == 0:
+                break
+        xpos = snap[self.HEADER : self.HEADER + n * 3].reshape(n, 3)
+        xquat = snap[self.HEADER + n * 3 :].reshape(n, 4)
+        return xpos, xquat, int(snap[0]) // 2, int(snap[1])
+
+    def close(self, unlink: bool = False) -> None:
+        self.arr = None  # drop the buffer view before closing the mapping
+        try:
+            if self.shm is not None:
+                self.shm.close()
+                if unlink:
+                    self.shm.unlink()
+            elif self._mmap is not None:
+                self._mmap.close()
+        except (FileNotFoundError, BufferError):  # pragma: no cover - already gone / in use
+            pass
+
+
+@dataclass
+class WorkerInfo:
+    spec: Any
+    nbody: int
+    pid: int
+
+
+def _worker_main(conn, task_name: str, options: dict[str, Any], shm_name: str | None, send_model: bool) -> None:
+    """Child process: build the task, then serve commands until 'close' or EOF."""
+    os.environ.setdefault("OMP_NUM_THREADS", "1")
+    try:
+        from thrifty_core.tasks import make_task
+
+        task = make_task(task_name, **options)
+        nbody = int(task.model.nbody)
+        conn.send(("ready", task.spec, nbody, os.getpid(), task.model if send_model else None))
+    except BaseException as exc:  # report, then exit
+        conn.send(("error", f"{type(exc).__name__}: {exc}", traceback.format_exc()))
+        return
+    poses = PoseBuffer(nbody, name=shm_name) if shm_name else None  # prefix of the owner's
+    data = task.data
+
+    def publish() -> None:
+        if poses is not None:
+            poses.write(data.xpos, data.xquat, getattr(task, "control_steps", 0))
+
+    publish()
+    try:
+        while True:
+            try:
+                msg = conn.recv()
+            except EOFError:
+                break
+            kind = msg[0]
+            try:
+                if kind == "close":
+                    break
+                if kind == "reset":
+                    obs = task.reset(seed=msg[1])
+                    publish()
+                    conn.send(("reset_done", obs))
+                elif kind == "step":
+                    _, action, period = msg
+                    t_recv = time.monotonic()
+                    state = task.get_state()
+                    gen = task.step_substeps(action)
+                    t_first = None
+                    next_at = time.monotonic()
+                    while True:
+                        try:
+                            next(gen)
+                        except StopIteration as stop:
+                            obs, success, done, info = stop.value
+                            break
+                        publish()
+                        if t_first is None:
+                            t_first = time.monotonic()
+                        if period > 0:
+                            next_at += period
+                            delay = next_at - time.monotonic()
+                            if delay > 0:
+                                time.sleep(delay)
+                            else:
+                                next_at = time.monotonic()
+                    publish()
+                    info = dict(info)
+                    info["t_recv"] = t_recv
+                    info["t_first_control"] = t_first if t_first is not None else time.monotonic()
+                    info["t_done"] = time.monotonic()
+                    conn.send(("step_done", obs, bool(success), bool(done), info, state))
+                elif kind == "get_state":
+                    conn.send(("state", task.get_state(), task.t))
+                elif kind == "set_state":
+                    obs = task.set_state(msg[1], t=msg[2])
+                    publish()
+                    conn.send(("set_state_done", obs))
+                else:
+                    conn.send(("error", f"unknown worker command {kind!r}", ""))
+            except BaseException as exc:
+                conn.send(("error", f"{type(exc).__name__}: {exc}", traceback.format_exc()))
+    finally:
+        if poses is not None:
+            poses.close()
+        task.close()
+
+
+class WorkerError(ThriftyError):
+    """A simulator worker failed or died."""
+
+
+class ProcessRobot:
+    """Handle in the main process for one task running in a child process."""
+
+    def __init__(
+        self,
+        task_name: str,
+        options: dict[str, Any] | None = None,
+        *,
+        send_model: bool = False,
+        start_timeout: float = 120.0,
+        ctx: Any = None,
+    ) -> None:
+        ctx = ctx or mp.get_context("spawn")
+        self._conn, child = ctx.Pipe(duplex=True)
+        # nbody is not known before the task exists: allocate generously, the child uses a prefix
+        self._max_bodies = 256
+        self.poses = PoseBuffer(self._max_bodies, create=True)
+        self._proc = ctx.Process(
+            target=_worker_main,
+            args=(child, task_name, dict(options or {}), self.poses.name, send_model),
+            daemon=True,
+            name=f"thrifty-sim-{task_name}",
+        )
+        self._proc.start()
+        child.close()
+        self._pending = False
+        self._started = (start_timeout, time.monotonic())
+        self.spec = None
+        self.nbody = 0
+        self.model = None
+        self.pid = None
+
+    # ---------------------------------------------------------------- start-up
+    def wait_ready(self) -> "ProcessRobot":
+        timeout, t0 = self._started
+        left = max(0.1, timeout - (time.monotonic() - t0))
+        if not self._conn.poll(left):
+            self.close()
+            raise WorkerError(f"simulator worker did not start within {timeout:.0f} s")
+        msg = self._recv()
+        if msg[0] != "ready":
+            self.close()
+            raise WorkerError(f"simulator worker failed to start: {msg[1]}")
+        _, self.spec, nbody, self.pid, self.model = msg
+        self.nbody = nbody
+        self.poses.resize(nbody)  # the child writes a prefix of the generous buffer
+        return self
+
+    # ---------------------------------------------------------------- commands
+    @property
+    def busy(self) -> bool:
+        return self._pending
+
+    @property
+    def connection(self):
+        return self._conn
+
+    def send(self, *msg: Any) -> None:
+        if self._pending:
+            raise WorkerError("worker is busy: one command at a time")
+        try:
+            self._conn.send(msg)
+        except (BrokenPipeError, OSError) as exc:
+            raise WorkerError(f"simulator worker is gone ({exc})") from None
+        self._pending = True
+
+    def poll(self) -> tuple | None:
+        """The finished command's reply, or None if it is still running."""
+        if not self._pending:
+            return None
+        if not self._conn.poll():
+            return None
+        return self._recv()
+
+    def wait(self, timeout: float | None = None) -> tuple:
+        if not self._conn.poll(timeout):
+            raise WorkerError("simulator worker did not answer in time")
+        return self._recv()
+
+    def call(self, *msg: Any, timeout: float | None = 60.0) -> tuple:
+        self.send(*msg)
+        return self.wait(timeout)
+
+    def _recv(self) -> tuple:
+        try:
+            msg = self._conn.recv()
+        except (EOFError, OSError):
+            self._pending = False
+            raise WorkerError(f"simulator worker died (exit code {self._proc.exitcode})") from None
+        self._pending = False
+        if msg[0] == "error" and self.spec is not None:
+            raise WorkerError(f"simulator worker error: {msg[1]}")
+        return msg
+
+    @property
+    def alive(self) -> bool:
+        return self._proc.is_alive()
+
+    def close(self) -> None:
+        try:
+            if self._proc.is_alive():
+                try:
+                    if not self._pending:
+                        self._conn.send(("close",))
+                except (BrokenPipeError, OSError):
+                    pass
+                self._proc.join(timeout=3)
+            if self._proc.is_alive():
+                self._proc.terminate()
+                self._proc.join(timeout=3)
+        finally:
+            self._conn.close()
+            self.poses.close(unlink=True)
+
+
+def start_robots(task_name: str, n: int, options: dict[str, Any] | None = None) -> list[ProcessRobot]:
+    """Start ``n`` workers in parallel; robot 0 also sends its MjModel (for the viewer)."""
+    robots = [ProcessRobot(task_name, options, send_model=(i == 0)) for i in range(n)]
+    try:
+        for r in robots:
+            r.wait_ready()
+    except BaseException:
+        for r in robots:
+            r.close()
+        raise
+    return robots

@@ -1,0 +1,121 @@
+"""Appendix tables 4/5 from experiment folders (``summary.json`` of each run)."""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from thrifty_core.errors import ThriftyError
+
+ORDER = ["bc", "safedagger", "lazydagger", "hgdagger", "thrifty-no-novelty", "thrifty-no-risk", "thrifty"]
+NAMES = {
+    "bc": "Behavior Cloning",
+    "safedagger": "SafeDAgger",
+    "lazydagger": "LazyDAgger",
+    "hgdagger": "HG-DAgger",
+    "thrifty-no-novelty": "Ours (-Novelty)",
+    "thrifty-no-risk": "Ours (-Risk)",
+    "thrifty": "Ours: ThriftyDAgger",
+}
+CSV_FIELDS = [
+    "algo", "task", "seeds", "ints_mean", "ints_std", "acts_h_mean", "acts_h_std", "acts_r_mean",
+    "acts_r_std", "auto_success", "auto_episodes", "t_ints", "t_acts_h", "t_acts_r", "train_success",
+    "train_episodes", "switch_rate", "alpha_h", "online_steps", "wall_s",
+]
+
+
+def load_summaries(dirs: list[Path]) -> list[dict[str, Any]]:
+    out = []
+    for d in dirs:
+        p = Path(d) / "summary.json"
+        if not p.exists():
+            state = Path(d) / "state.json"
+            hint = " (the run is not finished: resume it with the same command)" if state.exists() else ""
+            raise ThriftyError(f"{d} has no summary.json{hint}")
+        try:
+            s = json.loads(p.read_text())
+        except json.JSONDecodeError as exc:
+            raise ThriftyError(f"{p} is not valid JSON ({exc})") from None
+        if "algo" not in s:
+            raise ThriftyError(f"{p} is not an experiment summary")
+        s["_dir"] = str(d)
+        out.append(s)
+    return out
+
+
+def _avg(rows: list[dict[str, Any]], key: str) -> float | None:
+    vals = [r[key] for r in rows if r.get(key) is not None]
+    return float(np.mean(vals)) if vals else None
+
+
+def _sum(rows: list[dict[str, Any]], key: str) -> float | None:
+    vals = [r[key] for r in rows if r.get(key) is not None]
+    return float(np.sum(vals)) if vals else None
+
+
+def aggregate(summaries: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """One row per (task, algorithm): per-seed metrics averaged; counts summed for success."""
+    groups: dict[tuple[str, str], list[dict[str, Any]]] = {}
+    for s in summaries:
+        groups.setdefault((s["task"], s["algo"]), []).append(s)
+    rows = []
+    for (task, algo), rs in sorted(groups.items(), key=lambda kv: (kv[0][0], ORDER.index(kv[0][1])
+                                                                     if kv[0][1] in ORDER else 99)):
+        wall = [sum(v for k, v in r.get("timings", {}).items() if k.endswith("_s")) for r in rs]
+        rows.append({
+            "algo": algo, "task": task, "seeds": len(rs),
+            **{k: _avg(rs, k) for k in ("ints_mean", "ints_std", "acts_h_mean", "acts_h_std", "acts_r_mean",
+                                        "acts_r_std", "t_ints", "t_acts_h", "t_acts_r", "switch_rate",
+                                        "alpha_h", "online_steps")},
+            **{k: _sum(rs, k) for k in ("auto_success", "auto_episodes", "train_success", "train_episodes")},
+            "wall_s": float(np.mean(wall)) if wall else None,
+        })
+    return rows
+
+
+def _pm(m: float | None, s: float | None, nd: int = 2) -> str:
+    if m is None:
+        return "N/A"
+    return f"{m:.{nd}f} ± {s:.{nd}f}" if s is not None else f"{m:.{nd}f}"
+
+
+def _int(x: float | None) -> str:
+    return "N/A" if x is None else f"{x:.0f}"
+
+
+def _frac(a: float | None, b: float | None) -> str:
+    return "N/A" if a is None or not b else f"{a:.0f}/{b:.0f}"
+
+
+def markdown(rows: list[dict[str, Any]]) -> str:
+    head = ("| Algorithm | Ints | Acts (H) | Acts (R) | Auto Succ. | T Ints | T Acts (H) | T Acts (R) "
+            "| Train Succ. | switches / auto step (α_h) | seeds |")
+    lines = [head, "|" + "---|" * 11]
+    for r in rows:
+        online = r["algo"] != "bc"
+        rate = "N/A" if r["switch_rate"] is None else f"{r['switch_rate']:.4f} ({r['alpha_h']:.3g})"
+        lines.append(
+            f"| {NAMES.get(r['algo'], r['algo'])} "
+            f"| {_pm(r['ints_mean'], r['ints_std']) if online else 'N/A'} "
+            f"| {_pm(r['acts_h_mean'], r['acts_h_std'], 1) if online else 'N/A'} "
+            f"| {_pm(r['acts_r_mean'], r['acts_r_std'], 1) if online else 'N/A'} "
+            f"| {_frac(r['auto_success'], r['auto_episodes'])} "
+            f"| {_int(r['t_ints']) if online else 'N/A'} | {_int(r['t_acts_h'])} "
+            f"| {_int(r['t_acts_r']) if online else 'N/A'} "
+            f"| {_frac(r['train_success'], r['train_episodes']) if online else 'N/A'} | {rate} | {r['seeds']} |"
+        )
+    return "\n".join(lines) + "\n"
+
+
+def csv_text(rows: list[dict[str, Any]]) -> str:
+    buf = io.StringIO()
+    w = csv.DictWriter(buf, fieldnames=CSV_FIELDS, extrasaction="ignore")
+    w.writeheader()
+    for r in rows:
+        w.writerow({k: ("" if r.get(k) is None else r[k]) for k in CSV_FIELDS})
+    return buf.getvalue()
