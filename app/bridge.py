@@ -123,6 +123,7 @@ class BridgeStats:
     connections: int = 0
     messages: int = 0  # text frames accepted for decoding
     key_events: int = 0  # key events delivered to on_key
+    ui_events: int = 0  # UI actions (e.g. card clicks) delivered to on_ui
     dropped_rate: int = 0  # frames over the per-page rate limit
     dropped_binary: int = 0
     dropped_invalid: int = 0  # bad JSON, unknown type or key, bad fields
@@ -201,6 +202,8 @@ class KeyBridge:
             ``public_origin`` (e.g. ``"http://lab-pc:8091"``) says otherwise.
         on_key: ``callback(client_id, KeyEvent)`` for every valid key event.
         on_page: ``callback(client_id, connected)`` when a page's bridge socket opens/closes.
+        on_ui: ``callback(client_id, name, value)`` for UI actions the page sends with
+            ``window.__thriftyBridge.ui(name, value)`` (inline handlers in ``add_html`` content).
         sound_prompt: show the "click to enable sound" button on pages until audio is unlocked.
         rate_hz, burst: per-page token bucket for incoming frames.
         max_message_bytes: larger frames close the page's socket (it reconnects).
@@ -217,6 +220,7 @@ class KeyBridge:
         port: int = 0,
         on_key: Callable[[int, KeyEvent], None] | None = None,
         on_page: Callable[[int, bool], None] | None = None,
+        on_ui: Callable[[int, str, Any], None] | None = None,
         public_origin: str | None = None,
         sound_prompt: bool = True,
         rate_hz: float = 60.0,
@@ -244,6 +248,7 @@ class KeyBridge:
         self.host = host
         self.on_key = on_key
         self.on_page = on_page
+        self.on_ui = on_ui
         self.public_origin = public_origin.rstrip("/") if public_origin else None
         self.sound_prompt = bool(sound_prompt)
         self.deliver_unarmed = bool(deliver_unarmed)
@@ -707,6 +712,25 @@ class KeyBridge:
                 page.key_events += 1
                 self.stats.key_events += 1
             self._deliver(client_id, event)
+            return True
+        if kind == "ui":
+            name, value = msg.get("n"), msg.get("v")
+            ok_value = value is None or (isinstance(value, int) and not isinstance(value, bool)
+                                         and abs(value) < 1_000_000) or (isinstance(value, str) and len(value) <= 64)
+            if not (isinstance(name, str) and 0 < len(name) <= 32 and ok_value):
+                with self._lock:
+                    self.stats.dropped_invalid += 1
+                return False
+            with self._lock:
+                self.stats.ui_events += 1
+            cb = self.on_ui
+            if cb is not None:
+                try:
+                    cb(client_id, name, value)
+                except Exception:  # noqa: BLE001 - a callback bug must not kill the bridge
+                    with self._lock:
+                        self.stats.callback_errors += 1
+                    log.exception("on_ui callback raised")
             return True
         if kind == "audio":
             with self._lock:

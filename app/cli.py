@@ -208,6 +208,50 @@ class Report:
         return 0
 
 
+@dataclass
+class Serve:
+    """Run the live app: the participant page, the experimenter page, three robots."""
+
+    study: Path | None = None
+    """The study's SQLite file (create it with `thrifty-study study create`)."""
+    participant: str | None = None
+    """Start (or resume) this participant's session at once (else: from the experimenter page)."""
+    demo: bool = False
+    """Demo mode: no study; switch algorithms live and watch the counters."""
+    host: str = "127.0.0.1"
+    """Bind address. Anything but loopback needs --token."""
+    port: int = 8080
+    """Participant page."""
+    experimenter_port: int = 8081
+    bridge_port: int = 8082
+    """The page's keyboard/sound channel (a small websocket server)."""
+    token: str | None = None
+    """Access token required from every page when not bound to loopback (?token=...)."""
+    robots: int = 3
+    speed: float = 1.0
+    """Simulation speed: 1 = real time, 0 = as fast as the simulators go."""
+    cache: Path | None = None
+    """Where prepared demos and base policies are cached (default ./cache or $THRIFTY_CACHE)."""
+    prepare_only: bool = False
+    """Prepare demos and base policies (or check the cache), then exit."""
+    debug_endpoint: bool = False
+    """Serve robot state at /debug/state on the bridge port (for `thrifty-study bot`)."""
+
+    def run(self) -> int:
+        import logging
+
+        from app.server import ServeConfig, ThriftyApp
+
+        logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+        for noisy in ("websockets", "viser", "httpx"):
+            logging.getLogger(noisy).setLevel(logging.WARNING)
+        cfg = ServeConfig(host=self.host, port=self.port, experimenter_port=self.experimenter_port,
+                          bridge_port=self.bridge_port, study=self.study, participant=self.participant,
+                          demo=self.demo, robots=self.robots, speed=self.speed, cache=self.cache,
+                          token=self.token, prepare_only=self.prepare_only, debug_endpoint=self.debug_endpoint)
+        return ThriftyApp(cfg).run()
+
+
 AlgoName = Literal["thrifty", "thrifty-no-novelty", "thrifty-no-risk", "safedagger", "lazydagger", "hgdagger", "bc"]
 
 
@@ -298,6 +342,7 @@ class Table:
 
 
 Command = Union[
+    Annotated[Serve, tyro.conf.subcommand("serve")],
     Annotated[Demos, tyro.conf.subcommand("demos")],
     Annotated[ConvertDemos, tyro.conf.subcommand("convert-demos")],
     Annotated[Experiment, tyro.conf.subcommand("experiment")],

@@ -790,9 +790,10 @@ class FleetScene:
         self._lock = threading.Lock()
         if lights:
             self._add_lights()
+        self.floor = None
         if floor:
             width = self.layout.n * spacing + 2.0
-            server.scene.add_grid(
+            self.floor = server.scene.add_grid(
                 f"{root}_floor",
                 width=width,
                 height=3.0,

@@ -439,10 +439,19 @@
     window.addEventListener(g, unlockAudio, true);
   });
 
+  // A UI action for Python (e.g. a Concentration card click from an inline onclick handler):
+  // name is a short identifier, value a small integer or short string.
+  function ui(name, value) {
+    if (typeof name !== "string" || name.length > 32) return false;
+    if (typeof value === "string" && value.length > 64) return false;
+    return send({ t: "ui", n: name, v: value === undefined ? null : value });
+  }
+
   window.__thriftyBridge = {
     token: token,
     state: state,
     chime: chime,
+    ui: ui,
     shutdown: shutdown,
     isClosed: function () {
       return state.closed;

@@ -49,6 +49,8 @@ def import_robosuite() -> Any:
     import sys
 
     os.environ.setdefault("MUJOCO_GL", "egl")
+    # its records would also reach the root logger's handlers (an app's logging.basicConfig)
+    logging.getLogger("robosuite_logs").propagate = False
     saved, sys.stderr = sys.stderr, io.StringIO()
     try:
         import robosuite  # heavy import, done lazily

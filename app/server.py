@@ -1,0 +1,584 @@
+"""``thrifty-study serve``: the participant page (viser), the experimenter page, and the loop
+that ties the fleet, the scene, the key bridge and the study store together.
+
+Threads: viser's (GUI callbacks), the key bridge's (keys and card clicks), one fleet driver per
+running condition (see ``thrifty_core.fleet.realtime``), and the UI loop here (20 Hz: poses to
+the scene, labels, banners, camera, arming). Nothing waits on the browser: robots that are not
+waiting for a person keep stepping whatever the page does.
+
+Roles: the first page to connect is the **participant** (it may teleoperate and its clicks
+count); later tabs are **observers** (view only). When the participant's page goes away (a
+reload or a closed tab) the role is free and the next page to connect takes it; the session's
+state lives here, so the reloaded page picks up where it was (a robot under human control stays
+paused and keeps its place).
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import secrets
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from types import SimpleNamespace
+from typing import Any
+
+import numpy as np
+
+from app.prepare import DEFAULT_ALGORITHMS, PrepareConfig, Prepared, default_cache_dir, prepare
+from app.session import DEMO_ALGORITHMS, Activity, DemoController, SessionController
+from app.ui import MODE_COLOR, cards_html, counters_md, keymap_html, robot_label, teleop_banner_html
+from thrifty_core.errors import ThriftyError
+
+log = logging.getLogger(__name__)
+
+LOOPBACK = ("127.0.0.1", "localhost", "::1")
+
+
+@dataclass
+class ServeConfig:
+    host: str = "127.0.0.1"
+    port: int = 8080
+    experimenter_port: int = 8081
+    bridge_port: int = 8082
+    study: Path | None = None
+    participant: str | None = None
+    demo: bool = False
+    robots: int = 3
+    speed: float = 1.0
+    cache: Path | None = None
+    token: str | None = None
+    prepare_only: bool = False
+    debug_endpoint: bool = False
+    blackout: bool | None = None  # None: on in study mode, off in demo mode
+    prepare: PrepareConfig = field(default_factory=PrepareConfig)
+
+    def validate(self) -> None:
+        for name in ("port", "experimenter_port", "bridge_port"):
+            v = getattr(self, name)
+            if not 0 <= v <= 65535:
+                raise ThriftyError(f"--{name.replace('_', '-')} must be 0..65535, got {v}")
+        if len({self.port, self.experimenter_port, self.bridge_port} - {0}) < 3:
+            raise ThriftyError("the participant, experimenter and bridge ports must differ")
+        if not 1 <= self.robots <= 6:
+            raise ThriftyError(f"--robots must be 1..6, got {self.robots}")
+        if self.speed < 0:
+            raise ThriftyError(f"--speed must be >= 0 (0 = as fast as possible), got {self.speed}")
+        if self.host not in LOOPBACK and not self.token:
+            raise ThriftyError(f"binding to {self.host} exposes the study on the network: "
+                               "pass --token SECRET (clients then open the page with ?token=SECRET)")
+        if not self.demo and self.study is None and not self.prepare_only:
+            raise ThriftyError("give --study FILE.db (create one with `thrifty-study study create`) or --demo")
+
+
+class _Poses:
+    """Adapter: a worker's shared-memory poses as the (xpos, xquat) the scene reads."""
+
+    def __init__(self, robot) -> None:
+        self.robot = robot
+        self.xpos = None
+        self.xquat = None
+        self.seq = -1
+
+    def refresh(self) -> bool:
+        xpos, xquat, seq, _ = self.robot.poses.read()
+        if seq == self.seq:
+            return False
+        self.xpos, self.xquat, self.seq = xpos, xquat, seq
+        return True
+
+
+class ClientUI:
+    """The GUI of one page (participant or observer); rebuilt when the activity changes."""
+
+    def __init__(self, app: "ThriftyApp", client: Any, role: str) -> None:
+        self.app = app
+        self.client = client
+        self.role = role
+        self.handles: list[Any] = []
+        self.version = -1
+        self.banner = self.counters = self.cards = self.status = None
+        self._last: dict[str, Any] = {}
+        self.hg_buttons: list[Any] = []
+        self.hand_back_btn = None
+        self.demo_dropdown = None
+
+    # ------------------------------------------------------------ building
+    def clear(self) -> None:
+        for h in self.handles:
+            try:
+                h.remove()
+            except Exception:  # noqa: BLE001 - already gone with the client
+                pass
+        self.handles = []
+        self.banner = self.counters = self.cards = self.status = None
+        self.hg_buttons = []
+        self.hand_back_btn = None
+        self._last = {}
+
+    def _add(self, h: Any) -> Any:
+        self.handles.append(h)
+        return h
+
+    def rebuild(self, activity: Activity) -> None:
+        gui = self.client.gui
+        self.clear()
+        self.version = activity.version
+        participant = self.role == "participant"
+        head = f"### {activity.title}"
+        if not participant:
+            head += "\n\n*Observer view: you can watch; only the participant's page controls the robots.*"
+        elif activity.instructions:
+            head += f"\n\n{activity.instructions}"
+        self.status = self._add(gui.add_markdown(head, order=0))
+        cond = activity.condition
+        if self.app.demo and participant:
+            names = list(DEMO_ALGORITHMS)
+            current = next((k for k, v in DEMO_ALGORITHMS.items() if v == self.app.controller.algorithm), names[0])
+            dd = self._add(gui.add_dropdown("Algorithm", names, initial_value=current, order=1))
+            dd.on_update(lambda ev: self.app.switch_algorithm(DEMO_ALGORITHMS[ev.target.value]))
+            self.demo_dropdown = dd
+            auto = self._add(gui.add_checkbox("Auto-answer help requests", self.app.auto_answer, order=2,
+                                              hint="A scripted supervisor answers for you"))
+            auto.on_update(lambda ev: self.app.set_auto_answer(bool(ev.target.value)))
+        if cond is not None:
+            self.banner = self._add(gui.add_html(teleop_banner_html(None, [], cond.fleet.human_gated), order=3))
+            if cond.fleet.human_gated and participant:
+                for i in range(len(cond.robots)):
+                    b = self._add(gui.add_button(f"Take over Robot {i + 1}  [{i + 1}]", order=4 + i * 0.01))
+                    b.on_click(lambda _ev, i=i: self.app.take_over(self.client.client_id, i, "button"))
+                    self.hg_buttons.append(b)
+                self.hand_back_btn = self._add(gui.add_button("Hand back", order=4.5, color="green",
+                                                              disabled=True))
+                self.hand_back_btn.on_click(lambda _ev: self.app.hand_back(self.client.client_id))
+            self.counters = self._add(gui.add_markdown("", order=5))
+            if participant:
+                self._add(gui.add_html(keymap_html(), order=9))
+        if activity.game is not None:
+            self.cards = self._add(gui.add_html(cards_html(activity.game, enabled=participant), order=6))
+        if activity.kind == "tlx" and participant:
+            self._build_tlx(activity)
+        if self.app.message and participant:
+            self._add(gui.add_markdown(f"⚠️ {self.app.message}", order=20))
+
+    def _build_tlx(self, activity: Activity) -> None:
+        gui = self.client.gui
+        p = activity.tlx or {}
+        scales = p.get("scales", ["mental_demand", "frustration"])
+        low, high, step = p.get("low", 1), p.get("high", 5), p.get("step", 1)
+        sliders: dict[tuple[str, str], Any] = {}
+        self._add(gui.add_markdown(
+            f"Rate each part from **{low}** (very low) to **{high}** (very high).", order=10))
+        for k, cond in enumerate(p.get("rates", [])):
+            folder = self._add(gui.add_folder(f"{cond}", order=11 + k * 0.01))
+            with folder:
+                for scale in scales:
+                    sliders[(cond, scale)] = gui.add_slider(scale.replace("_", " ").capitalize(), min=low,
+                                                            max=high, step=step, initial_value=low)
+        submit = self._add(gui.add_button("Submit answers", order=12, color="blue"))
+        error = self._add(gui.add_markdown("", order=13))
+
+        def on_submit(_ev: Any) -> None:
+            answers: dict[str, dict[str, int]] = {}
+            for (cond, scale), s in sliders.items():
+                answers.setdefault(cond, {})[scale] = int(round(float(s.value)))
+            try:
+                self.app.submit_tlx(self.client.client_id, answers)
+            except ThriftyError as exc:
+                error.content = f"⚠️ {exc}"
+
+        submit.on_click(on_submit)
+
+    # ------------------------------------------------------------ refreshing
+    def refresh(self, activity: Activity, snap: Any) -> None:
+        if self.version != activity.version:
+            self.rebuild(activity)
+        if snap is not None and self.banner is not None:
+            self._set("banner", self.banner, "content",
+                      teleop_banner_html(snap.serving, snap.queue, snap.human_gated, snap.finished))
+            extra = " · retraining…" if snap.retraining else ""
+            self._set("counters", self.counters, "content",
+                      counters_md(snap.counters, snap.fleet_step, snap.steps) + extra)
+            if self.hand_back_btn is not None:
+                self._set("hb", self.hand_back_btn, "disabled", snap.serving is None)
+                self._set("hbl", self.hand_back_btn, "label",
+                          "Hand back" if snap.serving is None else f"Hand back Robot {snap.serving + 1}")
+        if activity.game is not None and self.cards is not None:
+            self._set("cards", self.cards, "content", cards_html(activity.game, enabled=self.role == "participant"))
+
+    def _set(self, key: str, handle: Any, attr: str, value: Any) -> None:
+        if self._last.get(key) != value:
+            self._last[key] = value
+            setattr(handle, attr, value)
+
+
+class ThriftyApp:
+    """The whole live app. ``run()`` blocks until interrupted."""
+
+    def __init__(self, cfg: ServeConfig) -> None:
+        import viser
+
+        cfg.validate()
+        self.cfg = cfg
+        self.demo = cfg.demo
+        self.blackout = (not cfg.demo) if cfg.blackout is None else cfg.blackout
+        self.server = viser.ViserServer(host=cfg.host, port=cfg.port, label="thrifty-study", verbose=False)
+        self.server.gui.configure_theme(control_width="large", show_share_button=False, show_logo=False,
+                                        brand_color=(28, 126, 214))
+        self.lock = threading.RLock()
+        self.clients: dict[int, ClientUI] = {}
+        self.participant: int | None = None
+        self.ready = threading.Event()
+        self.stopping = threading.Event()
+        self.message = ""
+        self.auto_answer = False
+        self.person = None
+        self.controller: Any = None
+        self.robots: list = []
+        self.scene = None
+        self.bridge = None
+        self.prepared: Prepared | None = None
+        self.study = None
+        self.experimenter = None
+        self._poses: list[_Poses] = []
+        self._serving_shown: Any = "init"
+        self._black = None
+        self.stats = {"ui_ticks": 0, "scene_updates": 0, "pose_updates": 0, "last_scene_ms": 0.0}
+        self._prep_md = self.server.gui.add_markdown("### Preparing thrifty-study…\n\nStarting.")
+        self._prep_bar = self.server.gui.add_progress_bar(0.0, animated=True)
+        self.server.on_client_connect(self._on_connect)
+        self.server.on_client_disconnect(self._on_disconnect)
+
+    # ------------------------------------------------------------ start-up
+    def algorithms_needed(self) -> tuple[str, ...]:
+        if self.demo or self.cfg.study is None:
+            return DEFAULT_ALGORITHMS
+        from study.protocol import Study
+
+        st = Study.open(self.cfg.study, readonly=True)
+        try:
+            c = st.config
+            algos = {x.algorithm for x in c.conditions}
+            algos |= {c.practice.robot_gated_algorithm, c.practice.human_gated_algorithm}
+        finally:
+            st.close()
+        return tuple(sorted(algos))
+
+    def _progress(self, stage: str, frac: float, detail: str) -> None:
+        self._prep_md.content = f"### Preparing thrifty-study…\n\n**{stage}**: {detail}"
+        self._prep_bar.value = max(0.0, min(100.0, 100.0 * frac))
+        log.info("prepare %s %.0f%% %s", stage, 100 * frac, detail)
+
+    def start(self) -> "ThriftyApp":
+        threading.Thread(target=self._startup, name="thrifty-startup", daemon=True).start()
+        return self
+
+    def _startup(self) -> None:
+        try:
+            from app.bridge import KeyBridge
+            from app.scene import PEG_TASK_COLORS, FleetScene, SceneOptions
+            from thrifty_core.fleet.workers import start_robots
+
+            study_task = self._study_task_options()
+            pcfg = self.cfg.prepare
+            if study_task is not None:
+                pcfg = PrepareConfig(**{**pcfg.__dict__, **study_task})
+            pcfg = PrepareConfig(**{**pcfg.__dict__, "algorithms": self.algorithms_needed()})
+            self._progress("simulators", 0.0, f"starting {self.cfg.robots} robot simulators")
+            robots_box: dict[str, Any] = {}
+
+            def boot() -> None:
+                try:
+                    robots_box["robots"] = start_robots(pcfg.task, self.cfg.robots, pcfg.task_options())
+                except BaseException as exc:  # noqa: BLE001
+                    robots_box["error"] = exc
+
+            booter = threading.Thread(target=boot, daemon=True)
+            booter.start()
+            self.prepared = prepare(pcfg, self.cfg.cache or default_cache_dir(), self._progress)
+            booter.join()
+            if "error" in robots_box:
+                raise robots_box["error"]
+            self.robots = robots_box["robots"]
+            if self.cfg.prepare_only:
+                self._progress("ready", 1.0, "prepared (--prepare-only)")
+                self.ready.set()
+                return
+            self._progress("scene", 0.95, "building the 3D scene")
+            model = self.robots[0].model
+            self.scene = FleetScene(self.server, [model] * len(self.robots),
+                                    options=SceneOptions(color_overrides=PEG_TASK_COLORS))
+            self.scene.set_initial_camera()
+            self._poses = [_Poses(r) for r in self.robots]
+            self.bridge = KeyBridge(self.server, host=self.cfg.host, port=self.cfg.bridge_port,
+                                    on_key=self._on_key, on_ui=self._on_ui)
+            for client in list(self.server.get_clients().values()):
+                self.bridge.inject(client)
+            if self.demo:
+                self.controller = DemoController(self.prepared, self.robots, speed=self.cfg.speed)
+            elif self.cfg.study is not None:
+                from study.protocol import Study
+
+                self.study = Study.open(self.cfg.study)
+                if self.cfg.participant:
+                    self.start_participant(self.cfg.participant)
+                from app.experimenter import ExperimenterPage
+
+                self.experimenter = ExperimenterPage(self, self.cfg.host, self.cfg.experimenter_port)
+            self._prep_md.remove()
+            self._prep_bar.remove()
+            self.ready.set()
+            threading.Thread(target=self._ui_loop, name="thrifty-ui", daemon=True).start()
+        except BaseException as exc:  # noqa: BLE001 - show it on the page and in the log
+            log.exception("start-up failed")
+            self.message = f"start-up failed: {exc}"
+            self._prep_md.content = f"### thrifty-study could not start\n\n⚠️ {exc}"
+            self._prep_bar.visible = False
+            self.ready.set()
+
+    def _study_task_options(self) -> dict[str, Any] | None:
+        if self.cfg.study is None:
+            return None
+        from study.protocol import Study
+
+        st = Study.open(self.cfg.study, readonly=True)
+        try:
+            t = st.config.task
+            return {"task": t.name, "action_scale": float(t.action_scale), "noise_std": float(t.noise_std),
+                    "horizon": t.horizon}
+        finally:
+            st.close()
+
+    # ------------------------------------------------------------ study control (experimenter)
+    def start_participant(self, pid: str, resume: bool = True) -> None:
+        with self.lock:
+            if isinstance(self.controller, SessionController):
+                a = self.controller.activity
+                if self.controller.pid != pid and a.kind not in ("waiting", "done"):
+                    raise ThriftyError(f"participant {self.controller.pid} is in the middle of a part")
+                self.controller.close()
+            self.controller = SessionController(self.study, pid, self.prepared, self.robots,
+                                                speed=self.cfg.speed, resume=resume)
+
+    # ------------------------------------------------------------ participant input
+    def _is_participant(self, client_id: int) -> bool:
+        return self.participant is not None and client_id == self.participant
+
+    def _on_key(self, client_id: int, ev: Any) -> None:
+        if not ev.down or ev.repeat or not self._is_participant(client_id) or self.controller is None:
+            return
+        ctrl = self.controller
+        if ev.key in "123456789" and len(ev.key) == 1:
+            self.take_over(client_id, int(ev.key) - 1, "key")
+        else:
+            ctrl.key(ev.key)
+
+    def _on_ui(self, client_id: int, name: str, value: Any) -> None:
+        if name == "flip" and self._is_participant(client_id) and self.controller is not None:
+            self.controller.flip(value)
+
+    def take_over(self, client_id: int, robot: int, source: str) -> None:
+        if self._is_participant(client_id) and self.controller is not None:
+            self.controller.take_over(robot, source)
+
+    def hand_back(self, client_id: int) -> None:
+        if self._is_participant(client_id) and self.controller is not None:
+            self.controller.hand_back()
+
+    def submit_tlx(self, client_id: int, answers: dict[str, dict[str, int]]) -> None:
+        if not self._is_participant(client_id):
+            raise ThriftyError("only the participant's page can answer")
+        if not isinstance(self.controller, SessionController):
+            raise ThriftyError("no session is running")
+        self.controller.submit_tlx(answers)
+
+    def switch_algorithm(self, algorithm: str) -> None:
+        if isinstance(self.controller, DemoController) and algorithm != self.controller.algorithm:
+            threading.Thread(target=self.controller.switch, args=(algorithm,), daemon=True).start()
+
+    def set_auto_answer(self, on: bool) -> None:
+        from app.person import SimulatedPerson
+
+        self.auto_answer = on
+        if on and self.person is None:
+            self.person = SimulatedPerson(lambda: self.controller, play_cards=False).start()
+        elif not on and self.person is not None:
+            self.person.stop()
+            self.person = None
+
+    # ------------------------------------------------------------ clients and roles
+    def _on_connect(self, client: Any) -> None:
+        with self.lock:
+            role = "participant" if self.participant is None else "observer"
+            if role == "participant":
+                self.participant = client.client_id
+            ui = ClientUI(self, client, role)
+            self.clients[client.client_id] = ui
+        log.info("client %s connected as %s", client.client_id, role)
+        if self.scene is not None:
+            self.scene.focus_client(client, None)
+        self._serving_shown = "init"  # re-apply camera/visibility for the new page
+
+    def _on_disconnect(self, client: Any) -> None:
+        with self.lock:
+            self.clients.pop(client.client_id, None)
+            if self.participant == client.client_id:
+                self.participant = None
+                # an observer becomes the participant only by reconnecting (a reload); the
+                # seat stays free until then, so nobody answers for the participant
+        log.info("client %s disconnected", client.client_id)
+
+    # ------------------------------------------------------------ the loop
+    def _ui_loop(self) -> None:
+        period = 1.0 / 20.0
+        next_at = time.monotonic()
+        while not self.stopping.is_set():
+            try:
+                self._tick()
+            except Exception:  # noqa: BLE001 - keep the page alive; log and go on
+                log.exception("UI loop error")
+            next_at += period
+            delay = next_at - time.monotonic()
+            if delay > 0:
+                time.sleep(delay)
+            else:
+                next_at = time.monotonic()
+
+    def _tick(self) -> None:
+        self.stats["ui_ticks"] += 1
+        ctrl = self.controller
+        activity = ctrl.activity if ctrl is not None else Activity("waiting", "Welcome",
+                                                                   "The experimenter will start the session.")
+        if ctrl is not None:
+            ctrl.tick()
+            activity = ctrl.activity
+        cond = activity.condition
+        snap = cond.snapshot() if cond is not None else None
+        # scene: poses of the robots in use
+        n_used = len(cond.robots) if cond is not None else 0
+        datas = []
+        changed = False
+        for i, p in enumerate(self._poses):
+            if i < n_used and p.refresh():
+                datas.append(p)
+                changed = True
+            else:
+                datas.append(None)
+        if changed:
+            self.scene.update(datas)
+            self.stats["scene_updates"] += 1
+            self.stats["last_scene_ms"] = 1000 * self.scene.last_update_seconds
+        self._apply_view(activity, snap)
+        # pages
+        with self.lock:
+            uis = list(self.clients.values())
+        for ui in uis:
+            try:
+                ui.refresh(activity, snap)
+            except Exception:  # noqa: BLE001 - a page that went away mid-update
+                log.debug("refresh failed for client %s", ui.client.client_id, exc_info=True)
+        if self.bridge is not None and self.participant is not None:
+            armed = snap is not None and snap.serving is not None and not snap.finished
+            if self.bridge.is_armed(self.participant) != armed:
+                self.bridge.arm(self.participant, armed)
+        if self.experimenter is not None:
+            self.experimenter.refresh(activity, snap)
+
+    def _apply_view(self, activity: Activity, snap: Any) -> None:
+        """Labels, status plates, which robots show, the black teleop view, the camera."""
+        scene = self.scene
+        n_used = len(snap.robots) if snap is not None else 0
+        for i, rs in enumerate(scene.robots):
+            if snap is not None and i < n_used:
+                rv = snap.robots[i]
+                key = (rv.mode, rv.successes, rv.queue_position)
+                if getattr(rs, "_shown", None) != key:
+                    rs._shown = key
+                    rs.set_label(robot_label(i, rv.mode, rv.successes, rv.queue_position))
+                    rs.set_status_color(MODE_COLOR.get(rv.mode))
+        # which robots are visible; the camera of the participant's page
+        if snap is None:
+            view = ("none",)
+        elif snap.human_gated or not self.blackout:
+            view = ("all", n_used, snap.serving if not snap.human_gated else None)
+        else:
+            view = ("one", snap.serving)
+        if view == self._serving_shown:
+            return
+        self._serving_shown = view
+        black = view[0] == "none" or (view[0] == "one" and view[1] is None)
+        for i, rs in enumerate(scene.robots):
+            if view[0] == "all":
+                vis = i < view[1]
+            elif view[0] == "one":
+                vis = view[1] == i
+            else:
+                vis = False
+            rs.root_frame.visible = vis
+            rs.label.visible = vis
+        self._set_black(black)
+        focus = view[1] if view[0] == "one" else (view[2] if view[0] == "all" else None)
+        with self.lock:
+            uis = list(self.clients.values())
+        for ui in uis:
+            if ui.role == "participant":
+                try:
+                    self.scene.focus_client(ui.client, focus)
+                except Exception:  # noqa: BLE001
+                    pass
+
+    def _set_black(self, black: bool) -> None:
+        if self._black == black:
+            return
+        self._black = black
+        srv = self.server.scene
+        if black:
+            srv.set_background_image(np.zeros((8, 8, 3), dtype=np.uint8), format="png")
+        else:
+            srv.set_background_image(None)
+        floor = getattr(self.scene, "floor", None)
+        if floor is not None:
+            floor.visible = not black
+        if black:
+            self._idle_label = srv.add_label("/idle_message", "No robot currently needs help",
+                                             position=(0.0, 0.0, 1.0), anchor="center", font_screen_scale=2.0)
+        elif getattr(self, "_idle_label", None) is not None:
+            self._idle_label.remove()
+            self._idle_label = None
+
+    # ------------------------------------------------------------ shutdown
+    def stop(self) -> None:
+        self.stopping.set()
+        if self.person is not None:
+            self.person.stop()
+        if self.controller is not None:
+            self.controller.close()
+        if self.experimenter is not None:
+            self.experimenter.close()
+        if self.bridge is not None:
+            self.bridge.close()
+        for r in self.robots:
+            r.close()
+        if self.study is not None:
+            self.study.close()
+        self.server.stop()
+
+    def run(self) -> int:
+        self.start()
+        url = f"http://{self.cfg.host}:{self.cfg.port}"
+        print(f"thrifty-study: participant page {url}", flush=True)
+        if self.study is not None or self.cfg.study is not None:
+            print(f"thrifty-study: experimenter page http://{self.cfg.host}:{self.cfg.experimenter_port}",
+                  flush=True)
+        try:
+            while not self.stopping.is_set():
+                if self.cfg.prepare_only and self.ready.is_set():
+                    break
+                time.sleep(0.5)
+        except KeyboardInterrupt:
+            pass
+        finally:
+            self.stop()
+        return 0 if not self.message else 1

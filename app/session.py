@@ -1,0 +1,359 @@
+"""Running a participant's session: what each protocol step does, for the app and headless.
+
+:class:`Activity` is what the participant is doing right now (a Concentration game, a live
+condition, a TLX form, or waiting). :class:`SessionController` turns the study protocol's steps
+into activities and records everything through the study store; :class:`DemoController` runs
+one condition forever with a switchable algorithm (``serve --demo``). The browser UI
+(``app.server``) and the simulated participant (``app.person``) both drive these objects: the
+same code runs a study with a person or with a bot.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from dataclasses import dataclass, field
+from typing import Any, Callable
+
+import numpy as np
+
+from app.live import LiveCondition, OnlineLearner
+from app.prepare import Prepared
+from study.concentration import Concentration, FlipResult
+from thrifty_core.errors import ThriftyError
+from thrifty_core.events import Emitter, ListSink
+
+log = logging.getLogger(__name__)
+
+DEMO_ALGORITHMS = {
+    "ThriftyDAgger (robot-gated)": "thrifty",
+    "LazyDAgger (robot-gated)": "lazydagger",
+    "SafeDAgger (robot-gated)": "safedagger",
+    "HG-DAgger (human-gated)": "hgdagger",
+}
+
+
+@dataclass
+class Activity:
+    """What the participant page should show."""
+
+    kind: str  # waiting | concentration | condition | tlx | done
+    title: str
+    instructions: str = ""
+    game: Concentration | None = None
+    condition: LiveCondition | None = None
+    tlx: dict[str, Any] | None = None  # the TLX step's params
+    step_index: int | None = None
+    version: int = 0  # bumps whenever the activity changes (UI rebuild)
+
+
+class GameRecorder:
+    """Concentration flips -> events."""
+
+    def __init__(self, game: Concentration, emit: Callable[..., Any]) -> None:
+        self.game = game
+        self.emit = emit
+        emit("game_new", cards=game.n_cards, game=game.game)
+
+    def flip(self, card: Any) -> FlipResult:
+        r = self.game.flip(card)
+        if r.kind == "ignored":
+            return r
+        self.emit("game_flip", card=r.card, face=r.face, game=self.game.game)
+        if r.kind == "match":
+            self.emit("game_match", face=r.face, pairs=self.game.pairs,
+                      total_pairs=self.game.stats.total_pairs, game=self.game.game)
+        elif r.kind == "miss":
+            self.emit("game_miss", cards=[r.other, r.card], game=self.game.game)
+        return r
+
+    def new_game_if_finished(self) -> bool:
+        if self.game.new_game_if_finished():
+            self.emit("game_new", cards=self.game.n_cards, game=self.game.game)
+            return True
+        return False
+
+
+class _Base:
+    """Shared plumbing: workers, prepared agents, the current activity."""
+
+    def __init__(self, prepared: Prepared, robots: list, *, speed: float, seed: int = 0) -> None:
+        self.prepared = prepared
+        self.workers = robots
+        self.speed = speed
+        self.seed = seed
+        self.lock = threading.RLock()
+        self.activity = Activity("waiting", "Please wait")
+        self.recorder: GameRecorder | None = None
+        self.message = ""
+        self._version = 0
+        self._rng = np.random.default_rng(seed)
+
+    def _set(self, activity: Activity) -> None:
+        self._version += 1
+        activity.version = self._version
+        self.activity = activity
+
+    # ------------------------------------------------------------ participant input
+    def flip(self, card: Any) -> FlipResult | None:
+        with self.lock:
+            if self.recorder is None:
+                return None
+            r = self.recorder.flip(card)
+            if r.game_finished:
+                self._game_finished()
+            return r
+
+    def key(self, key: str) -> None:
+        cond = self.activity.condition
+        if cond is not None and not cond.finished:
+            cond.key(key)
+
+    def take_over(self, robot: int, source: str = "button") -> None:
+        cond = self.activity.condition
+        if cond is not None and cond.fleet.human_gated and not cond.finished:
+            cond.take_over(robot, source)
+
+    def hand_back(self) -> None:
+        cond = self.activity.condition
+        if cond is not None and cond.fleet.human_gated and not cond.finished:
+            cond.hand_back()
+
+    def _game_finished(self) -> None:
+        """A Concentration game was finished: a new one replaces it (after a short pause)."""
+        self._new_game_at = time.monotonic() + 1.0
+
+    def tick(self) -> None:
+        """Called ~20x a second by the UI loop (or the simulated participant)."""
+        with self.lock:
+            if self.recorder is not None:
+                self.recorder.game.tick()
+                due = getattr(self, "_new_game_at", None)
+                if due is not None and time.monotonic() >= due:
+                    self._new_game_at = None
+                    self.recorder.new_game_if_finished()
+            cond = self.activity.condition
+            if cond is not None:
+                cond.poll_learning()
+
+    def _new_game(self, cards: int, emit) -> Concentration:
+        game = Concentration(int(cards), rng=np.random.default_rng(self._rng.integers(2**31)),
+                             clock=time.monotonic)
+        self.recorder = GameRecorder(game, emit)
+        return game
+
+    def _condition(self, *, name: str, algorithm: str, emitter: Emitter, steps: int, robots: int,
+                   online: bool, seed: int) -> LiveCondition:
+        agent = self.prepared.load_agent(algorithm)
+        learner = None
+        if online:
+            import h5py  # noqa: F401  (datasets need it; fail early)
+            from thrifty_core.datasets import load_dataset
+
+            ds = load_dataset(self.prepared.demos)
+            obs, act = ds.stacked()
+            learner = OnlineLearner(obs, act)
+        if robots > len(self.workers):
+            raise ThriftyError(f"the condition needs {robots} robots; the server runs {len(self.workers)}")
+        return LiveCondition(name=name, algorithm=algorithm, agent=agent, robots=self.workers,
+                             emitter=emitter, steps=steps, speed=self.speed, online=learner,
+                             seed=seed, n_robots=robots).start()
+
+    def close(self) -> None:
+        cond = self.activity.condition
+        if cond is not None and not cond.finished:
+            cond.stop("server stopped")
+            cond.wait(10)
+
+
+class SessionController(_Base):
+    """One participant's session of a study (see ``study.protocol``)."""
+
+    def __init__(self, study, participant_id: str, prepared: Prepared, robots: list, *,
+                 speed: float = 1.0, resume: bool = False) -> None:
+        super().__init__(prepared, robots, speed=speed)
+        self.study = study
+        self.pid = participant_id
+        self.on_change: Callable[[], None] | None = None
+        self._seed_counter = 0
+        prog = study.progress(participant_id)
+        if prog.state == "finished":
+            self._set(Activity("done", "Thank you!", "The session is complete."))
+            return
+        if prog.current is not None:
+            if not resume:
+                raise ThriftyError(f"participant {participant_id!r} has an active step "
+                                   f"({prog.current.title}); resume the session")
+            study.resume(participant_id)
+        elif prog.state == "not_started":
+            study.start(participant_id)
+        else:
+            # between steps: the next one starts when the experimenter says so
+            self._set(Activity("waiting", "Please wait", "The experimenter will start the next part."))
+            return
+        self.start_current()
+
+    # ------------------------------------------------------------ steps
+    def start_current(self) -> None:
+        """Start the activity of the participant's active step."""
+        with self.lock:
+            step = self.study.current_step(self.pid)
+            if step is None:
+                self._set(Activity("waiting", "Please wait", "The experimenter will start the next part."))
+                return
+            emitter = self.study.emitter(self.pid)
+            self.recorder = None
+            p = step.params
+            self._seed_counter += 1
+            seed = 1000 * step.index + step.attempt + 17 * self._seed_counter
+            if step.kind == "practice_concentration":
+                game = self._new_game(p.get("cards", 12), emitter)
+                self._set(Activity("concentration", "Practice: Concentration",
+                                   "Find the matching pairs: click two cards. A match stays face up.",
+                                   game=game, step_index=step.index))
+            elif step.kind in ("practice_operator_demo", "practice_robot_gated", "practice_human_gated", "condition"):
+                human = step.gating == "human"
+                if step.kind == "condition":
+                    steps = int(p["fleet_steps"])
+                    title = f"Part {step.position} of {p.get('of')}"
+                else:
+                    steps = 10**9  # practice: ends after one episode (robot-gated) or when told
+                    title = {"practice_operator_demo": "Practice: watch the experimenter",
+                             "practice_robot_gated": "Practice: one robot-gated episode",
+                             "practice_human_gated": "Practice: the human-gated interface"}[step.kind]
+                cond = self._condition(name=step.condition or step.kind, algorithm=step.algorithm,
+                                       emitter=emitter, steps=steps, robots=int(p.get("robots", 3)),
+                                       online=bool(p.get("online_learning", False)), seed=seed)
+                game = None
+                if not human and p.get("cards"):
+                    game = self._new_game(p["cards"], emitter)
+                instr = ("Watch all robots; take over a robot (its button or number key) when you think it "
+                         "needs help, and hand it back when it can continue." if human else
+                         "Play Concentration. When you hear the chime, help the robot shown with the keys.")
+                self._set(Activity("condition", title, instr, game=game, condition=cond, step_index=step.index))
+            elif step.kind == "tlx":
+                self._set(Activity("tlx", "Questionnaire", "Rate each part you did.", tlx=dict(p, rates=p["rates"]),
+                                   step_index=step.index))
+            else:  # pragma: no cover - the protocol has no other kinds
+                raise ThriftyError(f"unknown step kind {step.kind!r}")
+        self._changed()
+
+    def tick(self) -> None:
+        super().tick()
+        with self.lock:
+            a = self.activity
+            step = None
+            if a.kind == "concentration" and a.game is not None and a.game.stats.games_finished >= 1:
+                self._complete("practice game finished")
+            elif a.kind == "condition" and a.condition is not None:
+                cond = a.condition
+                step = self.study.current_step(self.pid)
+                practice_episode = step is not None and step.kind in ("practice_operator_demo", "practice_robot_gated")
+                if practice_episode and cond.fleet.counters.episodes >= 1 and not cond.fleet.finished:
+                    cond.stop("practice episode done")
+                if cond.finished:
+                    if cond.error:
+                        self._abort(f"error: {cond.error}")
+                    else:
+                        self._complete("condition finished")
+
+    def _complete(self, note: str) -> None:
+        self.recorder = None
+        try:
+            self.study.complete(self.pid, note=note)
+        except ThriftyError as exc:
+            self.message = str(exc)
+            log.warning("could not complete the step: %s", exc)
+        self._after_step()
+
+    def _abort(self, reason: str) -> None:
+        self.recorder = None
+        try:
+            self.study.abort(self.pid, reason)
+        except ThriftyError as exc:
+            self.message = str(exc)
+        self._after_step()
+
+    def _after_step(self) -> None:
+        if self.study.progress(self.pid).state == "finished":
+            self._set(Activity("done", "Thank you!", "The session is complete. Thank you for taking part."))
+        else:
+            self._set(Activity("waiting", "Well done", "Please wait: the experimenter will start the next part."))
+        self._changed()
+
+    # ------------------------------------------------------------ experimenter
+    def next(self) -> None:
+        """Start the next step (the experimenter's "next" button)."""
+        with self.lock:
+            a = self.activity
+            if a.kind not in ("waiting",):
+                raise ThriftyError("the current part is still running: complete or abort it first")
+            step = self.study.next(self.pid)
+            if step is None:
+                self._after_step()
+                return
+            self.start_current()
+
+    def complete(self, note: str = "completed by the experimenter") -> None:
+        with self.lock:
+            cond = self.activity.condition
+            if cond is not None and not cond.finished:
+                cond.stop("completed by the experimenter")
+                cond.wait(10)
+            if self.study.current_step(self.pid) is not None and self.activity.kind != "tlx":
+                self._complete(note)
+
+    def abort(self, reason: str) -> None:
+        with self.lock:
+            cond = self.activity.condition
+            if cond is not None and not cond.finished:
+                cond.stop("aborted")
+                cond.wait(10)
+            if self.study.current_step(self.pid) is not None:
+                self._abort(reason or "aborted by the experimenter")
+
+    def submit_tlx(self, ratings: dict[str, dict[str, int]]) -> None:
+        with self.lock:
+            if self.activity.kind != "tlx":
+                raise ThriftyError("no questionnaire is open")
+            self.study.submit_tlx(self.pid, ratings)
+            self._after_step()
+
+    def _changed(self) -> None:
+        if self.on_change is not None:
+            self.on_change()
+
+
+class DemoController(_Base):
+    """``serve --demo``: one endless condition; the algorithm can be switched live."""
+
+    def __init__(self, prepared: Prepared, robots: list, *, speed: float = 1.0,
+                 algorithm: str = "thrifty", cards: int = 24) -> None:
+        super().__init__(prepared, robots, speed=speed)
+        self.sink = ListSink()
+        self.cards = cards
+        self.algorithm = algorithm
+        self.switch(algorithm)
+
+    def switch(self, algorithm: str) -> None:
+        with self.lock:
+            old = self.activity.condition
+            if old is not None and not old.finished:
+                old.stop("switched algorithm")
+                old.wait(15)
+            self.algorithm = algorithm
+            self.sink = ListSink()
+            emitter = Emitter(self.sink)
+            cond = self._condition(name=f"demo:{algorithm}", algorithm=algorithm, emitter=emitter,
+                                   steps=10**9, robots=len(self.workers), online=False,
+                                   seed=int(self._rng.integers(1000)))
+            game = None
+            if cond.fleet.human_gated:
+                self.recorder = None
+                instr = "Take over a robot with its button or number key; hand it back when it is fine."
+            else:
+                game = self._new_game(self.cards, emitter)
+                instr = "Play Concentration; when the chime rings, help the robot with the keys."
+            name = next((k for k, v in DEMO_ALGORITHMS.items() if v == algorithm), algorithm)
+            self._set(Activity("condition", f"Demo: {name}", instr, game=game, condition=cond))

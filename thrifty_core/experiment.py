@@ -1,0 +1,491 @@
+"""Algorithm 1 headless: the paper's simulation experiments with a scripted supervisor.
+
+One run = one algorithm on one task with one seed:
+
+1. Offline demos D_h from the key-press supervisor (30 for peg insertion; BC gets 50% more on
+   peg and twice as many on stacking, as in the appendix).
+2. Initial BC fit of the ensemble with a hold-out (thresholds / classifier from it).
+3. D_r from ``q_rollouts`` autonomous episodes of pi_r; Q fit on D_r U D_h (risk algorithms).
+4. Iterations of ~``iteration_steps`` env steps: a fleet of one robot whose "human" is the
+   supervisor (robot-gated: it answers requests until the algorithm cedes; HG-DAgger: it takes
+   over and hands back with the simulated gate). Each iteration ends at the first episode
+   boundary after its step budget; then pi_r is retrained on D_h, ``q_rollouts`` new
+   autonomous episodes join D_r, and Q is refit on D_r U D_h.
+5. ``eval_episodes`` autonomous episodes of the final pi_r (Auto Succ.).
+
+Outputs in ``out/``: ``config.json``, ``state.json`` (resume point), ``checkpoints/iter_K/``
+(agent: torch tensors + JSON, no pickles), ``data/`` (D_h, D_r as .npz), ``steps/iter_K.csv``
+(per-step log), ``episodes.csv`` and ``summary.json`` (the metrics of appendix tables 4 and 5).
+A run interrupted at any point resumes from its last completed iteration.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+import math
+import os
+import shutil
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+
+from thrifty_core.datasets import MODE_HUMAN, MODE_OFFLINE, MODE_ROBOT
+from thrifty_core.demos import SEED_DEMOS, SEED_ONLINE, collect_demos
+from thrifty_core.errors import ThriftyError
+from thrifty_core.events import Emitter, Event, ListSink
+from thrifty_core.fleet import Fleet, Label, LocalBackend, run_headless
+from thrifty_core.fleet.responders import ScriptedResponder
+from thrifty_core.rollouts import autonomous_rollouts, concat_transitions, episode_transitions
+from thrifty_core.tasks import make_task
+
+SEED_ROLLOUTS = 300_000
+SEED_EVAL = 0
+BC_DEMO_FACTOR = {"peg": 1.5, "stack": 2.0}
+STATE_VERSION = 1
+
+
+@dataclass
+class ExperimentConfig:
+    algo: str
+    task: str = "peg"
+    online_steps: int = 10_000
+    iteration_steps: int = 2_000
+    seed: int = 0
+    demos: int = 30
+    bc_demo_factor: float | None = None
+    demo_mode: str = "keys"
+    supervisor_mode: str = "keys"
+    q_rollouts: int = 10
+    eval_episodes: int = 100
+    alpha_h: float = 0.01
+    policy_steps: int | None = None  # override the 5 x 500 ensemble steps (quick runs)
+    q_steps: int | None = None  # override Q gradient steps (quick runs)
+    demos_file: str | None = None  # reuse demos from an HDF5 file instead of collecting
+
+    def validate(self) -> None:
+        from thrifty_core.learning.gating import get_algorithm
+        from thrifty_core.tasks import TASK_NAMES
+
+        get_algorithm(self.algo)
+        if self.task not in TASK_NAMES:
+            raise ThriftyError(f"unknown task {self.task!r}; choose one of: {', '.join(TASK_NAMES)}")
+        for name in ("online_steps", "iteration_steps", "demos", "eval_episodes"):
+            if getattr(self, name) < 1 and not (name == "online_steps" and self.algo == "bc"):
+                raise ThriftyError(f"--{name.replace('_', '-')} must be >= 1, got {getattr(self, name)}")
+        if self.q_rollouts < 0:
+            raise ThriftyError("--q-rollouts must be >= 0")
+        if not 0 < self.alpha_h < 1:
+            raise ThriftyError(f"--alpha-h must be in (0, 1), got {self.alpha_h}")
+
+    @property
+    def n_demos(self) -> int:
+        if self.algo != "bc":
+            return self.demos
+        factor = self.bc_demo_factor if self.bc_demo_factor is not None else BC_DEMO_FACTOR[self.task]
+        return int(round(self.demos * factor))
+
+
+@dataclass
+class EpisodeRecord:
+    iteration: int
+    episode: int
+    seed: int
+    success: bool
+    steps: int
+    human_actions: int
+    robot_actions: int
+    interventions: int
+
+
+@dataclass
+class RunState:
+    version: int = STATE_VERSION
+    iteration: int = 0  # completed online iterations
+    env_steps: int = 0  # online env steps so far (human + robot)
+    episodes_started: int = 0
+    phase: str = "online"  # online | eval | complete
+    episodes: list[dict[str, Any]] = field(default_factory=list)
+    timings: dict[str, float] = field(default_factory=dict)
+    offline_human_actions: int = 0
+    auto_success: int | None = None
+    auto_episodes: int = 0
+    robot_mode_steps: int = 0
+
+
+def _atomic_json(path: Path, obj: Any) -> None:
+    tmp = path.with_suffix(path.suffix + ".tmp")
+    tmp.write_text(json.dumps(obj, indent=2, sort_keys=True, default=_json_default))
+    os.replace(tmp, path)
+
+
+def _json_default(o: Any) -> Any:
+    if isinstance(o, (np.integer,)):
+        return int(o)
+    if isinstance(o, (np.floating,)):
+        return float(o)
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    if isinstance(o, Path):
+        return str(o)
+    raise TypeError(type(o))
+
+
+def _save_npz(path: Path, **arrays: np.ndarray) -> None:
+    tmp = path.with_name(path.name + ".tmp.npz")
+    np.savez(tmp, **arrays)
+    os.replace(tmp, path)
+
+
+class StepLog:
+    """Per-step decisions: a controller wrapper that records what the gate saw and said."""
+
+    FIELDS = ("iteration", "episode", "t", "mode", "ask_or_cede", "reason", "novelty", "risk",
+              "delta_h", "beta_h", "delta_r", "beta_r")
+
+    def __init__(self, agent: Any, iteration: int) -> None:
+        self.agent = agent
+        self.robot_gated = agent.spec.robot_gated
+        self.iteration = iteration
+        self.rows: list[tuple] = []
+        self.episode = 0
+        self.t = 0
+
+    def _th(self) -> tuple:
+        th = self.agent.thresholds
+        return tuple(getattr(th, k, None) for k in ("delta_h", "beta_h", "delta_r", "beta_r"))
+
+    def decide_robot(self, obs: np.ndarray):
+        d = self.agent.decide_robot(obs)
+        self.rows.append((self.iteration, self.episode, self.t, "robot", int(d.ask_help), d.reason,
+                          _f(d.novelty), _f(d.risk), *self._th()))
+        return d
+
+    def decide_human(self, obs: np.ndarray, a_h: np.ndarray):
+        d = self.agent.decide_human(obs, a_h)
+        sig = getattr(self.agent, "last_signals", None)
+        self.rows.append((self.iteration, self.episode, self.t, "human", int(d.cede), d.reason,
+                          _f(getattr(sig, "novelty", None)), _f(getattr(sig, "risk", None)), *self._th()))
+        return d
+
+    def end_episode(self) -> None:
+        self.agent.end_episode()
+
+    def csv_text(self) -> str:
+        buf = io.StringIO()
+        w = csv.writer(buf)
+        w.writerow(self.FIELDS)
+        w.writerows(self.rows)
+        return buf.getvalue()
+
+
+def _f(x: Any) -> float | str:
+    if x is None:
+        return ""
+    x = float(x)
+    return "" if math.isnan(x) else round(x, 6)
+
+
+class Experiment:
+    """A resumable Algorithm-1 run; see the module docstring."""
+
+    def __init__(self, config: ExperimentConfig, out: str | os.PathLike[str],
+                 progress: Callable[[str, int, int], None] | None = None, log: Callable[[str], None] = print) -> None:
+        config.validate()
+        self.config = config
+        self.out = Path(out)
+        self.progress = progress or (lambda stage, done, total: None)
+        self.log = log
+        self.task = None
+        self.agent = None
+        self.state = RunState()
+        self.dh: dict[str, np.ndarray] = {}  # D_h as transitions (obs, act, next_obs, goal, done)
+        self.dr: dict[str, np.ndarray] = {}  # D_r, same layout
+
+    # ------------------------------------------------------------------ files
+    def _check_out(self) -> bool:
+        """Returns True when resuming an existing run in ``out``."""
+        cfg_path = self.out / "config.json"
+        if cfg_path.exists():
+            try:
+                old = json.loads(cfg_path.read_text())
+            except json.JSONDecodeError:
+                raise ThriftyError(f"{cfg_path} is corrupt; remove {self.out} to start over") from None
+            if old != asdict(self.config):
+                diff = sorted(k for k in old.keys() | asdict(self.config).keys()
+                              if old.get(k) != asdict(self.config).get(k))
+                raise ThriftyError(f"{self.out} holds a run with a different configuration "
+                                   f"({', '.join(diff)}); use another --out or the same flags to resume")
+            return (self.out / "state.json").exists()
+        if self.out.exists() and any(self.out.iterdir()):
+            raise ThriftyError(f"{self.out} exists and is not an experiment folder; choose an empty --out")
+        self.out.mkdir(parents=True, exist_ok=True)
+        _atomic_json(cfg_path, asdict(self.config))
+        return False
+
+    def _save(self) -> None:
+        from thrifty_core.learning.checkpoint import save_agent
+
+        ck = self.out / "checkpoints" / f"iter_{self.state.iteration}"
+        if ck.exists():
+            shutil.rmtree(ck)
+        save_agent(self.agent, ck)
+        (self.out / "data").mkdir(exist_ok=True)
+        _save_npz(self.out / "data" / "D_h.npz", **self.dh)
+        _save_npz(self.out / "data" / "D_r.npz", **self.dr)
+        self.state.timings["saved_at"] = time.time()
+        _atomic_json(self.out / "state.json", asdict(self.state))
+
+    def _load(self) -> None:
+        from thrifty_core.learning.checkpoint import load_agent
+
+        raw = json.loads((self.out / "state.json").read_text())
+        if raw.get("version") != STATE_VERSION:
+            raise ThriftyError(f"{self.out}/state.json has state version {raw.get('version')}, "
+                               f"this program reads {STATE_VERSION}")
+        self.state = RunState(**raw)
+        self.agent = load_agent(self.out / "checkpoints" / f"iter_{self.state.iteration}")
+        with np.load(self.out / "data" / "D_h.npz", allow_pickle=False) as z:
+            self.dh = {k: z[k] for k in z.files}
+        with np.load(self.out / "data" / "D_r.npz", allow_pickle=False) as z:
+            self.dr = {k: z[k] for k in z.files}
+
+    # ------------------------------------------------------------------ phases
+    def _demos(self) -> list:
+        """The offline demo episodes (collected with the supervisor, or read from a file)."""
+        c = self.config
+        if c.demos_file:
+            from thrifty_core.datasets import load_dataset
+
+            ds = load_dataset(c.demos_file)
+            eps = [e for e in ds.episodes if e.success][: c.n_demos]
+            if len(eps) < c.n_demos:
+                raise ThriftyError(f"{c.demos_file} has {len(eps)} successful demos; {c.n_demos} needed")
+        else:
+            eps, stats, task = collect_demos(
+                c.task, c.n_demos, mode=c.demo_mode, seed=SEED_DEMOS + 1000 * c.seed,
+                progress=lambda ok, tried, n: self.progress("demos", ok, c.n_demos))
+            task.close()
+        return eps
+
+    def _rollouts(self, n: int, seed0: int, stage: str) -> tuple[dict[str, np.ndarray], int]:
+        """``n`` autonomous episodes of pi_r: transitions for D_r and the success count."""
+        trans, successes, _ = autonomous_rollouts(
+            self.task, lambda obs: self.agent.evaluate(obs).action, range(seed0, seed0 + n),
+            lambda i: self.progress(stage, i, n))
+        return trans, successes
+
+    def _transitions(self):
+        from thrifty_core.learning.qrisk import Transitions
+
+        both = concat_transitions(self.dr, self.dh)
+        return Transitions(*(both[k] for k in ("obs", "act", "next_obs", "goal", "done")))
+
+    def _fit_q(self) -> None:
+        if self.agent.spec.uses_risk:
+            t0 = time.time()
+            self.agent.fit_q(self._transitions(), lambda s, d, n: self.progress("fit Q", d, n),
+                             steps=self.config.q_steps)
+            self.state.timings["fit_q_s"] = self.state.timings.get("fit_q_s", 0.0) + time.time() - t0
+
+    # ------------------------------------------------------------------ online
+    def _iteration(self) -> None:
+        c = self.config
+        it = self.state.iteration + 1
+        sink = ListSink()
+        emitter = Emitter(sink)
+        log = StepLog(self.agent, it)
+        first_episode = self.state.episodes_started
+        labels: list[Label] = []
+        episode_ints = [0]
+        records: list[EpisodeRecord] = []
+
+        def on_event(ev: Event) -> None:
+            if ev.type in ("help_request", "takeover"):
+                episode_ints[0] += 1
+            elif ev.type == "episode_end":
+                idx = first_episode + int(ev.data["episode"])
+                records.append(EpisodeRecord(it, idx, SEED_ONLINE + 10_000 * c.seed + idx, bool(ev.data["success"]),
+                                             int(ev.data["steps"]), int(ev.data["human_actions"]),
+                                             int(ev.data["robot_actions"]), episode_ints[0]))
+                episode_ints[0] = 0
+                log.episode = idx + 1
+                log.t = 0
+            elif ev.type in ("robot_action", "human_action"):
+                log.t = int(ev.data.get("t", 0))
+
+        emitter.add_listener(on_event)
+        spec = self.agent.spec
+        fleet = Fleet(1, log, emitter, steps=10**9, human_gated=not spec.robot_gated,
+                      seeds=lambda robot, ep: SEED_ONLINE + 10_000 * c.seed + first_episode + ep,
+                      human_noise_std=spec.supervisor_noise_std,
+                      rng=np.random.default_rng([c.seed, it]), on_label=labels.append)
+        log.episode = first_episode
+        from thrifty_core.learning.gating import SimulatedHuman
+        from thrifty_core.supervisors import make_supervisor
+
+        responder = ScriptedResponder(
+            lambda: make_supervisor(self.task.spec, mode=c.supervisor_mode), 1,
+            robot_action=(lambda obs: self.agent.evaluate(obs).action) if not spec.robot_gated else None,
+            simulated_human=SimulatedHuman if not spec.robot_gated else None,
+        )
+        budget = min(c.iteration_steps, c.online_steps - self.state.env_steps)
+        start_steps = self.state.env_steps
+
+        def on_tick(f: Fleet) -> None:
+            done_steps = f.counters.human_actions + f.counters.robot_actions
+            self.progress("online", start_steps + done_steps, c.online_steps)
+            r = f.robots[0]
+            if done_steps >= budget and r.t == 0 and f.serving is None:
+                f.finish("iteration")
+
+        t0 = time.time()
+        run_headless(fleet, LocalBackend([self.task], record_states=False), responder, on_tick=on_tick)
+        self.state.timings[f"iter_{it}_online_s"] = time.time() - t0
+        # aggregate
+        self.state.env_steps += fleet.counters.human_actions + fleet.counters.robot_actions
+        self.state.robot_mode_steps += fleet.counters.robot_actions
+        self.state.episodes_started += fleet.robots[0].episodes_done
+        self.state.episodes.extend(asdict(r) for r in records)
+        human = [lab for lab in labels if lab.mode == MODE_HUMAN]
+        robot = [lab for lab in labels if lab.mode == MODE_ROBOT]
+        if human:
+            self.dh = concat_transitions(self.dh, _label_transitions(human))
+        if robot:
+            self.dr = concat_transitions(self.dr, _label_transitions(robot))
+        steps_dir = self.out / "steps"
+        steps_dir.mkdir(exist_ok=True)
+        tmp = steps_dir / f"iter_{it}.csv.tmp"
+        tmp.write_text(log.csv_text())
+        os.replace(tmp, steps_dir / f"iter_{it}.csv")
+        # retrain (Algorithm 1 lines 24-26)
+        t0 = time.time()
+        self.agent.fit_policy(self.dh["obs"], self.dh["act"], lambda s, d, n: self.progress("fit policy", d, n),
+                              steps=c.policy_steps)
+        if self.agent.classifier is not None:
+            self.agent.fit_classifier(self.dh["obs"], self.dh["act"], lambda s, d, n: self.progress("fit classifier", d, n))
+        if spec.uses_risk:
+            part, _ = self._rollouts(c.q_rollouts, SEED_ROLLOUTS + 10_000 * c.seed + 100 * it, "rollouts for Q")
+            self.dr = concat_transitions(self.dr, part)
+            self._fit_q()
+        self.agent.new_iteration()
+        self.state.timings[f"iter_{it}_train_s"] = time.time() - t0
+        self.state.iteration = it
+        if self.state.env_steps >= c.online_steps:
+            self.state.phase = "eval"
+        self._save()
+
+    # ------------------------------------------------------------------ run
+    def run(self) -> dict[str, Any]:
+        resuming = self._check_out()
+        c = self.config
+        self.task = make_task(c.task)
+        try:
+            if resuming:
+                self._load()
+                self.log(f"resuming {self.out} at iteration {self.state.iteration} "
+                         f"({self.state.env_steps} online steps, phase {self.state.phase})")
+            else:
+                self._setup(self._demos())
+            while self.state.phase == "online":
+                self._iteration()
+            if self.state.phase == "eval":
+                t0 = time.time()
+                _, succ = self._rollouts(c.eval_episodes, SEED_EVAL, "autonomous eval")
+                self.state.auto_success = int(succ)
+                self.state.auto_episodes = c.eval_episodes
+                self.state.timings["eval_s"] = time.time() - t0
+                self.state.phase = "complete"
+                _atomic_json(self.out / "state.json", asdict(self.state))
+            summary = summarize(self.config, self.state)
+            _atomic_json(self.out / "summary.json", summary)
+            self._write_episodes_csv()
+            return summary
+        finally:
+            self.task.close()
+
+    def _setup(self, eps) -> None:
+        """Algorithm 1 lines 1-5: D_h, initial BC and thresholds, D_r and Q."""
+        from thrifty_core.learning.agent import Agent, AgentConfig
+
+        c = self.config
+        self.dh = episode_transitions(eps)
+        self.state.offline_human_actions = int(len(self.dh["obs"]))
+        self.agent = Agent(AgentConfig(algorithm=c.algo, obs_dim=self.task.spec.obs_dim, act_dim=5,
+                                       alpha_h=c.alpha_h, seed=c.seed))
+        t0 = time.time()
+        self.agent.fit_initial(self.dh["obs"], self.dh["act"], lambda s, d, n: self.progress(f"fit {s}", d, n),
+                               steps=c.policy_steps)
+        self.state.timings["fit_initial_s"] = time.time() - t0
+        if self.agent.spec.uses_risk:
+            part, _ = self._rollouts(c.q_rollouts, SEED_ROLLOUTS + 10_000 * c.seed, "rollouts for Q")
+            self.dr = concat_transitions(self.dr, part)
+            self._fit_q()
+        self.state.phase = "online" if (self.agent.spec.learns_online and c.online_steps > 0) else "eval"
+        self._save()
+
+    def _write_episodes_csv(self) -> None:
+        if not self.state.episodes:
+            return
+        fields = list(self.state.episodes[0].keys())
+        buf = io.StringIO()
+        w = csv.DictWriter(buf, fieldnames=fields)
+        w.writeheader()
+        w.writerows(self.state.episodes)
+        tmp = self.out / "episodes.csv.tmp"
+        tmp.write_text(buf.getvalue())
+        os.replace(tmp, self.out / "episodes.csv")
+
+
+def _label_transitions(labels: list[Label]) -> dict[str, np.ndarray]:
+    return {"obs": np.array([x.obs for x in labels]), "act": np.array([x.action for x in labels]),
+            "next_obs": np.array([x.next_obs for x in labels]), "goal": np.array([x.success for x in labels]),
+            "done": np.array([x.done for x in labels])}
+
+
+def _mean_std(xs: list[float]) -> tuple[float | None, float | None]:
+    if not xs:
+        return None, None
+    a = np.asarray(xs, dtype=float)
+    return float(a.mean()), float(a.std())
+
+
+def summarize(config: ExperimentConfig, state: RunState) -> dict[str, Any]:
+    """The metrics of appendix tables 4 and 5 from a run's state."""
+    eps = state.episodes
+    ok = [e for e in eps if e["success"]]
+    ints = _mean_std([e["interventions"] for e in ok])
+    acts_h = _mean_std([e["human_actions"] for e in ok])
+    acts_r = _mean_std([e["robot_actions"] for e in ok])
+    t_ints = sum(e["interventions"] for e in eps)
+    t_h_online = sum(e["human_actions"] for e in eps)
+    t_r = sum(e["robot_actions"] for e in eps)
+    robot_steps = state.robot_mode_steps
+    return {
+        "algo": config.algo,
+        "task": config.task,
+        "seed": config.seed,
+        "online_steps": state.env_steps,
+        "iterations": state.iteration,
+        "episodes": len(eps),
+        "ints_mean": ints[0], "ints_std": ints[1],
+        "acts_h_mean": acts_h[0], "acts_h_std": acts_h[1],
+        "acts_r_mean": acts_r[0], "acts_r_std": acts_r[1],
+        "auto_success": state.auto_success,
+        "auto_episodes": state.auto_episodes,
+        "t_ints": t_ints,
+        "t_acts_h": state.offline_human_actions + t_h_online,
+        "t_acts_h_offline": state.offline_human_actions,
+        "t_acts_r": t_r,
+        "train_success": len(ok),
+        "train_episodes": len(eps),
+        "alpha_h": config.alpha_h,
+        # achieved context-switch rate: interventions (robot -> human) per autonomous step
+        "switch_rate": (t_ints / robot_steps) if robot_steps else None,
+        "timings": state.timings,
+        "phase": state.phase,
+    }
