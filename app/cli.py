@@ -252,6 +252,32 @@ class Serve:
         return ThriftyApp(cfg).run()
 
 
+@dataclass
+class Simulate:
+    """Dry-run a study with simulated participants (no browser): the real protocol, fleet and store."""
+
+    study: Path
+    """The study's SQLite file (created with the paper's design if missing)."""
+    participants: int = 1
+    steps: int | None = None
+    """Fleet steps per condition instead of the config's (350): a quick dry run."""
+    speed: float = 0.0
+    """Simulation speed (0 = as fast as possible, 1 = real time with person-like timings)."""
+    cache: Path | None = None
+
+    def run(self) -> int:
+        from app.simulate import simulate_study
+
+        res = simulate_study(self.study, self.participants, steps=self.steps, speed=self.speed,
+                             cache=self.cache, log=lambda m: print(m, flush=True))
+        print(f"simulated {len(res.participants)} participant(s) in {res.seconds:.0f} s: "
+              f"{', '.join(res.participants)}; data in {self.study}")
+        if res.person_errors:
+            print(f"the simulated person hit {len(res.person_errors)} error(s), first: {res.person_errors[0]}")
+            return 1
+        return 0
+
+
 AlgoName = Literal["thrifty", "thrifty-no-novelty", "thrifty-no-risk", "safedagger", "lazydagger", "hgdagger", "bc"]
 
 
@@ -350,6 +376,7 @@ Command = Union[
     Annotated[StudyCmd, tyro.conf.subcommand("study")],
     Annotated[Export, tyro.conf.subcommand("export")],
     Annotated[Report, tyro.conf.subcommand("report")],
+    Annotated[Simulate, tyro.conf.subcommand("simulate")],
 ]
 
 

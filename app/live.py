@@ -135,7 +135,8 @@ class _Controller:
         self.robot_gated = agent.spec.robot_gated
 
     def decide_robot(self, obs):
-        return self.agent.decide_robot(obs)
+        # human-gated: the person takes robots over through the fleet, never through the gate
+        return self.agent.decide_robot(obs, human_wants_control=False if not self.robot_gated else None)
 
     def decide_human(self, obs, a_h):
         return self.agent.decide_human(obs, a_h)

@@ -49,6 +49,8 @@ class PrepareConfig:
     q_rollouts: int = 10
     algorithms: tuple[str, ...] = DEFAULT_ALGORITHMS
     workers: int = 2
+    policy_steps: int | None = None  # None: the paper's 5 x 500 (tests and quick demos use fewer)
+    q_steps: int | None = None
 
     def task_options(self) -> dict[str, Any]:
         opts: dict[str, Any] = {"action_scale": self.action_scale, "noise_std": self.noise_std}
@@ -179,7 +181,7 @@ def prepare(config: PrepareConfig, cache_dir: Path | None = None, progress: Prog
             say("policies", _base + (d / max(n, 1)) / n_alg * 0.5, f"{_algo}: {stage} {d}/{n}")
 
         agent = Agent(AgentConfig(algorithm=algo, obs_dim=obs.shape[1], act_dim=5, seed=config.seed))
-        agent.fit_initial(obs, act, fit_progress)
+        agent.fit_initial(obs, act, fit_progress, steps=config.policy_steps)
         if agent.spec.uses_risk:
             say("policies", base + 0.5 / n_alg, f"{algo}: {config.q_rollouts} autonomous rollouts for Q-risk")
             seeds = [400_000 + i for i in range(config.q_rollouts)]
@@ -189,7 +191,7 @@ def prepare(config: PrepareConfig, cache_dir: Path | None = None, progress: Prog
                 parts = [f.result() for f in [pool.submit(_rollout_chunk, config.task, config.task_options(), blob, h)
                                               for h in halves if h]]
             both = concat_transitions(*parts, episode_transitions(demo_eps))
-            agent.fit_q(Transitions(*(both[k] for k in TRANSITION_KEYS)), fit_progress)
+            agent.fit_q(Transitions(*(both[k] for k in TRANSITION_KEYS)), fit_progress, steps=config.q_steps)
         tmp = folder / "agents" / f".{algo}.tmp"
         if tmp.exists():
             shutil.rmtree(tmp)

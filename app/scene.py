@@ -864,29 +864,33 @@ class FleetScene:
         return total
 
     # -------------------------------------------------------------- cameras
-    def overview_pose(self, fov: float = 0.9) -> CameraPose:
-        """In front of the fleet (+x), a little above the tables, every robot in view."""
+    def overview_pose(self, fov: float = 0.9, aspect: float = 16.0 / 9.0) -> CameraPose:
+        """In front of the fleet (+x), a little above the tables, every robot in view
+        (for a canvas of the given width/height ``aspect``)."""
         n = self.layout.n
         width = (n - 1) * self.layout.spacing + 1.3  # robots plus their tables' half widths
-        aspect = 16.0 / 9.0
+        aspect = float(min(max(aspect, 0.4), 3.0))
         half_h = np.tan(fov / 2.0)
-        dist = max(2.0, (width / 2.0) / (half_h * aspect) * 1.45)
-        target = (-0.2, 0.0, 0.9)
+        dist = max(2.0, (width / 2.0) / (half_h * aspect) * 1.15)
+        target = (-0.2, 0.0, 0.95)
         return CameraPose(
-            position=(target[0] + dist * 0.86, 0.0, target[2] + dist * 0.55),
+            position=(target[0] + dist * 0.9, 0.0, target[2] + dist * 0.42),
             look_at=target,
             fov=fov,
         )
 
-    def robot_pose(self, i: int, fov: float = 0.8) -> CameraPose:
-        """Close behind-the-table view of robot ``i`` (for the teleoperated robot)."""
+    def robot_pose(self, i: int, fov: float = 0.8, aspect: float = 16.0 / 9.0) -> CameraPose:
+        """Close behind-the-table view of robot ``i`` (for the teleoperated robot); farther
+        back on narrow canvases so the whole table stays in view."""
         c = self.robots[i].world_table_center if 0 <= i < len(self.robots) else None
         if c is None:
             raise SceneError(f"robot index must be in 0..{len(self.robots) - 1}, got {i}")
         # Close to robosuite's "frontview" camera (pos (1.6, 0, 1.45), looking at the table).
         target = (float(c[0]) - 0.1, float(c[1]), float(c[2]) + 0.15)
+        aspect = float(min(max(aspect, 0.4), 3.0))
+        dist = max(1.45, 0.7 / (np.tan(fov / 2.0) * aspect))
         return CameraPose(
-            position=(target[0] + 1.45, target[1], target[2] + 0.6), look_at=target, fov=fov
+            position=(target[0] + dist, target[1], target[2] + 0.6 * dist / 1.45), look_at=target, fov=fov
         )
 
     def set_initial_camera(self) -> None:
@@ -895,7 +899,11 @@ class FleetScene:
 
     def focus_client(self, client: Any, robot: int | None) -> None:
         """Point one client's camera at robot ``robot`` (0-based), or back at the overview."""
-        pose = self.overview_pose() if robot is None else self.robot_pose(robot)
+        try:
+            aspect = float(client.camera.aspect)
+        except Exception:  # noqa: BLE001 - the page has not reported its canvas yet
+            aspect = 16.0 / 9.0
+        pose = self.overview_pose(aspect=aspect) if robot is None else self.robot_pose(robot, aspect=aspect)
         with client.atomic():
             apply_camera(client.camera, pose)
 

@@ -53,6 +53,8 @@ class ServeConfig:
     prepare_only: bool = False
     debug_endpoint: bool = False
     blackout: bool | None = None  # None: on in study mode, off in demo mode
+    # algorithm -> threshold values set on every agent loaded for it (demos of a rule, tests)
+    threshold_overrides: dict[str, dict[str, float]] = field(default_factory=dict)
     prepare: PrepareConfig = field(default_factory=PrepareConfig)
 
     def validate(self) -> None:
@@ -157,7 +159,12 @@ class ClientUI:
             if participant:
                 self._add(gui.add_html(keymap_html(), order=9))
         if activity.game is not None:
-            self.cards = self._add(gui.add_html(cards_html(activity.game, enabled=participant), order=6))
+            # the game on the left, like the paper's interface (game | teleop view | controls)
+            panel = self._add(gui.add_panel())
+            with panel.add_tab("Concentration"):
+                self.cards = self._add(gui.add_html(cards_html(activity.game, enabled=participant)))
+            panel.dock_left()
+            panel.set_width(350)
         if activity.kind == "tlx" and participant:
             self._build_tlx(activity)
         if self.app.message and participant:
@@ -227,6 +234,8 @@ class ThriftyApp:
         self.server = viser.ViserServer(host=cfg.host, port=cfg.port, label="thrifty-study", verbose=False)
         self.server.gui.configure_theme(control_width="large", show_share_button=False, show_logo=False,
                                         brand_color=(28, 126, 214))
+        self.server.gui.main_panel.dock_right()
+        self.server.gui.main_panel.set_width(360)
         self.lock = threading.RLock()
         self.clients: dict[int, ClientUI] = {}
         self.participant: int | None = None
@@ -313,11 +322,13 @@ class ThriftyApp:
             self.scene.set_initial_camera()
             self._poses = [_Poses(r) for r in self.robots]
             self.bridge = KeyBridge(self.server, host=self.cfg.host, port=self.cfg.bridge_port,
-                                    on_key=self._on_key, on_ui=self._on_ui)
+                                    on_key=self._on_key, on_ui=self._on_ui, on_page=self._on_page)
             for client in list(self.server.get_clients().values()):
                 self.bridge.inject(client)
             if self.demo:
-                self.controller = DemoController(self.prepared, self.robots, speed=self.cfg.speed)
+                self.controller = DemoController(self.prepared, self.robots, speed=self.cfg.speed,
+                                                 threshold_overrides=self.cfg.threshold_overrides,
+                                                 event_hooks=[self._on_fleet_event])
             elif self.cfg.study is not None:
                 from study.protocol import Study
 
@@ -360,7 +371,14 @@ class ThriftyApp:
                     raise ThriftyError(f"participant {self.controller.pid} is in the middle of a part")
                 self.controller.close()
             self.controller = SessionController(self.study, pid, self.prepared, self.robots,
-                                                speed=self.cfg.speed, resume=resume)
+                                                speed=self.cfg.speed, resume=resume,
+                                                threshold_overrides=self.cfg.threshold_overrides,
+                                                event_hooks=[self._on_fleet_event])
+
+    def _on_fleet_event(self, ev: Any) -> None:
+        """Every event of the live condition (fleet thread): the chime calls the participant."""
+        if ev.type == "chime" and self.bridge is not None and self.participant is not None:
+            self.bridge.chime(self.participant)
 
     # ------------------------------------------------------------ participant input
     def _is_participant(self, client_id: int) -> bool:
@@ -420,6 +438,11 @@ class ThriftyApp:
         if self.scene is not None:
             self.scene.focus_client(client, None)
         self._serving_shown = "init"  # re-apply camera/visibility for the new page
+
+    def _on_page(self, client_id: int, connected: bool) -> None:
+        # the page has loaded (its camera is live now): re-apply the view and the camera
+        if connected:
+            self._serving_shown = "init"
 
     def _on_disconnect(self, client: Any) -> None:
         with self.lock:
@@ -501,10 +524,12 @@ class ThriftyApp:
         # which robots are visible; the camera of the participant's page
         if snap is None:
             view = ("none",)
-        elif snap.human_gated or not self.blackout:
-            view = ("all", n_used, snap.serving if not snap.human_gated else None)
+        elif snap.human_gated:
+            view = ("all", n_used, None)  # watch every robot
+        elif not self.blackout:
+            view = ("all", n_used, snap.serving)  # demo: every robot, the served one in front
         else:
-            view = ("one", snap.serving)
+            view = ("one", snap.serving)  # the paper's teleop screen: one robot, or black
         if view == self._serving_shown:
             return
         self._serving_shown = view

@@ -78,8 +78,14 @@ class GameRecorder:
 class _Base:
     """Shared plumbing: workers, prepared agents, the current activity."""
 
-    def __init__(self, prepared: Prepared, robots: list, *, speed: float, seed: int = 0) -> None:
+    def __init__(self, prepared: Prepared, robots: list, *, speed: float, seed: int = 0,
+                 threshold_overrides: dict[str, dict[str, float]] | None = None,
+                 event_hooks: list[Callable[[Any], None]] | None = None) -> None:
         self.prepared = prepared
+        self.threshold_overrides = dict(threshold_overrides or {})
+        # called (on the fleet thread) with every event of every live condition, after it is
+        # durable: the app plays the chime from here
+        self.event_hooks: list[Callable[[Any], None]] = list(event_hooks or [])
         self.workers = robots
         self.speed = speed
         self.seed = seed
@@ -146,6 +152,8 @@ class _Base:
     def _condition(self, *, name: str, algorithm: str, emitter: Emitter, steps: int, robots: int,
                    online: bool, seed: int) -> LiveCondition:
         agent = self.prepared.load_agent(algorithm)
+        if algorithm in self.threshold_overrides:
+            agent.set_thresholds(**self.threshold_overrides[algorithm])
         learner = None
         if online:
             import h5py  # noqa: F401  (datasets need it; fail early)
@@ -156,6 +164,8 @@ class _Base:
             learner = OnlineLearner(obs, act)
         if robots > len(self.workers):
             raise ThriftyError(f"the condition needs {robots} robots; the server runs {len(self.workers)}")
+        for hook in self.event_hooks:
+            emitter.add_listener(hook)
         return LiveCondition(name=name, algorithm=algorithm, agent=agent, robots=self.workers,
                              emitter=emitter, steps=steps, speed=self.speed, online=learner,
                              seed=seed, n_robots=robots).start()
@@ -171,8 +181,14 @@ class SessionController(_Base):
     """One participant's session of a study (see ``study.protocol``)."""
 
     def __init__(self, study, participant_id: str, prepared: Prepared, robots: list, *,
-                 speed: float = 1.0, resume: bool = False) -> None:
-        super().__init__(prepared, robots, speed=speed)
+                 speed: float = 1.0, resume: bool = False,
+                 threshold_overrides: dict[str, dict[str, float]] | None = None,
+                 steps_override: int | None = None, exploration_steps: int | None = None,
+                 event_hooks: list[Callable[[Any], None]] | None = None) -> None:
+        super().__init__(prepared, robots, speed=speed, threshold_overrides=threshold_overrides,
+                         event_hooks=event_hooks)
+        self.steps_override = steps_override  # dry runs: fleet steps per condition instead of the config's
+        self.exploration_steps = exploration_steps  # free exploration ends by itself after this many
         self.study = study
         self.pid = participant_id
         self.on_change: Callable[[], None] | None = None
@@ -215,8 +231,11 @@ class SessionController(_Base):
             elif step.kind in ("practice_operator_demo", "practice_robot_gated", "practice_human_gated", "condition"):
                 human = step.gating == "human"
                 if step.kind == "condition":
-                    steps = int(p["fleet_steps"])
+                    steps = int(self.steps_override or p["fleet_steps"])
                     title = f"Part {step.position} of {p.get('of')}"
+                elif step.kind == "practice_human_gated" and self.exploration_steps:
+                    steps = int(self.exploration_steps)
+                    title = "Practice: the human-gated interface"
                 else:
                     steps = 10**9  # practice: ends after one episode (robot-gated) or when told
                     title = {"practice_operator_demo": "Practice: watch the experimenter",
@@ -329,8 +348,11 @@ class DemoController(_Base):
     """``serve --demo``: one endless condition; the algorithm can be switched live."""
 
     def __init__(self, prepared: Prepared, robots: list, *, speed: float = 1.0,
-                 algorithm: str = "thrifty", cards: int = 24) -> None:
-        super().__init__(prepared, robots, speed=speed)
+                 algorithm: str = "thrifty", cards: int = 24,
+                 threshold_overrides: dict[str, dict[str, float]] | None = None,
+                 event_hooks: list[Callable[[Any], None]] | None = None) -> None:
+        super().__init__(prepared, robots, speed=speed, threshold_overrides=threshold_overrides,
+                         event_hooks=event_hooks)
         self.sink = ListSink()
         self.cards = cards
         self.algorithm = algorithm

@@ -20,7 +20,7 @@ CARDS = WEB_ASSETS / "cards"
 
 MODE_TEXT = {
     "autonomous": "autonomous",
-    "waiting": "asking for help",
+    "waiting": "needs help",
     "human": "human control",
     "resetting": "resetting",
     "stopped": "stopped",
@@ -108,12 +108,13 @@ def _banner(bg: str, fg: str, title: str, text: str, state: str) -> str:
 def robot_label(i: int, mode: str, successes: int, queue_position: int | None) -> str:
     text = MODE_TEXT.get(mode, mode)
     if mode == "waiting" and queue_position is not None:
-        text = f"asking for help (#{queue_position} in queue)"
-    return f"Robot {i + 1} · {text} · ✓ {successes}"
+        text = f"needs help (#{queue_position} in queue)"
+    return f"Robot {i + 1} · {text} · ✓{successes}"
 
 
 def counters_md(counters: dict[str, int], fleet_step: int, steps: int) -> str:
     c = counters
-    return (f"**Step {min(fleet_step, steps)} / {steps}** · requests {c.get('requests', 0)} · "
+    step = f"Step {fleet_step}" if steps >= 10**8 else f"Step {min(fleet_step, steps)} / {steps}"
+    return (f"**{step}** · requests {c.get('requests', 0)} · "
             f"context switches {c.get('context_switches', 0)} · human actions {c.get('human_actions', 0)} · "
             f"robot actions {c.get('robot_actions', 0)} · successes {c.get('successes', 0)}")

@@ -160,7 +160,8 @@ class StepLog:
         return tuple(getattr(th, k, None) for k in ("delta_h", "beta_h", "delta_r", "beta_r"))
 
     def decide_robot(self, obs: np.ndarray):
-        d = self.agent.decide_robot(obs)
+        # human-gated: the simulated human takes over through the fleet, not through the gate
+        d = self.agent.decide_robot(obs, human_wants_control=None if self.robot_gated else False)
         self.rows.append((self.iteration, self.episode, self.t, "robot", int(d.ask_help), d.reason,
                           _f(d.novelty), _f(d.risk), *self._th()))
         return d

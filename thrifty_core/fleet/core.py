@@ -123,7 +123,7 @@ class RobotState:
     request: HelpRequest | None = None
     pending: deque = field(default_factory=lambda: deque(maxlen=MAX_PENDING_HUMAN))
     teleop: KeyboardTeleop = field(default_factory=KeyboardTeleop)
-    take_over_pending: bool = False
+    take_over_pending: str | None = None  # the source of a take-over waiting for the robot
     last_reason: str = ""
     last_novelty: float = math.nan
     last_risk: float = math.nan
@@ -319,8 +319,8 @@ class Fleet:
                 key, action = r.pending.popleft()
                 cmds.append(self._step_cmd(r, action, MODE_HUMAN, key=key))
         elif r.take_over_pending:
-            r.take_over_pending = False
-            self._begin_takeover(r, "button")
+            source, r.take_over_pending = r.take_over_pending, None
+            self._begin_takeover(r, source)
         self._changed()
         return cmds
 
@@ -338,8 +338,8 @@ class Fleet:
             self.emit("reset", robot=r.id, fleet_step=self.fleet_step, seed=cmd.seed, episode=r.episode)
         cmds: list[Command] = []
         if r.take_over_pending and not self.finished:
-            r.take_over_pending = False
-            self._begin_takeover(r, "button")
+            source, r.take_over_pending = r.take_over_pending, None
+            self._begin_takeover(r, source)
         self._changed()
         return cmds
 
@@ -380,7 +380,7 @@ class Fleet:
         if self.serving is not None and self.serving != robot:
             cmds.extend(self.hand_back(self.serving))
         if r.busy or r.mode is Mode.RESETTING:
-            r.take_over_pending = True  # applied when its current command finishes
+            r.take_over_pending = source  # applied when its current command finishes
         else:
             self._begin_takeover(r, source)
         self._changed()
@@ -392,7 +392,7 @@ class Fleet:
             raise ThriftyError("hand-back is only available in human-gated mode (robot-gated "
                                "robots are handed back by the algorithm's cede rule)")
         r = self._robot(robot)
-        r.take_over_pending = False
+        r.take_over_pending = None
         if r.mode is Mode.HUMAN:
             self._end_help(r, "hand_back", "human")
         self._changed()

@@ -1,0 +1,107 @@
+"""``thrifty-study simulate``: a dry run of a study with simulated participants, no browser.
+
+Each participant goes through the real protocol (``study.protocol``) and the real live
+conditions (worker processes, realtime fleet driver, the study store), exactly as with the
+browser, except that :class:`app.person.SimulatedPerson` presses the keys, flips the cards and
+answers the questionnaire, and a simulated experimenter starts each next part.
+"""
+
+from __future__ import annotations
+
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable
+
+from app.person import PersonConfig, SimulatedPerson
+from app.prepare import PrepareConfig, default_cache_dir, prepare
+from app.session import SessionController
+from thrifty_core.errors import ThriftyError
+
+
+@dataclass
+class SimulateResult:
+    participants: list[str]
+    seconds: float
+    person_errors: list[str]
+
+
+def simulate_study(
+    study_path: Path,
+    participants: int,
+    *,
+    steps: int | None = None,
+    speed: float = 0.0,
+    cache: Path | None = None,
+    prepare_config: PrepareConfig | None = None,
+    person: PersonConfig | None = None,
+    robots: int = 3,
+    log: Callable[[str], None] = print,
+) -> SimulateResult:
+    from study.protocol import Study
+    from thrifty_core.fleet.workers import start_robots
+
+    if participants < 1:
+        raise ThriftyError(f"--participants must be >= 1, got {participants}")
+    if steps is not None and steps < 1:
+        raise ThriftyError(f"--steps must be >= 1, got {steps}")
+    study_path = Path(study_path)
+    study = Study.open(study_path) if study_path.exists() else Study.create(study_path)
+    t0 = time.monotonic()
+    try:
+        t = study.config.task
+        algos = {c.algorithm for c in study.config.conditions}
+        algos |= {study.config.practice.robot_gated_algorithm, study.config.practice.human_gated_algorithm}
+        base = prepare_config or PrepareConfig()
+        pcfg = PrepareConfig(**{**base.__dict__, "task": t.name, "action_scale": float(t.action_scale),
+                                "noise_std": float(t.noise_std), "horizon": t.horizon,
+                                "algorithms": tuple(sorted(algos))})
+        last = [0.0]
+
+        def progress(stage: str, frac: float, detail: str) -> None:
+            if time.monotonic() - last[0] > 5 or frac >= 1:
+                last[0] = time.monotonic()
+                log(f"prepare: {stage} {100 * frac:.0f}% {detail}")
+
+        prepared = prepare(pcfg, cache or default_cache_dir(), progress)
+        workers = start_robots(pcfg.task, robots, pcfg.task_options())
+        done: list[str] = []
+        errors: list[str] = []
+        try:
+            for k in range(participants):
+                pid = study.add_participant()
+                log(f"participant {pid} ({k + 1}/{participants})")
+                ctrl = SessionController(study, pid, prepared, workers, speed=speed, steps_override=steps,
+                                         exploration_steps=min(steps or 30, 30))
+                bot = SimulatedPerson(lambda c=ctrl: c, config=person or PersonConfig(
+                    reaction_s=0.0 if speed == 0 else 0.8, key_interval_s=0.0 if speed == 0 else 0.15,
+                    flip_interval_s=0.05 if speed == 0 else 0.6, seed=k)).start()
+                try:
+                    shown = None
+                    while ctrl.activity.kind != "done":
+                        ctrl.tick()
+                        a = ctrl.activity
+                        if a.version != shown:
+                            shown = a.version
+                            log(f"  {a.kind}: {a.title}")
+                        if a.kind == "waiting":
+                            ctrl.next()
+                        if a.condition is not None and a.condition.error:
+                            raise ThriftyError(f"participant {pid}: {a.condition.error}")
+                        time.sleep(0.05)
+                finally:
+                    bot.stop()
+                    errors.extend(bot.errors)
+                    ctrl.close()
+                done.append(pid)
+        finally:
+            for w in workers:
+                w.close()
+        return SimulateResult(done, time.monotonic() - t0, errors)
+    finally:
+        study.close()
+
+
+if __name__ == "__main__":  # pragma: no cover
+    simulate_study(Path(sys.argv[1]), int(sys.argv[2]))
