@@ -47,7 +47,7 @@ class TaskConfig:
 
     name: str = "peg"
     action_scale: float = 2.0
-    noise_std: float = 0.02
+    noise_std: float = 0.1414  # std of the injected noise: covariance 0.02 I (appendix 7.4.1)
     horizon: int | None = None  # None: the task's own horizon
 
 
@@ -229,7 +229,7 @@ def config_from_dict(raw: dict[str, Any], source: str = "<dict>") -> StudyConfig
     action_scale = r.get(tk, "action_scale", float, 2.0, "task.")
     if not action_scale > 0:
         raise r.fail("task.action_scale", f"must be > 0, got {action_scale}")
-    noise_std = r.get(tk, "noise_std", float, 0.02, "task.")
+    noise_std = r.get(tk, "noise_std", float, 0.1414, "task.")
     if not noise_std >= 0:
         raise r.fail("task.noise_std", f"must be >= 0, got {noise_std}")
     horizon = r.positive(tk, "horizon", None, "task.") if "horizon" in tk else None
