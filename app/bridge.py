@@ -24,8 +24,18 @@ Messages (JSON text frames; binary frames, unknown types and bad fields are coun
   ``chime``, ``prompt``, ``msg`` (anything for page code: a ``thrifty-bridge-message`` DOM
   event), ``close``.
 
-Callbacks (``on_key``, ``on_page``) run on the bridge's event-loop thread: keep them short
-and thread-safe (put the event on a queue). The bridge never lets a page crash it: every
+Access token (``access_token``, the app's ``serve --token``): when set, a page's socket is
+refused (HTTP 403) unless it also sends ``access=<token>``; ``bridge.js`` takes it from the page
+URL's ``?token=`` (``location.search``). A refused page with a valid page token is reported to
+``on_denied(client_id)`` so the app can tell that page "access denied".
+
+Debug endpoint (``debug_state``, the app's ``serve --debug-endpoint``): ``GET
+/debug/state?token=T`` returns ``debug_state()`` as JSON when ``T`` is a live page token or the
+access token; 403 otherwise; 404 when the endpoint is off (the default). It exists for
+``thrifty-study bot`` (docs/RELIABILITY.md).
+
+Callbacks (``on_key``, ``on_page``, ``on_denied``) run on the bridge's event-loop thread: keep
+them short and thread-safe (put the event on a queue). The bridge never lets a page crash it: every
 frame is size-limited (``max_message_bytes``), rate-limited per page (token bucket), and
 validated; a page that keeps sending junk is disconnected.
 """
@@ -55,7 +65,7 @@ log = logging.getLogger("thrifty.bridge")
 WEB_ASSETS = Path(__file__).resolve().parent.parent / "web_assets"
 DIGIT_KEYS: tuple[str, ...] = tuple(str(d) for d in range(1, 10))
 BRIDGE_KEYS: frozenset[str] = frozenset(TELEOP_KEYS) | frozenset(DIGIT_KEYS)
-ASSET_VERSION = "1"
+ASSET_VERSION = "2"
 
 _CONTENT_TYPES = {
     ".js": "text/javascript; charset=utf-8",
@@ -120,6 +130,9 @@ class BridgeStats:
     http_served: int = 0
     http_not_found: int = 0
     refused: int = 0  # websocket handshakes without a valid token
+    refused_access: int = 0  # ... of which had a page token but not the access token
+    debug_served: int = 0  # /debug/state answers
+    debug_refused: int = 0  # /debug/state requests without a valid token
     connections: int = 0
     messages: int = 0  # text frames accepted for decoding
     key_events: int = 0  # key events delivered to on_key
@@ -191,6 +204,15 @@ def parse_key_message(
     )
 
 
+def _json_default(obj: Any) -> Any:
+    """numpy values in debug state (without importing numpy here)."""
+    if hasattr(obj, "tolist"):
+        return obj.tolist()
+    if hasattr(obj, "item"):
+        return obj.item()
+    raise TypeError(f"cannot send a {type(obj).__name__} as JSON")
+
+
 class KeyBridge:
     """Page-side keyboard and chime channel for every client of a viser server.
 
@@ -210,6 +232,10 @@ class KeyBridge:
         max_invalid: a page sending this many invalid frames in a row is disconnected.
         deliver_unarmed: if False (default) teleop keys (not digits) from pages that are not
             armed are dropped here too, whatever the page sends.
+        access_token: if set, page sockets must also carry ``access=<token>`` (see the module
+            docstring); ``on_denied(client_id)`` hears about pages refused for lacking it.
+        debug_state: if set, ``GET /debug/state?token=...`` serves ``debug_state()`` as JSON
+            (called on a worker thread; page token or access token required).
     """
 
     def __init__(
@@ -230,6 +256,9 @@ class KeyBridge:
         deliver_unarmed: bool = False,
         assets_dir: Path | str = WEB_ASSETS,
         start_timeout: float = 10.0,
+        access_token: str | None = None,
+        on_denied: Callable[[int], None] | None = None,
+        debug_state: Callable[[], Mapping[str, Any]] | None = None,
     ) -> None:
         if not 0 <= int(port) <= 65535:
             raise BridgeError(f"bridge port must be 0..65535, got {port}")
@@ -252,6 +281,11 @@ class KeyBridge:
         self.public_origin = public_origin.rstrip("/") if public_origin else None
         self.sound_prompt = bool(sound_prompt)
         self.deliver_unarmed = bool(deliver_unarmed)
+        if access_token is not None and (not isinstance(access_token, str) or not access_token):
+            raise BridgeError("access_token must be a non-empty string or None")
+        self.access_token = access_token
+        self.on_denied = on_denied
+        self.debug_state = debug_state
         self._rate = float(rate_hz)
         self._burst = float(burst)
         self._max_bytes = int(max_message_bytes)
@@ -577,14 +611,30 @@ class KeyBridge:
 
         parts = urlsplit(request.path)
         if parts.path == "/ws":
-            tokens = parse_qs(parts.query).get("token", [])
+            query = parse_qs(parts.query)
+            tokens = query.get("token", [])
             with self._lock:
                 client_id = self._tokens.get(tokens[0]) if len(tokens) == 1 else None
                 if client_id is None or self._closed:
                     self.stats.refused += 1
             if client_id is None or self._closed:
                 return connection.respond(403, "unknown or expired bridge token\n")
+            if self.access_token is not None and not self._access_ok(query.get("access", [])):
+                with self._lock:
+                    self.stats.refused += 1
+                    self.stats.refused_access += 1
+                cb = self.on_denied
+                if cb is not None:
+                    try:
+                        cb(client_id)
+                    except Exception:  # noqa: BLE001
+                        with self._lock:
+                            self.stats.callback_errors += 1
+                        log.exception("on_denied callback raised")
+                return connection.respond(403, "access denied: open the page with its ?token=...\n")
             return None  # go on with the websocket handshake
+        if parts.path == "/debug/state":
+            return self._debug_response(connection, parse_qs(parts.query).get("token", []))
         name = parts.path.lstrip("/")
         asset = self._assets.get(name) if "/" not in name else None
         if asset is None:
@@ -603,6 +653,51 @@ class KeyBridge:
                 ("Connection", "close"),
             ]
         )
+        return Response(200, "OK", headers, body)
+
+    def _access_ok(self, values: list[str]) -> bool:
+        import hmac
+
+        tok = self.access_token
+        return tok is not None and len(values) == 1 and hmac.compare_digest(
+            values[0].encode("utf-8", "replace"), tok.encode("utf-8"))
+
+    def _debug_token_ok(self, values: list[str]) -> bool:
+        if len(values) != 1:
+            return False
+        with self._lock:
+            if values[0] in self._tokens:
+                return True
+        return self.access_token is not None and self._access_ok(values)
+
+    async def _debug_response(self, connection: Any, tokens: list[str]) -> Any:
+        from websockets.datastructures import Headers
+        from websockets.http11 import Response
+
+        fn = self.debug_state
+        if fn is None:
+            with self._lock:
+                self.stats.http_not_found += 1
+            return connection.respond(404, "not found\n")
+        if self._closed or not self._debug_token_ok(tokens):
+            with self._lock:
+                self.stats.debug_refused += 1
+            return connection.respond(403, "debug endpoint: give ?token=<page token or access token>\n")
+        try:
+            state = await asyncio.get_running_loop().run_in_executor(None, fn)
+            body = json.dumps(state, allow_nan=False, default=_json_default).encode()
+        except Exception as exc:  # noqa: BLE001 - report it, keep serving
+            log.exception("debug_state failed")
+            return connection.respond(500, f"debug state failed: {type(exc).__name__}: {exc}\n")
+        with self._lock:
+            self.stats.debug_served += 1
+        headers = Headers([
+            ("Content-Type", "application/json"),
+            ("Content-Length", str(len(body))),
+            ("Cache-Control", "no-store"),
+            ("X-Content-Type-Options", "nosniff"),
+            ("Connection", "close"),
+        ])
         return Response(200, "OK", headers, body)
 
     # ---------------------------------------------------------------- internals: sockets

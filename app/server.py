@@ -11,6 +11,17 @@ count); later tabs are **observers** (view only). When the participant's page go
 reload or a closed tab) the role is free and the next page to connect takes it; the session's
 state lives here, so the reloaded page picks up where it was (a robot under human control stays
 paused and keeps its place).
+
+Access token (``serve --token``; required when bound to a non-loopback address): a page is
+**pending** (a "Checking access" modal, no GUI) until its bridge socket opens with the URL's
+``?token=`` (see ``app.bridge``); then it becomes the participant or an observer. A page whose
+bridge is refused gets an "Access denied" modal and never any controls. viser itself has no
+authentication: what a page without the token can still receive is the broadcast 3D scene
+(docs/RELIABILITY.md). The experimenter page then listens on loopback only.
+
+Debug endpoint (``serve --debug-endpoint``, off by default): ``GET /debug/state?token=...`` on
+the bridge port returns :meth:`ThriftyApp.debug_state` (robot states, the activity, counters)
+for ``thrifty-study bot``.
 """
 
 from __future__ import annotations
@@ -75,6 +86,28 @@ class ServeConfig:
             raise ThriftyError("give --study FILE.db (create one with `thrifty-study study create`) or --demo")
 
 
+def _rss_kb() -> int | None:
+    try:
+        with open("/proc/self/status") as f:
+            for line in f:
+                if line.startswith("VmRSS:"):
+                    return int(line.split()[1])
+    except OSError:
+        pass
+    return None
+
+
+def _finite(obj: Any) -> Any:
+    """JSON-safe copy: NaN and inf become None."""
+    if isinstance(obj, float):
+        return obj if np.isfinite(obj) else None
+    if isinstance(obj, dict):
+        return {k: _finite(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_finite(v) for v in obj]
+    return obj
+
+
 class _Poses:
     """Adapter: a worker's shared-memory poses as the (xpos, xquat) the scene reads."""
 
@@ -128,6 +161,9 @@ class ClientUI:
         gui = self.client.gui
         self.clear()
         self.version = activity.version
+        if self.role in ("pending", "denied"):
+            self._build_gate()
+            return
         participant = self.role == "participant"
         head = f"### {activity.title}"
         if not participant:
@@ -170,6 +206,21 @@ class ClientUI:
         if self.app.message and participant:
             self._add(gui.add_markdown(f"⚠️ {self.app.message}", order=20))
 
+    def _build_gate(self) -> None:
+        """No GUI for a page that has not (yet) shown the access token: only a modal."""
+        gui = self.client.gui
+        if self.role == "denied":
+            modal = self._add(gui.add_modal("Access denied"))
+            with modal:
+                self.status = gui.add_markdown(
+                    "**Access denied.** This study page needs its access link (the address ends "
+                    "in `?token=...`). Please ask the experimenter.")
+        else:
+            modal = self._add(gui.add_modal("Checking access…"))
+            with modal:
+                self.status = gui.add_markdown(
+                    "Connecting… If this stays, open the study link that ends in `?token=...`.")
+
     def _build_tlx(self, activity: Activity) -> None:
         gui = self.client.gui
         p = activity.tlx or {}
@@ -178,12 +229,15 @@ class ClientUI:
         sliders: dict[tuple[str, str], Any] = {}
         self._add(gui.add_markdown(
             f"Rate each part from **{low}** (very low) to **{high}** (very high).", order=10))
-        for k, cond in enumerate(p.get("rates", [])):
-            folder = self._add(gui.add_folder(f"{cond}", order=11 + k * 0.01))
+        labels = p.get("labels", {})
+        mid = low + step * round((high - low) / step / 2)
+        order = sorted(p.get("rates", []), key=lambda c: labels.get(c, c))
+        for k, cond in enumerate(order):
+            folder = self._add(gui.add_folder(labels.get(cond, cond), order=11 + k * 0.01))
             with folder:
                 for scale in scales:
                     sliders[(cond, scale)] = gui.add_slider(scale.replace("_", " ").capitalize(), min=low,
-                                                            max=high, step=step, initial_value=low)
+                                                            max=high, step=step, initial_value=mid)
         submit = self._add(gui.add_button("Submit answers", order=12, color="blue"))
         error = self._add(gui.add_markdown("", order=13))
 
@@ -229,6 +283,12 @@ class ThriftyApp:
 
         cfg.validate()
         self.cfg = cfg
+        if cfg.study is not None and not Path(cfg.study).exists():
+            from study.protocol import Study
+
+            Path(cfg.study).parent.mkdir(parents=True, exist_ok=True)
+            Study.create(cfg.study).close()  # the paper's design; see study/default_study.toml
+            log.info("created study %s with the default design", cfg.study)
         self.demo = cfg.demo
         self.blackout = (not cfg.demo) if cfg.blackout is None else cfg.blackout
         self.server = viser.ViserServer(host=cfg.host, port=cfg.port, label="thrifty-study", verbose=False)
@@ -254,9 +314,11 @@ class ThriftyApp:
         self._poses: list[_Poses] = []
         self._serving_shown: Any = "init"
         self._black = None
+        self._idle_text = False
         self.stats = {"ui_ticks": 0, "scene_updates": 0, "pose_updates": 0, "last_scene_ms": 0.0}
         self._prep_md = self.server.gui.add_markdown("### Preparing thrifty-study…\n\nStarting.")
         self._prep_bar = self.server.gui.add_progress_bar(0.0, animated=True)
+        self.access_token = cfg.token or None  # pages must show it (?token=) when set
         self.server.on_client_connect(self._on_connect)
         self.server.on_client_disconnect(self._on_disconnect)
 
@@ -322,7 +384,9 @@ class ThriftyApp:
             self.scene.set_initial_camera()
             self._poses = [_Poses(r) for r in self.robots]
             self.bridge = KeyBridge(self.server, host=self.cfg.host, port=self.cfg.bridge_port,
-                                    on_key=self._on_key, on_ui=self._on_ui, on_page=self._on_page)
+                                    on_key=self._on_key, on_ui=self._on_ui, on_page=self._on_page,
+                                    access_token=self.access_token, on_denied=self._on_denied,
+                                    debug_state=self.debug_state if self.cfg.debug_endpoint else None)
             for client in list(self.server.get_clients().values()):
                 self.bridge.inject(client)
             if self.demo:
@@ -337,7 +401,7 @@ class ThriftyApp:
                     self.start_participant(self.cfg.participant)
                 from app.experimenter import ExperimenterPage
 
-                self.experimenter = ExperimenterPage(self, self.cfg.host, self.cfg.experimenter_port)
+                self.experimenter = ExperimenterPage(self, self.experimenter_host, self.cfg.experimenter_port)
             self._prep_md.remove()
             self._prep_bar.remove()
             self.ready.set()
@@ -426,10 +490,19 @@ class ThriftyApp:
             self.person.stop()
             self.person = None
 
+    @property
+    def experimenter_host(self) -> str:
+        """The experimenter page's GUI is one for all its clients (viser cannot tell them
+        apart by token), so off loopback it listens on loopback only."""
+        return self.cfg.host if self.cfg.host in LOOPBACK else "127.0.0.1"
+
     # ------------------------------------------------------------ clients and roles
     def _on_connect(self, client: Any) -> None:
         with self.lock:
-            role = "participant" if self.participant is None else "observer"
+            if self.access_token is not None:
+                role = "pending"  # until its bridge socket shows the access token (_on_page)
+            else:
+                role = "participant" if self.participant is None else "observer"
             if role == "participant":
                 self.participant = client.client_id
             ui = ClientUI(self, client, role)
@@ -442,7 +515,25 @@ class ThriftyApp:
     def _on_page(self, client_id: int, connected: bool) -> None:
         # the page has loaded (its camera is live now): re-apply the view and the camera
         if connected:
+            with self.lock:
+                ui = self.clients.get(client_id)
+                if ui is not None and ui.role in ("pending", "denied"):
+                    # the bridge accepted its access token: a real page of the study
+                    ui.role = "participant" if self.participant is None else "observer"
+                    if ui.role == "participant":
+                        self.participant = client_id
+                    ui.version = -1  # rebuild with the role's GUI
+                    log.info("client %s passed the access check: %s", client_id, ui.role)
             self._serving_shown = "init"
+
+    def _on_denied(self, client_id: int) -> None:
+        """The bridge refused this page: it did not show the access token."""
+        with self.lock:
+            ui = self.clients.get(client_id)
+            if ui is not None and ui.role == "pending":
+                ui.role = "denied"
+                ui.version = -1
+                log.warning("client %s refused: no or wrong access token", client_id)
 
     def _on_disconnect(self, client: Any) -> None:
         with self.lock:
@@ -534,6 +625,7 @@ class ThriftyApp:
             return
         self._serving_shown = view
         black = view[0] == "none" or (view[0] == "one" and view[1] is None)
+        idle_text = view[0] == "one" and view[1] is None  # a robot-gated condition, nobody waiting
         for i, rs in enumerate(scene.robots):
             if view[0] == "all":
                 vis = i < view[1]
@@ -543,7 +635,7 @@ class ThriftyApp:
                 vis = False
             rs.root_frame.visible = vis
             rs.label.visible = vis
-        self._set_black(black)
+        self._set_black(black, idle_text)
         focus = view[1] if view[0] == "one" else (view[2] if view[0] == "all" else None)
         with self.lock:
             uis = list(self.clients.values())
@@ -554,10 +646,11 @@ class ThriftyApp:
                 except Exception:  # noqa: BLE001
                     pass
 
-    def _set_black(self, black: bool) -> None:
-        if self._black == black:
+    def _set_black(self, black: bool, idle_text: bool = True) -> None:
+        if self._black == black and self._idle_text == (black and idle_text):
             return
         self._black = black
+        self._idle_text = black and idle_text
         srv = self.server.scene
         if black:
             srv.set_background_image(np.zeros((8, 8, 3), dtype=np.uint8), format="png")
@@ -566,12 +659,68 @@ class ThriftyApp:
         floor = getattr(self.scene, "floor", None)
         if floor is not None:
             floor.visible = not black
-        if black:
-            self._idle_label = srv.add_label("/idle_message", "No robot currently needs help",
-                                             position=(0.0, 0.0, 1.0), anchor="center", font_screen_scale=2.0)
-        elif getattr(self, "_idle_label", None) is not None:
+        if getattr(self, "_idle_label", None) is not None:
             self._idle_label.remove()
             self._idle_label = None
+        if self._idle_text:
+            self._idle_label = srv.add_label("/idle_message", "No robot currently needs help",
+                                             position=(0.0, 0.0, 1.0), anchor="center", font_screen_scale=2.0)
+
+    # ------------------------------------------------------------ debug endpoint
+    def debug_state(self) -> dict[str, Any]:
+        """What ``GET /debug/state`` returns (``serve --debug-endpoint``; docs/RELIABILITY.md).
+
+        The robot states a scripted supervisor needs (each robot's observation, mode, queue
+        place, whether a command runs), the activity, the fleet counters, the app's UI-loop
+        counters and the process's RSS. Read-only; called on a worker thread of the bridge.
+        """
+        ctrl = self.controller
+        a = ctrl.activity if ctrl is not None else None
+        with self.lock:
+            roles = {str(cid): ui.role for cid, ui in self.clients.items()}
+        pcfg = self.prepared.config if self.prepared is not None else self.cfg.prepare
+        out: dict[str, Any] = {
+            "version": 1, "pid": os.getpid(), "t_mono": time.monotonic(), "t_wall": time.time(),
+            "ready": self.ready.is_set(), "message": self.message,
+            "controller_message": getattr(ctrl, "message", "") or "",
+            "participant_id": getattr(ctrl, "pid", None),
+            "participant_client": self.participant, "clients": roles,
+            "task": {"name": pcfg.task, "action_scale": float(pcfg.action_scale)},
+            "stats": dict(self.stats), "rss_kb": _rss_kb(),
+            "bridge": dict(vars(self.bridge.stats)) if self.bridge is not None else None,
+            "activity": None, "condition": None,
+        }
+        if a is not None:
+            out["activity"] = {"kind": a.kind, "title": a.title, "instructions": a.instructions,
+                               "version": a.version, "step_index": a.step_index,
+                               "has_game": a.game is not None}
+        cond = a.condition if a is not None else None
+        if cond is not None:
+            fleet = cond.fleet
+            with cond.driver.lock:
+                robots = [{"robot": r.id, "mode": r.mode.value, "busy": bool(r.busy),
+                           "pending": len(r.pending), "queue_position": fleet.queue.position(r.id),
+                           "t": int(r.t), "episode": int(r.episode), "successes": int(r.successes),
+                           "human_actions": int(r.human_actions),
+                           "obs": None if r.obs is None else np.asarray(r.obs, dtype=float).tolist()}
+                          for r in fleet.robots]
+                c = {"name": cond.name, "algorithm": cond.algorithm, "human_gated": fleet.human_gated,
+                     "fleet_step": fleet.fleet_step, "steps": fleet.steps, "finished": cond.finished,
+                     "serving": fleet.serving, "queue": fleet.queue.robots(),
+                     "counters": dict(vars(fleet.counters)), "error": cond.error, "robots": robots,
+                     "driver": {"ticks": cond.driver.stats.ticks,
+                                "control_steps": cond.driver.stats.control_steps}}
+                lat = cond.driver.stats.human_latency[-20:]
+            c["human_step_latency_ms"] = [round(1000 * (x.t_done - x.t_submit), 2) for x in lat]
+            if fleet.human_gated:
+                # what a watching person compares with their own action (app.person does the same)
+                agent = cond.controller.agent
+                for rv in robots:
+                    if rv["obs"] is not None and rv["mode"] == "autonomous":
+                        rv["policy_action"] = np.asarray(agent.evaluate(np.asarray(rv["obs"])).action,
+                                                         dtype=float).tolist()
+            out["condition"] = c
+        return _finite(out)
 
     # ------------------------------------------------------------ shutdown
     def stop(self) -> None:
@@ -592,10 +741,12 @@ class ThriftyApp:
 
     def run(self) -> int:
         self.start()
-        url = f"http://{self.cfg.host}:{self.cfg.port}"
+        url = f"http://{self.cfg.host}:{self.server.get_port()}"
+        if self.access_token is not None:
+            url += f"/?token={self.access_token}"
         print(f"thrifty-study: participant page {url}", flush=True)
         if self.study is not None or self.cfg.study is not None:
-            print(f"thrifty-study: experimenter page http://{self.cfg.host}:{self.cfg.experimenter_port}",
+            print(f"thrifty-study: experimenter page http://{self.experimenter_host}:{self.cfg.experimenter_port}",
                   flush=True)
         try:
             while not self.stopping.is_set():

@@ -252,8 +252,12 @@ class SessionController(_Base):
                          "Play Concentration. When you hear the chime, help the robot shown with the keys.")
                 self._set(Activity("condition", title, instr, game=game, condition=cond, step_index=step.index))
             elif step.kind == "tlx":
-                self._set(Activity("tlx", "Questionnaire", "Rate each part you did.", tlx=dict(p, rates=p["rates"]),
-                                   step_index=step.index))
+                # participants know the conditions as "Part 1..4", not by algorithm name
+                parts = {s.condition: f"Part {s.position}" for s in self.study.steps(self.pid)
+                         if s.kind == "condition"}
+                labels = {c: parts.get(c, c) for c in p["rates"]}
+                self._set(Activity("tlx", "Questionnaire", "Rate each part you did.",
+                                   tlx=dict(p, rates=p["rates"], labels=labels), step_index=step.index))
             else:  # pragma: no cover - the protocol has no other kinds
                 raise ThriftyError(f"unknown step kind {step.kind!r}")
         self._changed()
