@@ -83,6 +83,7 @@ class RealtimeDriver:
         self._keep_latency = keep_latency
         self.on_error = on_error
         self._last_tick_at = -1e18
+        self._idle_tick = False
         self.lock = threading.RLock()  # held while the fleet changes (readers may take it)
 
     # ------------------------------------------------------------------ control
@@ -147,7 +148,11 @@ class RealtimeDriver:
                     if not self._stop.is_set() and self.fleet.ready_for_tick() and self._time_to_tick() == 0:
                         self._last_tick_at = time.monotonic()
                         self.stats.ticks += 1
-                        self._dispatch(self.fleet.tick())
+                        cmds = self.fleet.tick()
+                        # a fleet step in which no robot computes (all waiting or held) lasts one
+                        # env step of real time even unpaced, so a person can act in it
+                        self._idle_tick = not any(isinstance(c, Step) for c in cmds)
+                        self._dispatch(cmds)
         except BaseException as exc:  # a worker died or the fleet raised: stop cleanly, tell the UI
             msg = f"{type(exc).__name__}: {exc}"
             log.exception("fleet driver stopped")
@@ -169,7 +174,8 @@ class RealtimeDriver:
             return None if self._inflight else 0.0
         if not self.fleet.ready_for_tick():
             return None if self._inflight else 0.05
-        return max(0.0, self._last_tick_at + self.tick_period - time.monotonic())
+        period = self.tick_period if self.tick_period > 0 or not self._idle_tick else self.env_step_seconds
+        return max(0.0, self._last_tick_at + period - time.monotonic())
 
     def _drain_inbox(self) -> None:
         while True:
