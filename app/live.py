@@ -55,7 +55,8 @@ class Snapshot:
     error: str | None = None
 
 
-def _retrain(agent_bytes: bytes, obs: np.ndarray, act: np.ndarray, threads: int) -> bytes:
+def _retrain(agent_bytes: bytes, obs: np.ndarray, act: np.ndarray, threads: int,
+             steps: int | None = None) -> bytes:
     """Background process: refit the policy (and classifier) on D_h; return the new agent."""
     try:
         os.nice(5)
@@ -67,9 +68,9 @@ def _retrain(agent_bytes: bytes, obs: np.ndarray, act: np.ndarray, threads: int)
     from thrifty_core.learning.agent import Agent
 
     agent = Agent.from_bytes(agent_bytes)
-    agent.fit_policy(obs, act)
+    agent.fit_policy(obs, act, steps=steps)
     if agent.classifier is not None:
-        agent.fit_classifier(obs, act)
+        agent.fit_classifier(obs, act, steps=steps)
     return agent.to_bytes()
 
 
@@ -77,11 +78,13 @@ class OnlineLearner:
     """Retrain pi_r on D_h (offline demos + this condition's human labels) in a background
     process after episodes with new labels; the new agent is swapped in atomically."""
 
-    def __init__(self, base_obs: np.ndarray, base_act: np.ndarray, min_new_labels: int = 10) -> None:
+    def __init__(self, base_obs: np.ndarray, base_act: np.ndarray, min_new_labels: int = 10,
+                 policy_steps: int | None = None) -> None:
         self.obs = [np.asarray(base_obs)]
         self.act = [np.asarray(base_act)]
         self.new_labels = 0
         self.min_new_labels = min_new_labels
+        self.policy_steps = policy_steps
         self._pool: ProcessPoolExecutor | None = None
         self._future: Future | None = None
         self.swaps = 0
@@ -104,7 +107,7 @@ class OnlineLearner:
             self._pool = ProcessPoolExecutor(max_workers=1, mp_context=get_context("spawn"))
         obs, act = np.concatenate(self.obs), np.concatenate(self.act)
         self.new_labels = 0
-        self._future = self._pool.submit(_retrain, agent.to_bytes(), obs, act, 1)
+        self._future = self._pool.submit(_retrain, agent.to_bytes(), obs, act, 1, self.policy_steps)
         return True
 
     def poll(self):
