@@ -250,3 +250,29 @@ def test_reset_commands_carry_seeds_from_the_injected_function():
     fleet = Fleet(2, ScriptedController(), Emitter(ListSink(), clock), seeds=lambda r, e: 100 * r + e)
     cmds = fleet.start()
     assert [c.seed for c in cmds if isinstance(c, Reset)] == [0, 100]
+
+
+def test_deferred_events_keep_order_and_are_written_on_exit():
+    sink = ListSink()
+    em = Emitter(sink, FakeClock())
+    seen = []
+    em.add_listener(lambda ev: seen.append(ev.type))
+    with em.deferred():
+        em("note", text="a")
+        with em.deferred():  # nested: written by the outermost block
+            em("note", text="b")
+        assert sink.events == [] and seen == []
+    assert [e.data["text"] for e in sink.events] == ["a", "b"] and seen == ["note", "note"]
+    em("note", text="c")  # not deferred: written at once
+    assert len(sink.events) == 3
+
+
+def test_deferred_write_errors_propagate():
+    class Broken:
+        def emit(self, ev):
+            raise OSError("disk full")
+
+    em = Emitter(Broken(), FakeClock())
+    with pytest.raises(OSError, match="disk full"):
+        with em.deferred():
+            em("note", text="x")

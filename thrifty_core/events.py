@@ -129,12 +129,20 @@ class FanoutSink:
 
 
 class Emitter:
-    """Stamps events with both clocks and sends them to a sink."""
+    """Stamps events with both clocks and sends them to a sink.
+
+    :meth:`deferred` holds events (already stamped) until the block ends, then writes them in
+    order: the realtime driver starts a robot's step first and commits its events right after,
+    so a slow disk never delays a key press's motion. Nothing is dropped: if writing fails, the
+    error propagates as it would without deferral.
+    """
 
     def __init__(self, sink: EventSink, clock: Clock | None = None) -> None:
         self.sink = sink
         self.clock = clock or SystemClock()
         self._listeners: list[Callable[[Event], None]] = []
+        self._held: list[Event] | None = None
+        self._hold_lock = threading.RLock()
 
     def __call__(
         self,
@@ -156,10 +164,41 @@ class Emitter:
             data=data,
             arrays=dict(arrays or {}),
         )
+        with self._hold_lock:
+            if self._held is not None:
+                self._held.append(ev)
+                return ev
+        self._write(ev)
+        return ev
+
+    def _write(self, ev: Event) -> None:
         self.sink.emit(ev)
         for listener in self._listeners:
             listener(ev)
-        return ev
+
+    def deferred(self):
+        """Context manager: events emitted inside are written when it exits (in order)."""
+        emitter = self
+
+        class _Deferred:
+            def __enter__(self_inner):
+                emitter._hold_lock.acquire()
+                self_inner.outer = emitter._held
+                if emitter._held is None:
+                    emitter._held = []
+                return emitter
+
+            def __exit__(self_inner, *exc):
+                try:
+                    if self_inner.outer is None:
+                        held, emitter._held = emitter._held, None
+                        for ev in held or []:
+                            emitter._write(ev)
+                finally:
+                    emitter._hold_lock.release()
+                return False
+
+        return _Deferred()
 
     def add_listener(self, fn: Callable[[Event], None]) -> None:
         """Call ``fn`` after each event is durably emitted (live counters, UI)."""

@@ -142,7 +142,8 @@ class RealtimeDriver:
                 if self._wake_r in ready:
                     while self._wake_r.poll():
                         self._wake_r.recv_bytes()
-                with self.lock:
+                with self.fleet.emit.deferred(), self.lock:
+                    # commands go out first; their events are committed after the lock is released
                     self._drain_inbox()
                     self._collect()
                     if not self._stop.is_set() and self.fleet.ready_for_tick() and self._time_to_tick() == 0:
