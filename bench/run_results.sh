@@ -4,6 +4,8 @@
 # Demos are collected once (45 key-press supervisor demos; BC uses all 45, the others the first
 # 30), then each run is `thrifty-study experiment` (resumable: re-run this script after a crash).
 set -euo pipefail
+# one BLAS/OpenMP thread per run: several runs share 2 cores
+export OMP_NUM_THREADS=1 OPENBLAS_NUM_THREADS=1 MKL_NUM_THREADS=1
 cd "$(dirname "$0")/.."
 TASK="${1:-peg}"
 SEED="${2:-0}"

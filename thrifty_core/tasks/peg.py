@@ -16,8 +16,9 @@ robot0_eef_pos / robot0_eef_quat        3+4  end-effector pose
 robot0_gripper_qpos / _qvel             6+6  gripper joints
 ====================================  =====  ==============================
 
-Horizon 175 env steps; success is robosuite's check (nut around the round peg, low, released:
-the gripper more than ~0.07 m away).
+Horizon 175 env steps; success is robosuite's check: the nut's centre within 3 cm of the round
+peg in x and y, low on it, and the gripper more than ~4 cm from the nut's centre (holding the
+handle, 6 cm out, already counts).
 """
 
 from __future__ import annotations
