@@ -147,23 +147,25 @@ def _worker_main(conn, task_name: str, options: dict[str, Any], shm_name: str | 
                     state = task.get_state()
                     gen = task.step_substeps(action)
                     t_first = None
-                    next_at = time.monotonic()
+                    t0 = time.monotonic()
+                    done_steps = 0  # control steps computed so far
+                    n_control = 1 + task.spec.settle_steps
                     while True:
+                        if period > 0 and 0 < done_steps < n_control:
+                            # control step k starts at t0 + k * period (real time); no wait
+                            # after the last one: the driver paces the next env step
+                            delay = t0 + done_steps * period - time.monotonic()
+                            if delay > 0:
+                                time.sleep(delay)
                         try:
                             next(gen)
                         except StopIteration as stop:
                             obs, success, done, info = stop.value
                             break
+                        done_steps += 1
                         publish()
                         if t_first is None:
                             t_first = time.monotonic()
-                        if period > 0:
-                            next_at += period
-                            delay = next_at - time.monotonic()
-                            if delay > 0:
-                                time.sleep(delay)
-                            else:
-                                next_at = time.monotonic()
                     publish()
                     info = dict(info)
                     info["t_recv"] = t_recv
