@@ -309,6 +309,8 @@ class Experiment:
     """Override the Q-function's gradient steps (quick runs)."""
     demos_file: Path | None = None
     """Reuse demos from an HDF5 file (thrifty-study demos) instead of collecting them."""
+    horizon: int | None = None
+    """Episode horizon (default: the task's 175); smaller only for quick smoke runs."""
 
     def run(self) -> int:
         from thrifty_core.experiment import Experiment as Run, ExperimentConfig
@@ -319,6 +321,7 @@ class Experiment:
             supervisor_mode=self.supervisor_mode, q_rollouts=self.q_rollouts,
             eval_episodes=self.eval_episodes, alpha_h=self.alpha_h, policy_steps=self.policy_steps,
             q_steps=self.q_steps, demos_file=str(self.demos_file) if self.demos_file else None,
+            horizon=self.horizon,
         )
         bars: dict[str, object] = {}
 

@@ -83,7 +83,7 @@ def page(app):
 
     with sync_playwright() as p:
         browser = p.chromium.launch(executable_path=CHROMIUM, args=ARGS)
-        pg = browser.new_page(viewport={"width": 1400, "height": 850})
+        pg = browser.new_page(viewport={"width": 1280, "height": 760})
         pg.goto(f"http://127.0.0.1:{app.cfg.port}")
         pg.wait_for_selector("[data-testid=teleop-banner]", timeout=60_000)
         wait_for(lambda: app.participant is not None and app.bridge.page(app.participant)

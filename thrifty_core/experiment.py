@@ -66,6 +66,7 @@ class ExperimentConfig:
     policy_steps: int | None = None  # override the 5 x 500 ensemble steps (quick runs)
     q_steps: int | None = None  # override Q gradient steps (quick runs)
     demos_file: str | None = None  # reuse demos from an HDF5 file instead of collecting
+    horizon: int | None = None  # None: the task's (175); smaller only for quick tests
 
     def validate(self) -> None:
         from thrifty_core.learning.gating import get_algorithm
@@ -216,9 +217,11 @@ class Experiment:
                 old = json.loads(cfg_path.read_text())
             except json.JSONDecodeError:
                 raise ThriftyError(f"{cfg_path} is corrupt; remove {self.out} to start over") from None
-            if old != asdict(self.config):
-                diff = sorted(k for k in old.keys() | asdict(self.config).keys()
-                              if old.get(k) != asdict(self.config).get(k))
+            new = asdict(self.config)
+            # fields added after a run started take their defaults when it is resumed
+            old = {**asdict(ExperimentConfig(algo=self.config.algo)), **old}
+            if old != new:
+                diff = sorted(k for k in old.keys() | new.keys() if old.get(k) != new.get(k))
                 raise ThriftyError(f"{self.out} holds a run with a different configuration "
                                    f"({', '.join(diff)}); use another --out or the same flags to resume")
             return (self.out / "state.json").exists()
@@ -255,6 +258,9 @@ class Experiment:
         with np.load(self.out / "data" / "D_r.npz", allow_pickle=False) as z:
             self.dr = {k: z[k] for k in z.files}
 
+    def _task_options(self) -> dict[str, Any]:
+        return {} if self.config.horizon is None else {"horizon": int(self.config.horizon)}
+
     # ------------------------------------------------------------------ phases
     def _demos(self) -> list:
         """The offline demo episodes (collected with the supervisor, or read from a file)."""
@@ -269,6 +275,7 @@ class Experiment:
         else:
             eps, stats, task = collect_demos(
                 c.task, c.n_demos, mode=c.demo_mode, seed=SEED_DEMOS + 1000 * c.seed,
+                task_options=self._task_options(),
                 progress=lambda ok, tried, n: self.progress("demos", ok, c.n_demos))
             task.close()
         return eps
@@ -384,7 +391,7 @@ class Experiment:
     def run(self) -> dict[str, Any]:
         resuming = self._check_out()
         c = self.config
-        self.task = make_task(c.task)
+        self.task = make_task(c.task, **self._task_options())
         try:
             if resuming:
                 self._load()

@@ -1,0 +1,88 @@
+"""Algorithm 1 headless: metrics from episodes, a tiny real run, and resuming an interrupted run."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from thrifty_core.errors import ThriftyError
+from thrifty_core.experiment import Experiment, ExperimentConfig, RunState, summarize
+from thrifty_core.tables import aggregate, csv_text, markdown
+
+
+def ep(success, human, robot, ints):
+    return {"iteration": 1, "episode": 0, "seed": 0, "success": success, "steps": human + robot,
+            "human_actions": human, "robot_actions": robot, "interventions": ints}
+
+
+def test_summary_is_computed_as_in_the_appendix_tables():
+    st = RunState(iteration=5, env_steps=10_000, offline_human_actions=2687, auto_success=52,
+                  auto_episodes=100, robot_mode_steps=6000, phase="complete",
+                  episodes=[ep(True, 30, 40, 1), ep(True, 50, 20, 3), ep(False, 10, 165, 2)])
+    s = summarize(ExperimentConfig(algo="thrifty"), st)
+    # per successful trajectory, mean and population std
+    assert s["ints_mean"] == 2.0 and s["ints_std"] == 1.0
+    assert s["acts_h_mean"] == 40.0 and s["acts_h_std"] == 10.0
+    assert s["acts_r_mean"] == 30.0
+    # totals over all trajectories; T Acts (H) includes the offline demos
+    assert s["t_ints"] == 6 and s["t_acts_h"] == 2687 + 90 and s["t_acts_r"] == 225
+    assert (s["train_success"], s["train_episodes"]) == (2, 3)
+    assert s["switch_rate"] == pytest.approx(6 / 6000)
+    rows = aggregate([s, dict(s, seed=1, auto_success=48)])
+    assert rows[0]["seeds"] == 2 and rows[0]["auto_success"] == 100 and rows[0]["auto_episodes"] == 200
+    md = markdown(rows)
+    assert "| Ours: ThriftyDAgger | 2.00 ± 1.00 | 40.0 ± 10.0 | 30.0 ±" in md and "100/200" in md
+    assert csv_text(rows).splitlines()[0].startswith("algo,task,seeds,ints_mean")
+
+
+def test_bad_configs_are_refused():
+    with pytest.raises(ThriftyError, match="unknown algorithm"):
+        ExperimentConfig(algo="thrify").validate()
+    with pytest.raises(ThriftyError, match="alpha-h"):
+        ExperimentConfig(algo="thrifty", alpha_h=2).validate()
+
+
+def test_a_tiny_run_interrupted_and_resumed(tmp_path, monkeypatch):
+    from thrifty_core.demos import write_demos
+
+    demos = tmp_path / "demos.hdf5"
+    write_demos(demos, "peg", 2, mode="continuous")
+    cfg = ExperimentConfig(algo="thrifty", online_steps=50, iteration_steps=25, demos=2, eval_episodes=2,
+                           q_rollouts=1, policy_steps=20, q_steps=20, demos_file=str(demos), horizon=30)
+    out = tmp_path / "run"
+    calls = {"n": 0}
+    real = Experiment._iteration
+
+    def crash_on_second(self):
+        calls["n"] += 1
+        if calls["n"] == 2:
+            raise KeyboardInterrupt("power cut")
+        return real(self)
+
+    monkeypatch.setattr(Experiment, "_iteration", crash_on_second)
+    with pytest.raises(KeyboardInterrupt):
+        Experiment(cfg, out, log=lambda m: None).run()
+    state = json.loads((out / "state.json").read_text())
+    assert state["iteration"] == 1 and state["phase"] == "online"
+    first_episodes = len(state["episodes"])
+    assert (out / "checkpoints" / "iter_1").is_dir() and (out / "steps" / "iter_1.csv").exists()
+    # a different configuration is refused, the same one resumes
+    with pytest.raises(ThriftyError, match="different configuration"):
+        Experiment(ExperimentConfig(**{**cfg.__dict__, "online_steps": 60}), out).run()
+    monkeypatch.setattr(Experiment, "_iteration", real)
+    logs = []
+    summary = Experiment(cfg, out, log=logs.append).run()
+    assert any("resuming" in m for m in logs)
+    assert summary["iterations"] == 2 and summary["online_steps"] >= 50
+    assert summary["auto_episodes"] == 2 and summary["phase"] == "complete"
+    state = json.loads((out / "state.json").read_text())
+    eps = state["episodes"]
+    assert len(eps) > first_episodes
+    assert [e["episode"] for e in eps] == list(range(len(eps)))  # no episode counted twice
+    assert summary["t_acts_h"] == summary["t_acts_h_offline"] + sum(e["human_actions"] for e in eps)
+    steps_log = (out / "steps" / "iter_2.csv").read_text().splitlines()
+    assert steps_log[0].startswith("iteration,episode,t,mode") and len(steps_log) > 1
+    with np.load(out / "data" / "D_h.npz") as z:
+        assert len(z["obs"]) == summary["t_acts_h"]  # every human label is in D_h
