@@ -30,13 +30,13 @@ URL's ``?token=`` (``location.search``). A refused page with a valid page token 
 ``on_denied(client_id)`` so the app can tell that page "access denied".
 
 Debug endpoint (``debug_state``, the app's ``serve --debug-endpoint``): ``GET
-/debug/state?token=T`` returns ``debug_state()`` as JSON when ``T`` is a live page token or the
-access token; 403 otherwise; 404 when the endpoint is off (the default). It exists for
-``thrifty-study bot`` (docs/RELIABILITY.md).
+/debug/state?token=T`` returns ``debug_state()`` as JSON when ``T`` is the access token (or,
+with no access token, a live page token); 403 otherwise; 404 when the endpoint is off (the
+default). It exists for ``thrifty-study bot`` (docs/RELIABILITY.md).
 
 Callbacks (``on_key``, ``on_page``, ``on_denied``) run on the bridge's event-loop thread: keep
-them short and thread-safe (put the event on a queue). The bridge never lets a page crash it: every
-frame is size-limited (``max_message_bytes``), rate-limited per page (token bucket), and
+them short and thread-safe (put the event on a queue). The bridge never lets a page crash it:
+every frame is size-limited (``max_message_bytes``), rate-limited per page (token bucket), and
 validated; a page that keeps sending junk is disconnected.
 """
 
@@ -235,7 +235,7 @@ class KeyBridge:
         access_token: if set, page sockets must also carry ``access=<token>`` (see the module
             docstring); ``on_denied(client_id)`` hears about pages refused for lacking it.
         debug_state: if set, ``GET /debug/state?token=...`` serves ``debug_state()`` as JSON
-            (called on a worker thread; page token or access token required).
+            (called on a worker thread; the access token, or without one a page token, required).
     """
 
     def __init__(
@@ -663,12 +663,14 @@ class KeyBridge:
             values[0].encode("utf-8", "replace"), tok.encode("utf-8"))
 
     def _debug_token_ok(self, values: list[str]) -> bool:
+        """The access token when there is one (a page token is issued to every page, also to
+        pages that were refused for lacking it); otherwise a live page token."""
         if len(values) != 1:
             return False
+        if self.access_token is not None:
+            return self._access_ok(values)
         with self._lock:
-            if values[0] in self._tokens:
-                return True
-        return self.access_token is not None and self._access_ok(values)
+            return values[0] in self._tokens
 
     async def _debug_response(self, connection: Any, tokens: list[str]) -> Any:
         from websockets.datastructures import Headers

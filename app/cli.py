@@ -14,6 +14,7 @@ from typing import Annotated, Literal, Union
 
 import tyro
 
+from app.bot import Bot  # light (numpy); Playwright is imported when the bot runs
 from thrifty_core.errors import ThriftyError
 
 TaskName = Literal["peg", "stack"]
@@ -380,6 +381,7 @@ Command = Union[
     Annotated[Export, tyro.conf.subcommand("export")],
     Annotated[Report, tyro.conf.subcommand("report")],
     Annotated[Simulate, tyro.conf.subcommand("simulate")],
+    Annotated[Bot, tyro.conf.subcommand("bot")],
 ]
 
 

@@ -205,12 +205,22 @@ class LiveCondition:
 
     @property
     def finished(self) -> bool:
-        return self.fleet.finished and not self.driver.running
+        # a driver error (e.g. the study store failed) ends the condition even when the fleet
+        # could not record its end
+        return (self.fleet.finished or self.error is not None) and not self.driver.running
 
     def wait(self, timeout: float | None = None) -> bool:
         return self.driver.wait(timeout)
 
     def _error(self, msg: str) -> None:
+        # the driver stopped with commands still running in the workers: wait for their replies
+        # so the shared workers are free (not "busy") for the next condition
+        for r in self.robots:
+            if r.busy:
+                try:
+                    r.wait(15)
+                except Exception:  # noqa: BLE001 - a dead worker: the next condition reports it
+                    log.warning("worker did not answer after the driver stopped", exc_info=True)
         self.error = msg
         if self._on_error is not None:
             self._on_error(msg)

@@ -17,6 +17,8 @@ from typing import Any, Callable
 
 import numpy as np
 
+from study.concentration import memory_pick
+
 log = logging.getLogger(__name__)
 
 
@@ -51,22 +53,7 @@ class CardMemory:
         if not down:
             return None
         first = game.first
-        if first is not None:
-            face = game.faces[first]
-            match = [i for i, f in self.known.items() if f == face and i != first and i in down]
-            if match:
-                return match[0]
-            unknown = [i for i in down if i not in self.known]
-            return int(self.rng.choice(unknown or down))
-        by_face: dict[str, list[int]] = {}
-        for i, f in self.known.items():
-            if i in down:
-                by_face.setdefault(f, []).append(i)
-        for idx in by_face.values():
-            if len(idx) >= 2:
-                return idx[0]
-        unknown = [i for i in down if i not in self.known]
-        return int(self.rng.choice(unknown or down))
+        return memory_pick(self.known, down, game.faces[first] if first is not None else None, self.rng)
 
     def saw(self, card: int, face: str | None) -> None:
         if face is not None and self.rng.random() < self.memory:

@@ -31,6 +31,7 @@ import os
 import secrets
 import threading
 import time
+import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 from types import SimpleNamespace
@@ -144,7 +145,12 @@ class ClientUI:
     def clear(self) -> None:
         for h in self.handles:
             try:
-                h.remove()
+                with warnings.catch_warnings():  # "already removed": the client went first
+                    warnings.simplefilter("ignore", UserWarning)
+                    if hasattr(h, "remove"):
+                        h.remove()
+                    else:
+                        h.close()  # a modal
             except Exception:  # noqa: BLE001 - already gone with the client
                 pass
         self.handles = []
@@ -176,7 +182,8 @@ class ClientUI:
             names = list(DEMO_ALGORITHMS)
             current = next((k for k, v in DEMO_ALGORITHMS.items() if v == self.app.controller.algorithm), names[0])
             dd = self._add(gui.add_dropdown("Algorithm", names, initial_value=current, order=1))
-            dd.on_update(lambda ev: self.app.switch_algorithm(DEMO_ALGORITHMS[ev.target.value]))
+            dd.on_update(lambda ev: ev.target.value in DEMO_ALGORITHMS
+                         and self.app.switch_algorithm(DEMO_ALGORITHMS[ev.target.value]))
             self.demo_dropdown = dd
             auto = self._add(gui.add_checkbox("Auto-answer help requests", self.app.auto_answer, order=2,
                                               hint="A scripted supervisor answers for you"))
@@ -243,11 +250,14 @@ class ClientUI:
 
         def on_submit(_ev: Any) -> None:
             answers: dict[str, dict[str, int]] = {}
-            for (cond, scale), s in sliders.items():
-                answers.setdefault(cond, {})[scale] = int(round(float(s.value)))
             try:
+                for (cond, scale), s in sliders.items():
+                    v = float(s.value)
+                    if not np.isfinite(v):
+                        raise ThriftyError(f"{scale.replace('_', ' ')}: not a number; move its slider")
+                    answers.setdefault(cond, {})[scale] = int(round(v))
                 self.app.submit_tlx(self.client.client_id, answers)
-            except ThriftyError as exc:
+            except (ThriftyError, ValueError, TypeError, OverflowError) as exc:
                 error.content = f"⚠️ {exc}"
 
         submit.on_click(on_submit)
@@ -357,8 +367,7 @@ class ThriftyApp:
             if study_task is not None:
                 pcfg = PrepareConfig(**{**pcfg.__dict__, **study_task})
             pcfg = PrepareConfig(**{**pcfg.__dict__, "algorithms": self.algorithms_needed()})
-            self._progress("simulators", 0.0, f"starting {self.cfg.robots} robot simulators")
-            robots_box: dict[str, Any] = {}
+            robots_box: dict[str, Any] = {"robots": []}
 
             def boot() -> None:
                 try:
@@ -367,9 +376,12 @@ class ThriftyApp:
                     robots_box["error"] = exc
 
             booter = threading.Thread(target=boot, daemon=True)
-            booter.start()
+            if not self.cfg.prepare_only:  # the simulators start while the policies are prepared
+                self._progress("simulators", 0.0, f"starting {self.cfg.robots} robot simulators")
+                booter.start()
             self.prepared = prepare(pcfg, self.cfg.cache or default_cache_dir(), self._progress)
-            booter.join()
+            if booter.is_alive():
+                booter.join()
             if "error" in robots_box:
                 raise robots_box["error"]
             self.robots = robots_box["robots"]
@@ -693,7 +705,7 @@ class ThriftyApp:
         if a is not None:
             out["activity"] = {"kind": a.kind, "title": a.title, "instructions": a.instructions,
                                "version": a.version, "step_index": a.step_index,
-                               "has_game": a.game is not None}
+                               "has_game": a.game is not None, "step_kind": self._step_kind(ctrl, a)}
         cond = a.condition if a is not None else None
         if cond is not None:
             fleet = cond.fleet
@@ -702,6 +714,7 @@ class ThriftyApp:
                            "pending": len(r.pending), "queue_position": fleet.queue.position(r.id),
                            "t": int(r.t), "episode": int(r.episode), "successes": int(r.successes),
                            "human_actions": int(r.human_actions),
+                           "served_at": r.request.served_at if r.request is not None else None,
                            "obs": None if r.obs is None else np.asarray(r.obs, dtype=float).tolist()}
                           for r in fleet.robots]
                 c = {"name": cond.name, "algorithm": cond.algorithm, "human_gated": fleet.human_gated,
@@ -716,11 +729,22 @@ class ThriftyApp:
                 # what a watching person compares with their own action (app.person does the same)
                 agent = cond.controller.agent
                 for rv in robots:
-                    if rv["obs"] is not None and rv["mode"] == "autonomous":
+                    if rv["obs"] is not None and rv["mode"] in ("autonomous", "human"):
                         rv["policy_action"] = np.asarray(agent.evaluate(np.asarray(rv["obs"])).action,
                                                          dtype=float).tolist()
             out["condition"] = c
         return _finite(out)
+
+    def _step_kind(self, ctrl: Any, a: Activity) -> str | None:
+        """The protocol step kind of the activity (cached per activity version)."""
+        if not isinstance(ctrl, SessionController) or a.step_index is None:
+            return None
+        key = (id(ctrl), a.version)
+        cached = getattr(self, "_step_kind_cache", None)
+        if cached is None or cached[0] != key:
+            step = ctrl.study.current_step(ctrl.pid)
+            cached = self._step_kind_cache = (key, step.kind if step is not None else None)
+        return cached[1]
 
     # ------------------------------------------------------------ shutdown
     def stop(self) -> None:
@@ -745,7 +769,7 @@ class ThriftyApp:
         if self.access_token is not None:
             url += f"/?token={self.access_token}"
         print(f"thrifty-study: participant page {url}", flush=True)
-        if self.study is not None or self.cfg.study is not None:
+        if (self.study is not None or self.cfg.study is not None) and not self.cfg.prepare_only:
             print(f"thrifty-study: experimenter page http://{self.experimenter_host}:{self.cfg.experimenter_port}",
                   flush=True)
         try:

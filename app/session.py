@@ -277,7 +277,7 @@ class SessionController(_Base):
                     cond.stop("practice episode done")
                 if cond.finished:
                     if cond.error:
-                        self._abort(f"error: {cond.error}")
+                        self._abort(f"error: {cond.error}", problem=cond.error)
                     else:
                         self._complete("condition finished")
 
@@ -290,15 +290,23 @@ class SessionController(_Base):
             log.warning("could not complete the step: %s", exc)
         self._after_step()
 
-    def _abort(self, reason: str) -> None:
+    def _abort(self, reason: str, problem: str | None = None) -> None:
         self.recorder = None
         try:
             self.study.abort(self.pid, reason)
-        except ThriftyError as exc:
+        except ThriftyError as exc:  # e.g. the store still fails: the experimenter aborts later
             self.message = str(exc)
-        self._after_step()
+            log.warning("could not abort the step: %s", exc)
+        self._after_step(problem)
 
-    def _after_step(self) -> None:
+    def _after_step(self, problem: str | None = None) -> None:
+        if problem is not None:
+            # the part stopped because something failed (the study store, a simulator): say so
+            what = problem.split(": ", 1)[1] if problem.startswith(("StoreError: ", "WorkerError: ")) else problem
+            self._set(Activity("waiting", "This part was stopped",
+                               f"⚠️ A problem stopped this part: {what}\n\nPlease tell the experimenter."))
+            self._changed()
+            return
         if self.study.progress(self.pid).state == "finished":
             self._set(Activity("done", "Thank you!", "The session is complete. Thank you for taking part."))
         else:

@@ -140,3 +140,27 @@ class Concentration:
             self._new_game()
             return True
         return False
+
+
+def memory_pick(known: dict[int, str], down: list[int], first_face: str | None,
+                rng: np.random.Generator) -> int:
+    """The card a player with a memory flips next (the simulated participants and the bot).
+
+    ``known``: card index -> face the player remembers; ``down``: face-down cards (not empty);
+    ``first_face``: the face of the move's first card if it is up, else None. With a first card
+    up, flip its remembered partner; otherwise flip one of a remembered pair; else an unknown
+    card (any card when all are known)."""
+    if first_face is not None:
+        partner = [i for i, f in known.items() if f == first_face and i in down]
+        if partner:
+            return partner[0]
+    else:
+        by_face: dict[str, list[int]] = {}
+        for i, f in known.items():
+            if i in down:
+                by_face.setdefault(f, []).append(i)
+        for idx in by_face.values():
+            if len(idx) >= 2:
+                return idx[0]
+    unknown = [i for i in down if i not in known]
+    return int(rng.choice(unknown or down))

@@ -9,12 +9,13 @@ step: the request -> serve -> key -> cede cycle then happens on cue, with the re
 from __future__ import annotations
 
 import shutil
-import socket
 import time
 from pathlib import Path
 
 import numpy as np
 import pytest
+
+from waiting import free_port, wait_for  # noqa: E402
 
 from app.ui import MODE_COLOR
 
@@ -36,20 +37,6 @@ def shot(page, name: str) -> None:
         page.screenshot(path=str(Path(folder) / f"{name}.png"))
 
 
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def wait_for(cond, timeout=30.0, what="condition"):
-    t0 = time.monotonic()
-    while time.monotonic() - t0 < timeout:
-        v = cond()
-        if v:
-            return v
-        time.sleep(0.1)
-    raise AssertionError(f"timed out waiting for {what}")
 
 
 @pytest.fixture(scope="module")

@@ -96,3 +96,15 @@ def test_a_finished_game_is_replaced_by_a_new_shuffle():
     assert g.faces != first_deal
     assert g.stats.total_pairs == 6 and g.stats.games_finished == 1
     assert not g.new_game_if_finished()
+
+
+def test_memory_pick_uses_what_it_remembers():
+    from study.concentration import memory_pick
+
+    rng = np.random.default_rng(0)
+    known = {0: "a", 3: "b", 5: "a", 7: "c"}
+    assert memory_pick(known, [3, 4, 5, 6], "b", rng) == 3  # the first card's remembered partner
+    assert memory_pick(known, [0, 2, 5, 7], None, rng) == 0  # a remembered pair, first card of a move
+    picks = {memory_pick(known, [2, 4, 7], "z", rng) for _ in range(50)}
+    assert picks == {2, 4}  # nothing remembered fits: only unknown cards
+    assert memory_pick({1: "a"}, [1], None, rng) == 1  # all known: any card

@@ -86,3 +86,17 @@ def test_a_tiny_run_interrupted_and_resumed(tmp_path, monkeypatch):
     assert steps_log[0].startswith("iteration,episode,t,mode") and len(steps_log) > 1
     with np.load(out / "data" / "D_h.npz") as z:
         assert len(z["obs"]) == summary["t_acts_h"]  # every human label is in D_h
+
+
+def test_a_second_process_on_the_same_run_folder_is_refused(tmp_path):
+    cfg = ExperimentConfig(algo="bc", online_steps=50, iteration_steps=25, demos=2, eval_episodes=2)
+    out = tmp_path / "run"
+    first = Experiment(cfg, out, log=lambda m: None)
+    first._check_out()
+    first._lock()  # as if the first process were mid-run
+    try:
+        with pytest.raises(ThriftyError, match="another process is running"):
+            Experiment(cfg, out, log=lambda m: None).run()
+    finally:
+        first._unlock()
+    assert sorted(p.name for p in out.iterdir()) == [".lock", "config.json"]  # nothing else written

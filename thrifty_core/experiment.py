@@ -390,6 +390,7 @@ class Experiment:
     # ------------------------------------------------------------------ run
     def run(self) -> dict[str, Any]:
         resuming = self._check_out()
+        self._lock()
         c = self.config
         self.task = make_task(c.task, **self._task_options())
         try:
@@ -415,6 +416,26 @@ class Experiment:
             return summary
         finally:
             self.task.close()
+            self._unlock()
+
+    def _lock(self) -> None:
+        """One process per run folder: a second one would interleave its writes with the first's."""
+        import fcntl
+
+        self._lock_file = open(self.out / ".lock", "w")  # noqa: SIM115 - held for the whole run
+        try:
+            fcntl.flock(self._lock_file, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError:
+            self._lock_file.close()
+            self._lock_file = None
+            raise ThriftyError(f"another process is running the experiment in {self.out}; "
+                               "wait for it (or stop it) and run this command again to resume") from None
+
+    def _unlock(self) -> None:
+        f = getattr(self, "_lock_file", None)
+        if f is not None:
+            f.close()  # closing the file releases the lock
+            self._lock_file = None
 
     def _setup(self, eps) -> None:
         """Algorithm 1 lines 1-5: D_h, initial BC and thresholds, D_r and Q."""

@@ -16,6 +16,8 @@
  *  - Every teleop key down/up goes to Python as JSON over a websocket authenticated with the
  *    token: {t:"key", k, d (1 down / 0 up), r (auto-repeat), y (synthetic release), s (seq),
  *    ts (ms since epoch)}. A window blur releases held keys (y=1): browsers drop the keyup.
+ *  - The page URL's ?token= (the study's access token, `serve --token`) goes along as
+ *    &access=...; without it a server with a token refuses the socket.
  *  - Chimes: Web Audio two-tone bell. Audio is locked until the page has had a user gesture;
  *    a "click to enable sound" button is shown until then. window.__thriftyChimes counts
  *    {requested, played, blocked, completed}.
@@ -31,6 +33,14 @@
   if (!script || !script.dataset || !script.dataset.token) return;
   var token = script.dataset.token;
   var origin = script.dataset.origin || "";
+  // The study's access token (serve --token), from the page URL's ?token=...: the bridge
+  // refuses pages without it when the server has one.
+  var access = null;
+  try {
+    access = new URLSearchParams(window.location.search).get("token");
+  } catch (err) {
+    access = null;
+  }
 
   var previous = window.__thriftyBridge;
   if (previous && previous.token === token && !previous.isClosed()) return; // loader re-ran
@@ -379,6 +389,7 @@
     retryTimer = null;
     if (state.closed) return;
     var url = origin.replace(/^http/, "ws") + "/ws?token=" + encodeURIComponent(token);
+    if (access) url += "&access=" + encodeURIComponent(access);
     try {
       ws = new WebSocket(url);
     } catch (err) {
