@@ -42,6 +42,14 @@ def fmt_mean_sd(values: list[float], digits: int = 1) -> str:
     return f"{m:.{digits}f} ± {sd_s}"
 
 
+def _steps_cell(configured: int, done: list, name: str) -> str:
+    """The fleet steps the completed runs actually had (a dry run may override the config's)."""
+    ran = sorted({r.metrics.fleet_steps for r in done if r.condition == name})
+    if not ran or ran == [configured]:
+        return str(configured)
+    return f"{', '.join(map(str, ran))} (config: {configured})"
+
+
 def _table(header: list[str], rows: list[list[str]]) -> list[str]:
     out = ["| " + " | ".join(header) + " |", "|" + "|".join("---" for _ in header) + "|"]
     out += ["| " + " | ".join(r) + " |" for r in rows]
@@ -110,7 +118,7 @@ def write_report(db_path: str | Path, out_dir: str | Path, *, overwrite: bool = 
         lines += ["", "## Conditions", ""]
         lines += _table(["Condition", "Algorithm", "Gating", "Fleet steps", "Robots",
                          "Completed runs"],
-                        [[c.name, c.algorithm, c.gating, str(c.fleet_steps), str(c.robots),
+                        [[c.name, c.algorithm, c.gating, _steps_cell(c.fleet_steps, done, c.name), str(c.robots),
                           str(len([r for r in done if r.condition == c.name]))]
                          for c in cfg.conditions])
         lines += ["", "## Wall clock time (appendix Table 7)", ""]

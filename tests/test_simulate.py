@@ -48,3 +48,4 @@ def test_two_simulated_participants_run_export_and_report(tmp_path):
     report = write_report(db, tmp_path / "report")
     text = (report / "report.md").read_text()
     assert "Human Wall Clock Time" in text and (report / "tlx.png").stat().st_size > 1000
+    assert "| 4 (config: 350) |" in text  # the report says the dry run's steps, not the config's
