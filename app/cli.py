@@ -1,13 +1,28 @@
 """The ``thrifty-study`` command line: one console script, tyro dataclass subcommands.
 
 Each subcommand is a dataclass with a ``run()`` method; heavy imports (torch, robosuite, viser)
-happen inside ``run`` so ``--help`` stays fast. User errors (:class:`ThriftyError`) print one
-line and exit with status 2, without a traceback.
+happen inside ``run`` so ``--help`` stays fast. Every ``run`` checks its arguments and output
+paths before it does anything slow or writes anything.
+
+One error path (:func:`main`): a user's error — a bad flag (tyro's parse errors included), a
+bad path, :class:`ThriftyError`, ``OSError``, SQLite, HDF5 or TOML errors — prints exactly one
+line ``thrifty-study: error: ...`` on stderr and exits with status 2. An unexpected internal
+error exits with status 1 and one line naming the file that holds the full traceback (or the
+traceback itself with ``--debug``).
 """
 
 from __future__ import annotations
 
+import contextlib
+import io
+import os
+import re
+import sqlite3
 import sys
+import tempfile
+import time
+import tomllib
+import traceback
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Annotated, Literal, Union
@@ -17,7 +32,11 @@ import tyro
 from app.bot import Bot  # light (numpy); Playwright is imported when the bot runs
 from thrifty_core.errors import ThriftyError
 
+PROG = "thrifty-study"
 TaskName = Literal["peg", "stack"]
+ALIASES = {"study": {"--db": "--study"}, "demos": {"--force": "--overwrite", "--no-force": "--no-overwrite"},
+           "convert-demos": {"--force": "--overwrite", "--no-force": "--no-overwrite"}}
+"""Older flag names, still accepted (kept out of --help): the subcommand -> old -> new."""
 
 
 def _progress_bar(total: int, desc: str, unit: str = "it"):
@@ -31,28 +50,30 @@ class Demos:
     """Collect successful demonstrations with the scripted supervisor into an HDF5 file."""
 
     out: Path
-    """Output HDF5 file (robomimic-style layout, see docs/DATA.md)."""
+    """Output HDF5 file, .hdf5 or .h5 (robomimic-style layout, see docs/DATA.md); missing folders are created."""
     task: TaskName = "peg"
+    """The task: peg insertion (Nut Assembly, one round nut) or block stacking."""
     episodes: int = 30
     """Number of successful demos to keep (failed attempts are counted, not kept)."""
     mode: Literal["keys", "continuous"] = "keys"
     """Supervisor mode: 'keys' acts like a person at the keyboard (one key per step)."""
     seed: int = 100_000
-    """Seed of the first episode; attempt i uses seed + i."""
+    """Seed of the first episode (>= 0); attempt i uses seed + i."""
     action_scale: float = 1.0
     """Metres/radians per unit action relative to robosuite's default (the user study used 2)."""
     noise_std: float = 0.0
-    """Gaussian noise added to executed motion commands (the user study used 0.02)."""
-    force: bool = False
-    """Overwrite an existing output file."""
+    """Std of the Gaussian noise added to executed motion commands (the user study used 0.1414, i.e. variance 0.02; study/default_study.toml)."""
+    physics: Literal["lite", "classic"] = "lite"
+    """robosuite's physics stepping (lite_physics True or False; recorded in the file's env_args), as in `experiment --physics`."""
+    overwrite: bool = False
+    """Replace an existing output file (only that file; written to a temp name, then renamed)."""
 
     def run(self) -> int:
-        from thrifty_core.demos import write_demos
+        from thrifty_core.demos import check_demo_args, write_demos
 
-        if self.out.exists() and not self.force:
-            raise ThriftyError(f"{self.out} exists; pass --force to overwrite it")
-        if self.out.suffix not in (".hdf5", ".h5"):
-            raise ThriftyError(f"output must end in .hdf5 or .h5, got {self.out.name}")
+        opts = {"action_scale": self.action_scale, "noise_std": self.noise_std, "physics": self.physics}
+        check_demo_args(self.out, self.task, self.episodes, mode=self.mode, seed=self.seed,
+                        task_options=opts, overwrite=self.overwrite)
         bar = _progress_bar(self.episodes, f"demos ({self.task}, {self.mode})", "demo")
         attempts = [0]
 
@@ -68,8 +89,9 @@ class Demos:
                 self.episodes,
                 mode=self.mode,
                 seed=self.seed,
-                task_options={"action_scale": self.action_scale, "noise_std": self.noise_std},
+                task_options=opts,
                 progress=progress,
+                overwrite=self.overwrite,
             )
         finally:
             bar.close()
@@ -87,13 +109,18 @@ class ConvertDemos:
     src: Path
     """The paper's file, e.g. ../shared/data/robosuite-30-human-demos.npz."""
     out: Path
-    force: bool = False
+    """Output HDF5 file, .hdf5 or .h5; missing folders are created."""
+    overwrite: bool = False
+    """Replace an existing output file (only that file; written to a temp name, then renamed)."""
 
     def run(self) -> int:
         from thrifty_core.datasets import convert_paper_demos
+        from thrifty_core.outpaths import check_output_file
 
-        if self.out.exists() and not self.force:
-            raise ThriftyError(f"{self.out} exists; pass --force to overwrite it")
+        if not self.src.is_file():
+            raise ThriftyError(f"--src {self.src}: no such file")
+        check_output_file(self.out, flag="--out", overwrite=self.overwrite,
+                          suffixes=(".hdf5", ".h5"), inputs=[self.src])
         ds = convert_paper_demos(self.src, self.out)
         print(f"wrote {len(ds)} demos ({ds.num_transitions} transitions) to {self.out}")
         return 0
@@ -103,14 +130,17 @@ class ConvertDemos:
 class StudyCreate:
     """Create a study database (one SQLite file) from a config (default: the paper's design)."""
 
-    db: Path
+    study: Path
+    """The new study file (e.g. runs/study.db; it must not exist; missing folders are created)."""
     config: Path | None = None
-    """Study config (TOML; see study/default_study.toml)."""
+    """Study config (TOML; see study/default_study.toml). Default: the paper's design."""
 
     def run(self) -> int:
         from study.api import create_study
 
-        print(create_study(self.db, self.config))
+        if self.config is not None and not self.config.is_file():
+            raise ThriftyError(f"--config {self.config}: no such file")
+        print(create_study(self.study, self.config))
         return 0
 
 
@@ -118,14 +148,17 @@ class StudyCreate:
 class StudyAdd:
     """Add a participant (a random ID unless --id is given)."""
 
-    db: Path
+    study: Path
+    """The study's SQLite file."""
     id: str | None = None
+    """The participant's ID: 1-32 letters, digits, '_' or '-' (default: a random one)."""
     note: str = ""
+    """A free-text note stored with the participant (exported in participants.csv)."""
 
     def run(self) -> int:
         from study.api import add_participant
 
-        print(add_participant(self.db, self.id, self.note))
+        print(add_participant(self.study, self.id, self.note))
         return 0
 
 
@@ -133,13 +166,15 @@ class StudyAdd:
 class StudyProgress:
     """Show the study's progress, or one participant's."""
 
-    db: Path
+    study: Path
+    """The study's SQLite file."""
     participant: str | None = None
+    """Show only this participant's steps."""
 
     def run(self) -> int:
         from study.api import show_progress
 
-        print(show_progress(self.db, self.participant))
+        print(show_progress(self.study, self.participant))
         return 0
 
 
@@ -147,14 +182,17 @@ class StudyProgress:
 class StudyAbort:
     """Abort a participant's current step (it is kept, flagged aborted)."""
 
-    db: Path
+    study: Path
+    """The study's SQLite file."""
     participant: str
+    """The participant whose active (or next) step is aborted."""
     reason: str
+    """Why (stored with the step; must not be empty)."""
 
     def run(self) -> int:
         from study.api import abort_step
 
-        print(abort_step(self.db, self.participant, self.reason))
+        print(abort_step(self.study, self.participant, self.reason))
         return 0
 
 
@@ -184,8 +222,9 @@ class Export:
     study: Path
     """The study's SQLite file."""
     out: Path
-    """A new (or empty) folder."""
+    """A new or empty folder (missing parents are created); never the study's own folder."""
     overwrite: bool = False
+    """Replace an earlier export in --out: only a folder thrifty-study wrote (its .thrifty-study-output.json lists every file) holding nothing else, and never one that holds the study file."""
 
     def run(self) -> int:
         from study.api import export
@@ -199,13 +238,18 @@ class Report:
     """Write the study report (Markdown + PNG figures: wall clock, TLX, successes, pairs)."""
 
     study: Path
+    """The study's SQLite file."""
     out: Path
+    """A new or empty folder (missing parents are created); never the study's own folder."""
     overwrite: bool = False
+    """Replace an earlier report in --out (the same rule as export's --overwrite)."""
+    include_ended_early: bool = False
+    """Also count condition runs that ended before their fleet steps (marked; default: only listed apart)."""
 
     def run(self) -> int:
         from study.api import report
 
-        print(f"report in {report(self.study, self.out, self.overwrite)}")
+        print(f"report in {report(self.study, self.out, self.overwrite, self.include_ended_early)}")
         return 0
 
 
@@ -214,7 +258,7 @@ class Serve:
     """Run the live app: the participant page, the experimenter page, three robots."""
 
     study: Path | None = None
-    """The study's SQLite file (create it with `thrifty-study study create`)."""
+    """The study's SQLite file; created with the paper's design (study/default_study.toml) if it does not exist (missing folders are created)."""
     participant: str | None = None
     """Start (or resume) this participant's session at once (else: from the experimenter page)."""
     demo: bool = False
@@ -222,13 +266,15 @@ class Serve:
     host: str = "127.0.0.1"
     """Bind address. Anything but loopback needs --token."""
     port: int = 8080
-    """Participant page."""
+    """Participant page (a taken port is refused, not replaced)."""
     experimenter_port: int = 8081
+    """Experimenter page (study mode; on loopback unless --host is loopback)."""
     bridge_port: int = 8082
     """The page's keyboard/sound channel (a small websocket server)."""
     token: str | None = None
     """Access token required from every page when not bound to loopback (?token=...)."""
     robots: int = 3
+    """Robots in the fleet (1..6; the paper's study used 3)."""
     speed: float = 1.0
     """Simulation speed: 1 = real time, 0 = as fast as the simulators go."""
     cache: Path | None = None
@@ -237,6 +283,11 @@ class Serve:
     """Prepare demos and base policies (or check the cache), then exit."""
     debug_endpoint: bool = False
     """Serve robot state at /debug/state on the bridge port (for `thrifty-study bot`)."""
+    key_lockout_s: float = 0.3
+    """After the served robot changes, teleop keys are held off for this long (0..5 s) once the
+    page has confirmed it shows the new robot."""
+    side_view: bool = True
+    """Show a side view of the served robot in the teleop view (to judge depth)."""
 
     def run(self) -> int:
         import logging
@@ -249,7 +300,8 @@ class Serve:
         cfg = ServeConfig(host=self.host, port=self.port, experimenter_port=self.experimenter_port,
                           bridge_port=self.bridge_port, study=self.study, participant=self.participant,
                           demo=self.demo, robots=self.robots, speed=self.speed, cache=self.cache,
-                          token=self.token, prepare_only=self.prepare_only, debug_endpoint=self.debug_endpoint)
+                          token=self.token, prepare_only=self.prepare_only, debug_endpoint=self.debug_endpoint,
+                          key_lockout_s=self.key_lockout_s, side_view=self.side_view)
         return ThriftyApp(cfg).run()
 
 
@@ -260,11 +312,13 @@ class Simulate:
     study: Path
     """The study's SQLite file (created with the paper's design if missing)."""
     participants: int = 1
+    """Simulated participants to run, one after another."""
     steps: int | None = None
     """Fleet steps per condition instead of the config's (350): a quick dry run."""
     speed: float = 0.0
     """Simulation speed (0 = as fast as possible, 1 = real time with person-like timings)."""
     cache: Path | None = None
+    """Where prepared demos and base policies are cached (default ./cache or $THRIFTY_CACHE)."""
 
     def run(self) -> int:
         from app.simulate import simulate_study
@@ -287,14 +341,17 @@ class Experiment:
     """Run Algorithm 1 headless with the scripted supervisor (resumable; see docs/RESULTS.md)."""
 
     algo: AlgoName
+    """The gating algorithm (the paper's seven)."""
     out: Path
-    """Run folder. Re-running the same command resumes an interrupted run."""
+    """Run folder (created with its parents). Re-running the same command resumes an interrupted run."""
     task: TaskName = "peg"
+    """The task: peg insertion or block stacking."""
     online_steps: int = 10_000
     """Online env steps (human + robot) in total; iterations end at episode boundaries."""
     iteration_steps: int = 2_000
     """Env steps per iteration (retrain pi_r and Q after each)."""
     seed: int = 0
+    """The run's seed (0..100000); demo, online and rollout seeds are derived from it."""
     demos: int = 30
     """Offline demos (BC gets 50% more on peg, 2x on stack, as in the paper)."""
     eval_episodes: int = 100
@@ -304,6 +361,7 @@ class Experiment:
     alpha_h: float = 0.01
     """ThriftyDAgger's context-switch budget (switches per autonomous step)."""
     supervisor_mode: Literal["keys", "continuous"] = "keys"
+    """The scripted supervisor's mode: 'keys' acts like a person at the keyboard."""
     policy_steps: int | None = None
     """Override the ensemble's 5 x 500 gradient steps (quick runs)."""
     q_steps: int | None = None
@@ -312,6 +370,11 @@ class Experiment:
     """Reuse demos from an HDF5 file (thrifty-study demos) instead of collecting them."""
     horizon: int | None = None
     """Episode horizon (default: the task's 175); smaller only for quick smoke runs."""
+    physics: Literal["lite", "classic"] = "lite"
+    """robosuite's physics stepping: lite (lite_physics=True, robosuite 1.5.2's default) or classic (mj_forward + mj_step per substep); recorded in config.json and the demos' env_args."""
+
+    rollout_workers: int = 1
+    """Run the evaluation and Q rollouts in this many simulator processes with one batched policy call per step (1: in this process, one after another)."""
 
     def run(self) -> int:
         from thrifty_core.experiment import Experiment as Run, ExperimentConfig
@@ -322,7 +385,7 @@ class Experiment:
             supervisor_mode=self.supervisor_mode, q_rollouts=self.q_rollouts,
             eval_episodes=self.eval_episodes, alpha_h=self.alpha_h, policy_steps=self.policy_steps,
             q_steps=self.q_steps, demos_file=str(self.demos_file) if self.demos_file else None,
-            horizon=self.horizon,
+            horizon=self.horizon, physics=self.physics, rollout_workers=self.rollout_workers,
         )
         bars: dict[str, object] = {}
 
@@ -334,9 +397,9 @@ class Experiment:
                 bar = bars[stage] = _progress_bar(total, stage)
             bar.update(done - bar.n)
 
-        try:
-            summary = Run(cfg, self.out, progress=progress,
-                          log=lambda m: print(m, file=sys.stderr)).run()
+        run = Run(cfg, self.out, progress=progress, log=lambda m: print(m, file=sys.stderr))
+        try:  # Run() has checked the config and --out; nothing was written before here
+            summary = run.run()
         finally:
             for bar in bars.values():
                 bar.close()
@@ -359,15 +422,60 @@ class Table:
     def run(self) -> int:
         from thrifty_core.tables import aggregate, csv_text, load_summaries, markdown
 
+        from thrifty_core.outpaths import check_output_file, created_parents
+
         if not self.dirs:
             raise ThriftyError("give at least one experiment folder")
+        if self.csv is not None:
+            check_output_file(self.csv, flag="--csv", overwrite=True)
         rows = aggregate(load_summaries(self.dirs))
         print(markdown(rows), end="")
         if self.csv is not None:
-            tmp = self.csv.with_suffix(self.csv.suffix + ".tmp")
-            tmp.write_text(csv_text(rows))
-            tmp.replace(self.csv)
+            with created_parents(self.csv):
+                tmp = self.csv.with_name(f".{self.csv.name}.tmp-{os.getpid()}")
+                try:
+                    tmp.write_text(csv_text(rows))
+                    tmp.replace(self.csv)
+                finally:
+                    tmp.unlink(missing_ok=True)
             print(f"wrote {self.csv}")
+        return 0
+
+
+@dataclass
+class Sweep:
+    """Run a grid of experiments (tasks x algorithms x seeds) on Ray: locally one run per core, or on a cluster."""
+
+    config: tyro.conf.Positional[Path]
+    """Sweep config (TOML): [sweep] tasks, algorithms, seeds, out; optional [overrides] of `experiment` options (see README)."""
+    address: str | None = None
+    """An existing Ray cluster (HOST:PORT, ray://HOST:PORT or auto) instead of a local Ray; its nodes need this package and the out folder (a shared filesystem)."""
+
+    def run(self) -> int:
+        from thrifty_core.sweep import check_address, check_out, load_sweep, ray_available, run_sweep
+
+        cfg = load_sweep(self.config)  # everything is checked before Ray starts or a folder is made
+        _, todo = check_out(cfg)
+        if self.address is not None:
+            check_address(self.address)
+        if todo:
+            ray_available()
+        bar = _progress_bar(len(cfg.cells()), "sweep", "run")
+        try:
+            res = run_sweep(cfg, address=self.address, log=lambda m: bar.write(m, file=sys.stderr), bar=bar)
+        finally:
+            bar.close()
+        if res.table:
+            print(res.table, end="")
+            print(f"table in {cfg.out}/table.md and {cfg.out}/table.csv")
+        n = len(cfg.cells())
+        print(f"sweep: {len(res.finished)} of {n} runs finished ({len(res.skipped)} before this sweep), "
+              f"{len(res.failed)} failed, in {res.seconds:.0f} s")
+        if res.failed:
+            first = res.failed[0]
+            print(f"{PROG}: {len(res.failed)} run(s) failed; first: {first[0]}: {first[1]} "
+                  "(re-run the sweep to retry them)", file=sys.stderr)
+            return 1
         return 0
 
 
@@ -377,6 +485,7 @@ Command = Union[
     Annotated[ConvertDemos, tyro.conf.subcommand("convert-demos")],
     Annotated[Experiment, tyro.conf.subcommand("experiment")],
     Annotated[Table, tyro.conf.subcommand("table")],
+    Annotated[Sweep, tyro.conf.subcommand("sweep")],
     Annotated[StudyCmd, tyro.conf.subcommand("study")],
     Annotated[Export, tyro.conf.subcommand("export")],
     Annotated[Report, tyro.conf.subcommand("report")],
@@ -385,19 +494,182 @@ Command = Union[
 ]
 
 
-def main(argv: list[str] | None = None) -> int:
+DESCRIPTION = (
+    "thrifty-study: run and demo ThriftyDAgger-style fleet supervision user studies, and their "
+    "headless simulation experiments. Global flags (before the subcommand): --version; --debug "
+    "(show the full traceback of an internal error). Errors print one line and exit 2.")
+
+_BOX_EDGE = re.compile(r"^[\s\u2500-\u257f]*$")  # box-drawing characters only
+_ANSI = re.compile(r"\x1b\[[0-9;?]*[A-Za-z]")
+_HELP_HINT = re.compile(r"(thrifty-study(?: [\w-]+)* --help)")
+
+
+class _UsageError(Exception):
+    """tyro refused the command line (its message, reduced to one line)."""
+
+
+def tyro_one_line(text: str) -> str:
+    """tyro's error box (title, message, the argument's help, a --help hint) as one line.
+    tyro draws it with Unicode box characters, or in plain ASCII when stdout is not UTF-8."""
+    text = _ANSI.sub("", text)
+    title, sections = "", [[]]
+    boxed = "\u256d" in text
+    for raw in text.splitlines():
+        s = raw.rstrip()
+        if not s.strip():
+            continue
+        if s.strip().startswith("\u256d"):  # the top edge holds the title
+            title = s.strip().strip("\u256d\u256e\u2500 ")
+            continue
+        if s.strip().startswith("\u2570"):
+            continue
+        s = s.strip().strip("\u2502") if boxed else s
+        if _BOX_EDGE.match(s) or set(s.strip()) <= {"-"}:
+            sections.append([])
+            continue
+        sections[-1].append(s.rstrip())
+    sections = [sec for sec in sections if sec]
+    if not boxed and sections and len(sections[0]) == 1 and len(sections) > 1:
+        title = sections.pop(0)[0].strip()  # plain: the title stands above the first rule
+    first = sections[0] if sections else []
+    # keep the message and the flags it names; drop the argument's help text (indented deeper)
+    indent = min((len(ln) - len(ln.lstrip()) for ln in first), default=0)
+    words = [ln.strip() for ln in first if len(ln) - len(ln.lstrip()) - indent < 8]
+    msg = " ".join(w for w in words if w)
+    if not msg:
+        msg = title or "invalid command line"
+    elif title.lower() == "missing subcommand":
+        msg = f"missing subcommand: {msg[0].lower()}{msg[1:]}"
+    hints = _HELP_HINT.findall(text)
+    if hints:
+        msg = f"{msg.rstrip('.')} (see `{hints[-1]}`)"
+    return " ".join(msg.split())
+
+
+def _parse(args: list[str]):
+    """tyro.cli, with its error box captured and turned into :class:`_UsageError`."""
+    if any(a in ("-h", "--help") for a in args):
+        return tyro.cli(Command, args=args, prog=PROG, description=DESCRIPTION)  # help: exit 0
+    captured = io.StringIO()
+    old_columns = os.environ.get("COLUMNS")
+    os.environ["COLUMNS"] = "1000"  # one line per message line in the box (no wrapping)
     try:
-        cmd = tyro.cli(Command, args=argv, prog="thrifty-study")
+        with contextlib.redirect_stderr(captured):
+            cmd = tyro.cli(Command, args=args, prog=PROG, description=DESCRIPTION)
+        sys.stderr.write(captured.getvalue())  # tyro's warnings, if any
+        return cmd
+    except SystemExit as exc:
+        if exc.code in (0, None):
+            sys.stderr.write(captured.getvalue())
+            raise
+        raise _UsageError(tyro_one_line(captured.getvalue())) from None
+    finally:
+        if old_columns is None:
+            os.environ.pop("COLUMNS", None)
+        else:
+            os.environ["COLUMNS"] = old_columns
+
+
+def version() -> str:
+    try:
+        from importlib.metadata import version as _v
+
+        return _v("thrifty-study")
+    except Exception:  # noqa: BLE001 - not installed (a source tree on sys.path)
+        return "unknown"
+
+
+def _error(message: str) -> int:
+    line = " ".join(str(message).split()) or "failed"
+    print(f"{PROG}: error: {line}", file=sys.stderr, flush=True)
+    return 2
+
+
+def _os_error(exc: OSError) -> str:
+    what = getattr(exc, "filename", None)
+    why = exc.strerror or str(exc)
+    return f"{what}: {why}" if what else why
+
+
+def _internal(exc: BaseException, debug: bool) -> int:
+    if debug:
+        traceback.print_exception(exc, file=sys.stderr)
+        print(f"{PROG}: internal error: {type(exc).__name__}: {exc}", file=sys.stderr)
+        return 1
+    text = "".join(traceback.format_exception(exc))
+    where = Path(tempfile.gettempdir()) / f"thrifty-study-error-{time.strftime('%Y%m%d-%H%M%S')}-{os.getpid()}.txt"
+    try:
+        where.write_text(f"thrifty-study {version()} {sys.argv!r}\n{text}", encoding="utf-8")
+        saved = f"the full traceback is in {where}"
+    except OSError:
+        saved = "rerun with --debug to see the traceback"
+    brief = " ".join(f"{type(exc).__name__}: {exc}".split())[:300]
+    print(f"{PROG}: internal error ({brief}); {saved} (or rerun with --debug); please report it",
+          file=sys.stderr, flush=True)
+    return 1
+
+
+def _new_names(args: list[str]) -> list[str]:
+    """Older flag names (``ALIASES``) replaced by today's, for the subcommand given."""
+    names = ALIASES.get(args[0], {}) if args else {}
+    out = list(args[:1])
+    for a in args[1:]:
+        flag, eq, value = a.partition("=")
+        out.append(names[flag] + eq + value if flag in names else a)
+    return out
+
+
+def _quiet_stdout() -> None:
+    """After a broken pipe: send what is left of stdout nowhere (no error at exit)."""
+    with contextlib.suppress(OSError, ValueError):
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())
+
+
+def main(argv: list[str] | None = None) -> int:
+    """The console script: see the module docstring for the exit statuses."""
+    args = list(sys.argv[1:] if argv is None else argv)
+    debug = False
+    while args and args[0] in ("--debug", "--version"):
+        if args[0] == "--version":
+            print(f"{PROG} {version()}")
+            return 0
+        debug = True
+        args.pop(0)
+    args = _new_names(args)
+    try:
+        cmd = _parse(args)
+    except _UsageError as exc:
+        return _error(str(exc))
+    except SystemExit as exc:  # --help
+        return exc.code if isinstance(exc.code, int) else 0
+    except BrokenPipeError:  # help piped into `head`
+        _quiet_stdout()
+        return 0
+    try:
         return int(cmd.run() or 0)
-    except ThriftyError as exc:
-        print(f"thrifty-study: error: {exc}", file=sys.stderr)
-        return 2
     except KeyboardInterrupt:
-        print("thrifty-study: interrupted", file=sys.stderr)
+        print(f"{PROG}: interrupted", file=sys.stderr)
         return 130
     except BrokenPipeError:  # output piped into `head` and the like
-        sys.stderr.close()
+        _quiet_stdout()
         return 0
+    except ThriftyError as exc:
+        if debug:
+            traceback.print_exc()
+        return _error(str(exc))
+    except OSError as exc:  # includes h5py's file errors
+        if debug:
+            traceback.print_exc()
+        return _error(_os_error(exc))
+    except sqlite3.Error as exc:
+        return _error(f"SQLite: {exc}")
+    except tomllib.TOMLDecodeError as exc:
+        return _error(f"TOML: {exc}")
+    except SystemExit:
+        raise
+    except Exception as exc:  # noqa: BLE001 - an internal error: exit 1, traceback to a file
+        return _internal(exc, debug)
 
 
 if __name__ == "__main__":  # pragma: no cover

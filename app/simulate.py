@@ -42,13 +42,32 @@ def simulate_study(
     from study.protocol import Study
     from thrifty_core.fleet.workers import start_robots
 
+    from study.api import check_new_study_file, check_study_file, remove_new_study
+    from thrifty_core.outpaths import check_number, check_output_dir, created_parents
+
+    # everything is checked first: a refused run creates no study file, folder or cache
     if participants < 1:
         raise ThriftyError(f"--participants must be >= 1, got {participants}")
     if steps is not None and steps < 1:
         raise ThriftyError(f"--steps must be >= 1, got {steps}")
+    speed = check_number(speed, "--speed", minimum=0, maximum=1000)
     study_path = Path(study_path)
-    study = Study.open(study_path) if study_path.exists() else Study.create(study_path)
+    created = not study_path.exists()
+    if created:
+        check_new_study_file(study_path)
+    else:
+        check_study_file(study_path)
+    cache = Path(cache) if cache is not None else default_cache_dir()
+    check_output_dir(cache, flag="--cache")
+    new_folders = [p for p in Path(study_path).absolute().parents if not p.exists()]
+    if created:
+        with created_parents(study_path):
+            study = Study.create(study_path)
+    else:
+        study = Study.open(study_path)
     t0 = time.monotonic()
+    done: list[str] = []
+    ok = False
     try:
         t = study.config.task
         algos = {c.algorithm for c in study.config.conditions}
@@ -64,16 +83,16 @@ def simulate_study(
                 last[0] = time.monotonic()
                 log(f"prepare: {stage} {100 * frac:.0f}% {detail}")
 
-        prepared = prepare(pcfg, cache or default_cache_dir(), progress)
+        prepared = prepare(pcfg, cache, progress)
         workers = start_robots(pcfg.task, robots, pcfg.task_options())
-        done: list[str] = []
         errors: list[str] = []
         try:
             for k in range(participants):
                 pid = study.add_participant()
                 log(f"participant {pid} ({k + 1}/{participants})")
                 ctrl = SessionController(study, pid, prepared, workers, speed=speed, steps_override=steps,
-                                         exploration_steps=min(steps or 30, 30))
+                                         exploration_steps=min(steps or 30, 30),
+                                         practice_max_steps=max(100, 4 * (steps or 30)))
                 bot = SimulatedPerson(lambda c=ctrl: c, config=person or PersonConfig(
                     reaction_s=0.0 if speed == 0 else 0.8, key_interval_s=0.0 if speed == 0 else 0.15,
                     flip_interval_s=0.05 if speed == 0 else 0.6, seed=k)).start()
@@ -98,9 +117,12 @@ def simulate_study(
         finally:
             for w in workers:
                 w.close()
+        ok = True
         return SimulateResult(done, time.monotonic() - t0, errors)
     finally:
         study.close()
+        if created and not ok and not done:
+            remove_new_study(study_path, new_folders)
 
 
 if __name__ == "__main__":  # pragma: no cover

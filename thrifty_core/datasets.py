@@ -193,6 +193,9 @@ def write_dataset(
                 count += 1
             grp.attrs["total"] = total
             grp.attrs["num_demos"] = count
+        from thrifty_core.outpaths import file_mode
+
+        os.chmod(tmp, file_mode())  # mkstemp made it 0600; a CSV beside it gets 0644 (umask)
         os.replace(tmp, path)
     except BaseException:
         tmp.unlink(missing_ok=True)

@@ -32,6 +32,8 @@ EVENT_TYPES: dict[str, str] = {
     "robot_action": "autonomous step: action, mode=0; arrays obs, action, state",
     "human_action": "teleop step: key, action, mode=1; arrays obs, action, state",
     "key_press": "raw teleop key from the browser: key, accepted, why (if not)",
+    "key_dropped": "teleop key not applied: the page showed another robot than the one served, "
+                   "or had not confirmed it yet / its lockout ran: key, shown, served, why, view",
     "episode_end": "success, steps, human_actions, robot_actions",
     "reset": "a robot starts a new episode: seed",
     "success": "a robot completed the task",
@@ -43,6 +45,8 @@ EVENT_TYPES: dict[str, str] = {
     "chime": "the chime was played: robot",
     "note": "free text from the experimenter or the app",
     "error": "something went wrong that the user saw: message",
+    "worker_restarted": "a robot's simulator worker died or failed and was replaced: cause, exit_code, seconds, "
+                        "pid, restarts, t, resumed (step|reset|None); the robot goes on from its last committed state",
 }
 
 

@@ -11,6 +11,14 @@ Time: a fleet time step starts when every autonomous robot has finished its prev
 and at least ``env_step_seconds / speed`` has passed since the previous one started (speed 0 =
 as fast as the simulators go). Autonomous steps are paced in the workers at
 ``1 / (control_freq * speed)`` per control step; human steps run unpaced.
+
+Workers that die: when a worker's process ends (SIGKILL, a crash) or it fails a command, the
+thread replaces it (:meth:`ProcessRobot.restart`: a new process on the same pose buffer, put
+back in the robot's last committed state), emits ``worker_restarted`` and sends the command
+that was running again, so the robot resumes and the condition goes on; the fleet never sees
+the failure. The other robots' replies wait for the few seconds a new simulator takes to start.
+A robot whose worker fails twice with no finished command in between, or whose new worker
+cannot start, stops the condition as before (``on_error``).
 """
 
 from __future__ import annotations
@@ -48,6 +56,7 @@ class DriverStats:
     control_steps: int = 0
     human_latency: list[StepTiming] = field(default_factory=list)
     errors: list[str] = field(default_factory=list)
+    restarts: list[dict[str, Any]] = field(default_factory=list)  # the worker_restarted data
 
 
 class RealtimeDriver:
@@ -84,6 +93,9 @@ class RealtimeDriver:
         self.on_error = on_error
         self._last_tick_at = -1e18
         self._idle_tick = False
+        # robot -> (cause, the command to send again or None): failed workers to replace
+        self._failed: dict[int, tuple[WorkerError, tuple[Command, np.ndarray | None, float] | None]] = {}
+        self._streak: dict[int, int] = {}  # failures since the robot's last finished command
         self.lock = threading.RLock()  # held while the fleet changes (readers may take it)
 
     # ------------------------------------------------------------------ control
@@ -130,20 +142,29 @@ class RealtimeDriver:
     def running(self) -> bool:
         return self._thread is not None and self._thread.is_alive()
 
+    @property
+    def last_tick_at(self) -> float:
+        """``time.monotonic()`` when the latest fleet time step started (pace measurements)."""
+        return self._last_tick_at
+
     # ------------------------------------------------------------------ loop
     def _run(self) -> None:
         try:
             with self.lock:
                 self._dispatch(self.fleet.start())
+            if self._failed:
+                self._recover()
             while not (self.fleet.finished and not self._inflight):
                 timeout = self._time_to_tick()
                 conns = [r.connection for i, r in enumerate(self.robots) if i in self._inflight]
-                ready = wait(conns + [self._wake_r], timeout=timeout)
+                sentinels = [r.sentinel for r in self.robots]  # a worker that exits wakes us
+                ready = wait(conns + sentinels + [self._wake_r], timeout=timeout)
                 if self._wake_r in ready:
                     while self._wake_r.poll():
                         self._wake_r.recv_bytes()
                 with self.fleet.emit.deferred(), self.lock:
                     # commands go out first; their events are committed after the lock is released
+                    self._find_dead()
                     self._drain_inbox()
                     self._collect()
                     if not self._stop.is_set() and self.fleet.ready_for_tick() and self._time_to_tick() == 0:
@@ -154,6 +175,8 @@ class RealtimeDriver:
                         # env step of real time even unpaced, so a person can act in it
                         self._idle_tick = not any(isinstance(c, Step) for c in cmds)
                         self._dispatch(cmds)
+                if self._failed:
+                    self._recover()
         except BaseException as exc:  # a worker died or the fleet raised: stop cleanly, tell the UI
             msg = f"{type(exc).__name__}: {exc}"
             log.exception("fleet driver stopped")
@@ -189,17 +212,64 @@ class RealtimeDriver:
             if cmds:
                 self._dispatch(list(cmds), t_submit=t_submit)
 
+    # ------------------------------------------------------------------ failed workers
+    def _fail(self, robot: int, exc: WorkerError, entry: tuple | None) -> None:
+        old = self._failed.get(robot)
+        if old is not None and entry is None:
+            entry = old[1]
+        self._failed[robot] = (exc, entry)
+
+    def _find_dead(self) -> None:
+        """Workers that died while no command was running (a command's reply reports its own)."""
+        for i, r in enumerate(self.robots):
+            if i not in self._inflight and i not in self._failed and not r.alive:
+                self._fail(i, WorkerError(f"simulator worker died ({r.exit_cause})"), None)
+
+    def _recover(self) -> None:
+        """Replace each failed worker (outside the lock: the UI keeps reading) and resume it."""
+        while self._failed:
+            i, (exc, entry) = next(iter(self._failed.items()))
+            robot = self.robots[i]
+            exit_code = robot.exit_code
+            if self._streak.get(i, 0) >= 1:
+                raise WorkerError(f"the simulator of robot {i + 1} failed twice in a row ({exc})")
+            self._streak[i] = self._streak.get(i, 0) + 1
+            log.warning("robot %d: %s; starting a new simulator worker", i + 1, exc)
+            try:
+                seconds = robot.restart()
+            except WorkerError as again:
+                raise WorkerError(f"the simulator of robot {i + 1} failed ({exc}) and could not be "
+                                  f"restarted: {again}") from None
+            del self._failed[i]
+            with self.fleet.emit.deferred(), self.lock:
+                committed_t = robot.committed[1] if robot.committed is not None else None
+                data = dict(cause=str(exc), exit_code=exit_code, seconds=round(seconds, 3), pid=robot.pid,
+                            restarts=robot.restarts, t=committed_t,
+                            resumed=None if entry is None else type(entry[0]).__name__.lower())
+                self.stats.restarts.append(dict(data, robot=i, fleet_step=self.fleet.fleet_step))
+                self.fleet.emit("worker_restarted", robot=i, fleet_step=self.fleet.fleet_step, **data)
+                if entry is not None:  # the command that was running: run it again
+                    cmd, obs_before, t_submit = entry
+                    self._send(cmd, obs_before, t_submit)
+
+    # ------------------------------------------------------------------ replies
     def _collect(self) -> None:
         for i in list(self._inflight):
-            reply = self.robots[i].poll()
+            try:
+                reply = self.robots[i].poll()
+            except WorkerError as exc:  # it died or failed the command: replaced after this pass
+                self._fail(i, exc, self._inflight.pop(i))
+                continue
             if reply is None:
                 continue
             cmd, obs_before, t_submit = self._inflight.pop(i)
             kind = reply[0]
+            if kind in ("reset_done", "step_done"):
+                self._streak.pop(i, None)
             if kind == "reset_done":
                 self._dispatch(self.fleet.reset_done(cmd, reply[1]))
             elif kind == "step_done":
-                _, obs, success, done, info, state = reply
+                _, obs, success, done, info, state = reply[:6]
                 self.stats.control_steps += 1 + self.robots[i].spec.settle_steps
                 if isinstance(cmd, Step) and cmd.mode != MODE_ROBOT:
                     lat = self.stats.human_latency
@@ -213,14 +283,26 @@ class RealtimeDriver:
     def _dispatch(self, cmds: list[Command], t_submit: float | None = None) -> None:
         now = time.monotonic()
         for cmd in cmds:
-            robot = self.robots[cmd.robot]
             if isinstance(cmd, Reset):
-                robot.send("reset", cmd.seed)
-                self._inflight[cmd.robot] = (cmd, None, now)
+                self._send(cmd, None, now)
             elif isinstance(cmd, Step):
-                period = self.control_period if cmd.mode == MODE_ROBOT else 0.0
-                obs_before = self.fleet.robots[cmd.robot].obs
-                robot.send("step", cmd.action, period)
-                self._inflight[cmd.robot] = (cmd, obs_before, t_submit if t_submit is not None else now)
+                self._send(cmd, self.fleet.robots[cmd.robot].obs, t_submit if t_submit is not None else now)
             else:  # pragma: no cover
                 raise TypeError(f"unknown command {cmd!r}")
+
+    def _send(self, cmd: Command, obs_before: np.ndarray | None, t_submit: float) -> None:
+        entry = (cmd, obs_before, t_submit)
+        if cmd.robot in self._failed:  # its worker is being replaced: the command waits for it
+            self._fail(cmd.robot, self._failed[cmd.robot][0], entry)
+            return
+        robot = self.robots[cmd.robot]
+        try:
+            if isinstance(cmd, Reset):
+                robot.send("reset", cmd.seed)
+            else:
+                period = self.control_period if cmd.mode == MODE_ROBOT else 0.0
+                robot.send("step", cmd.action, period)
+        except WorkerError as exc:
+            self._fail(cmd.robot, exc, entry)
+            return
+        self._inflight[cmd.robot] = entry

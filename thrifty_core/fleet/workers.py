@@ -8,12 +8,19 @@ stream intermediate poses while an env step (1 command + 10 settle control steps
 Autonomous steps can be *paced*: the child sleeps so each control step takes at least
 ``control_period`` seconds (1/20 s at real time), which makes motion in the browser smooth and
 real-time. Human steps run unpaced so a key press executes at once.
+
+A worker that dies (SIGKILL, a crash) or fails a command can be replaced in place:
+:meth:`ProcessRobot.restart` starts a new child on the same shared-memory pose buffer (the
+viewer keeps reading the same object) and puts it back in the robot's last committed state
+(the state after its last finished command, which every reply carries). The realtime driver
+decides when (``thrifty_core.fleet.realtime``).
 """
 
 from __future__ import annotations
 
 import multiprocessing as mp
 import os
+import signal
 import time
 import traceback
 from dataclasses import dataclass
@@ -140,7 +147,7 @@ def _worker_main(conn, task_name: str, options: dict[str, Any], shm_name: str | 
                 if kind == "reset":
                     obs = task.reset(seed=msg[1])
                     publish()
-                    conn.send(("reset_done", obs))
+                    conn.send(("reset_done", obs, (task.get_state(), task.t)))
                 elif kind == "step":
                     _, action, period = msg
                     t_recv = time.monotonic()
@@ -171,10 +178,20 @@ def _worker_main(conn, task_name: str, options: dict[str, Any], shm_name: str | 
                     info["t_recv"] = t_recv
                     info["t_first_control"] = t_first if t_first is not None else time.monotonic()
                     info["t_done"] = time.monotonic()
-                    conn.send(("step_done", obs, bool(success), bool(done), info, state))
+                    # the state before the step (recorded with it) and after it (the robot's
+                    # committed state: a respawned worker is put back there)
+                    conn.send(("step_done", obs, bool(success), bool(done), info, state,
+                               (task.get_state(), task.t)))
                 elif kind == "get_state":
                     conn.send(("state", task.get_state(), task.t))
                 elif kind == "set_state":
+                    obs = task.set_state(msg[1], t=msg[2])
+                    publish()
+                    conn.send(("set_state_done", obs))
+                elif kind == "restore":
+                    # a replacement worker: a fresh env needs one reset before its state fits
+                    # (robosuite sizes the gripper's command there); the viewer sees only the end
+                    task.reset(seed=None)
                     obs = task.set_state(msg[1], t=msg[2])
                     publish()
                     conn.send(("set_state_done", obs))
@@ -192,6 +209,18 @@ class WorkerError(ThriftyError):
     """A simulator worker failed or died."""
 
 
+def describe_exit(exitcode: int | None) -> str:
+    """``killed by SIGKILL`` / ``exit code 1`` / ``still running`` for a child's exit code."""
+    if exitcode is None:
+        return "still running"
+    if exitcode < 0:
+        try:
+            return f"killed by {signal.Signals(-exitcode).name}"
+        except ValueError:
+            return f"killed by signal {-exitcode}"
+    return f"exit code {exitcode}"
+
+
 class ProcessRobot:
     """Handle in the main process for one task running in a child process."""
 
@@ -204,41 +233,107 @@ class ProcessRobot:
         start_timeout: float = 120.0,
         ctx: Any = None,
     ) -> None:
-        ctx = ctx or mp.get_context("spawn")
-        self._conn, child = ctx.Pipe(duplex=True)
+        self._ctx = ctx or mp.get_context("spawn")
+        self._task_name = task_name
+        self._options = dict(options or {})
+        self._start_timeout = start_timeout
         # nbody is not known before the task exists: allocate generously, the child uses a prefix
         self._max_bodies = 256
         self.poses = PoseBuffer(self._max_bodies, create=True)
-        self._proc = ctx.Process(
-            target=_worker_main,
-            args=(child, task_name, dict(options or {}), self.poses.name, send_model),
-            daemon=True,
-            name=f"thrifty-sim-{task_name}",
-        )
-        self._proc.start()
-        child.close()
-        self._pending = False
-        self._started = (start_timeout, time.monotonic())
         self.spec = None
         self.nbody = 0
         self.model = None
         self.pid = None
+        self.committed: tuple[np.ndarray, int] | None = None  # (state, t) after the last finished command
+        self.restarts = 0
+        self.restored_obs: np.ndarray | None = None  # the observation after the last restart
+        self._spawn(send_model)
+
+    def _spawn(self, send_model: bool) -> None:
+        self._conn, child = self._ctx.Pipe(duplex=True)
+        self._proc = self._ctx.Process(
+            target=_worker_main,
+            args=(child, self._task_name, self._options, self.poses.name, send_model),
+            daemon=True,
+            name=f"thrifty-sim-{self._task_name}",
+        )
+        self._proc.start()
+        child.close()
+        self._pending = False
+        self._sent: tuple | None = None
+        self._started = (self._start_timeout, time.monotonic())
 
     # ---------------------------------------------------------------- start-up
-    def wait_ready(self) -> "ProcessRobot":
+    def wait_ready(self, *, keep_poses: bool = False) -> "ProcessRobot":
         timeout, t0 = self._started
         left = max(0.1, timeout - (time.monotonic() - t0))
-        if not self._conn.poll(left):
-            self.close()
-            raise WorkerError(f"simulator worker did not start within {timeout:.0f} s")
-        msg = self._recv()
-        if msg[0] != "ready":
-            self.close()
-            raise WorkerError(f"simulator worker failed to start: {msg[1]}")
-        _, self.spec, nbody, self.pid, self.model = msg
+        try:
+            if not self._conn.poll(left):
+                raise WorkerError(f"simulator worker did not start within {timeout:.0f} s")
+            msg = self._recv()
+            if msg[0] != "ready":
+                raise WorkerError(f"simulator worker failed to start: {msg[1]}")
+        except WorkerError:
+            if keep_poses:  # a replacement: the viewer keeps the (last) poses
+                self._stop_child()
+            else:
+                self.close()
+            raise
+        _, spec, nbody, self.pid, model = msg
+        self.spec = spec if self.spec is None else self.spec
+        self.model = model if model is not None else self.model
         self.nbody = nbody
         self.poses.resize(nbody)  # the child writes a prefix of the generous buffer
         return self
+
+    # ---------------------------------------------------------------- replacement
+    @property
+    def exit_code(self) -> int | None:
+        """The child's exit code (negative: the signal that ended it); None while it runs."""
+        return self._proc.exitcode
+
+    @property
+    def exit_cause(self) -> str:
+        """How the child ended (``killed by SIGKILL``, ``exit code 1``) or ``still running``."""
+        return describe_exit(self._proc.exitcode)
+
+    def restart(self) -> float:
+        """Replace the child with a new one in the last committed state; return the seconds.
+
+        The old child is stopped if it still runs (it failed a command). The new one writes
+        into the same shared-memory pose buffer, so readers of :attr:`poses` see no change.
+        Raises :class:`WorkerError` if the new worker cannot start or take the state.
+        """
+        t0 = time.monotonic()
+        self._stop_child()
+        arr = self.poses.arr
+        if arr is not None and int(arr[0]) % 2:  # killed mid-write: make the seqlock even again
+            arr[0] += 1.0
+        self._spawn(send_model=False)
+        self.wait_ready(keep_poses=True)
+        if self.committed is not None:
+            state, t = self.committed
+            try:
+                reply = self.call("restore", state, t, timeout=self._start_timeout)
+            except WorkerError:
+                self._stop_child()
+                raise
+            if reply[0] != "set_state_done":
+                self._stop_child()
+                raise WorkerError(f"the new simulator worker did not take the state: {reply[0]!r}")
+            self.restored_obs = reply[1]
+        self.restarts += 1
+        return time.monotonic() - t0
+
+    def _stop_child(self) -> None:
+        if self._proc.is_alive():
+            self._proc.kill()
+        self._proc.join(timeout=5)
+        try:
+            self._conn.close()
+        except OSError:  # pragma: no cover
+            pass
+        self._pending = False
 
     # ---------------------------------------------------------------- commands
     @property
@@ -255,7 +350,9 @@ class ProcessRobot:
         try:
             self._conn.send(msg)
         except (BrokenPipeError, OSError) as exc:
-            raise WorkerError(f"simulator worker is gone ({exc})") from None
+            self._proc.join(timeout=2)
+            raise WorkerError(f"simulator worker is gone ({self.exit_cause})") from None
+        self._sent = msg
         self._pending = True
 
     def poll(self) -> tuple | None:
@@ -280,11 +377,23 @@ class ProcessRobot:
             msg = self._conn.recv()
         except (EOFError, OSError):
             self._pending = False
-            raise WorkerError(f"simulator worker died (exit code {self._proc.exitcode})") from None
+            self._proc.join(timeout=2)  # reap it, so its exit code is known
+            raise WorkerError(f"simulator worker died ({self.exit_cause})") from None
         self._pending = False
         if msg[0] == "error" and self.spec is not None:
             raise WorkerError(f"simulator worker error: {msg[1]}")
+        if msg[0] in ("step_done", "reset_done"):
+            self.committed = msg[-1]
+        elif msg[0] == "state":
+            self.committed = (msg[1], msg[2])
+        elif msg[0] == "set_state_done" and self._sent and self._sent[0] in ("set_state", "restore"):
+            self.committed = (np.asarray(self._sent[1], dtype=np.float64), int(self._sent[2]))
         return msg
+
+    @property
+    def sentinel(self) -> int:
+        """Ready (for ``multiprocessing.connection.wait``) once the child has exited."""
+        return self._proc.sentinel
 
     @property
     def alive(self) -> bool:

@@ -14,7 +14,8 @@ def make_task(name: str, **options: Any) -> Task:
     """Create a task by name: ``peg`` (Nut Assembly, round nut) or ``stack`` (Stack).
 
     Options: ``action_scale`` (the user study used 2.0), ``noise_std`` (Gaussian noise added
-    to executed motion commands; the study used 0.02), ``horizon``, ``settle_steps``, ``seed``.
+    to executed motion commands; the user study used std 0.1414, i.e. variance 0.02), ``horizon``, ``settle_steps``, ``seed``, ``physics`` (``lite``, the default, or ``classic``:
+    robosuite's ``lite_physics`` True/False).
     """
     if name == "peg":
         from thrifty_core.tasks.peg import PegInsertionTask
