@@ -183,11 +183,17 @@ class SimulatedPerson:
         return not self._gate(robot).wants_control(expert, robot_a, True)
 
     def _tlx(self, ctrl, a) -> None:
-        p = a.tlx or {}
-        low, high, step = p.get("low", 1), p.get("high", 5), p.get("step", 1)
-        values = list(range(int(low), int(high) + 1, int(step)))
-        answers = {}
-        for cond in p.get("rates", []):
-            answers[cond] = {s: (self.config.tlx_value if self.config.tlx_value is not None
-                                 else int(self.rng.choice(values))) for s in p.get("scales", [])}
-        ctrl.submit_tlx(answers)
+        """Mark every scale and every comparison, as the page would send them, then submit."""
+        q = a.questionnaire
+        if q is None:  # pragma: no cover - a TLX activity always has its questionnaire
+            return
+        values = q.values
+        for k in range(len(q.parts)):
+            for s in q.scales:
+                v = self.config.tlx_value
+                v = (min(values, key=lambda x: abs(x - v)) if v is not None
+                     else int(self.rng.choice(values)))
+                ctrl.tlx_answer(f"r:{k}:{s}:{v}")
+        for i, pair in enumerate(q.pairs):
+            ctrl.tlx_answer(f"p:{i}:{pair[int(self.rng.integers(2))]}")
+        ctrl.submit_tlx()

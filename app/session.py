@@ -21,6 +21,7 @@ import numpy as np
 from app.live import LiveCondition, OnlineLearner
 from app.prepare import Prepared
 from study.concentration import Concentration, FlipResult
+from thrifty_core.counters import SLOW_REALTIME_FACTOR
 from thrifty_core.errors import ThriftyError
 from thrifty_core.events import Emitter, ListSink
 
@@ -44,6 +45,7 @@ class Activity:
     game: Concentration | None = None
     condition: LiveCondition | None = None
     tlx: dict[str, Any] | None = None  # the TLX step's params
+    questionnaire: Any = None  # the TLX form being filled in (study.tlx.Questionnaire)
     step_index: int | None = None
     version: int = 0  # bumps whenever the activity changes (UI rebuild)
 
@@ -177,6 +179,26 @@ class _Base:
             cond.wait(10)
 
 
+def practice_progress(cond: LiveCondition, params: dict[str, Any]) -> dict[str, Any]:
+    """The robot-gated practice rule: at least ``min_interventions`` (1) help requests served and
+    handed back (a finished intervention) and ``min_human_actions`` human steps in all; read from
+    the fleet's counters (the export's). ``params``: the step's (study.protocol.build_plan)."""
+    c = cond.fleet.counters
+    need_i = int(params.get("min_interventions", 1))
+    need_h = int(params.get("min_human_actions", 1))
+    done_i, done_h = c.handed_back, c.human_actions
+    return {"interventions": done_i, "min_interventions": need_i, "human_actions": done_h,
+            "min_human_actions": need_h, "met": done_i >= need_i and done_h >= need_h}
+
+
+def _log_pace(cond: LiveCondition) -> None:
+    snap = cond.snapshot()
+    if snap.realtime_factor is not None and snap.realtime_factor < SLOW_REALTIME_FACTOR:
+        log.warning("condition %s ran at %.2fx real time (below %.1fx: %d fleet steps in %.1f s, nominal "
+                    "%.3f s each); its wall clock times are inflated", cond.name, snap.realtime_factor,
+                    SLOW_REALTIME_FACTOR, snap.fleet_step, snap.elapsed_s, snap.nominal_step_s or 0.0)
+
+
 class SessionController(_Base):
     """One participant's session of a study (see ``study.protocol``)."""
 
@@ -184,9 +206,13 @@ class SessionController(_Base):
                  speed: float = 1.0, resume: bool = False,
                  threshold_overrides: dict[str, dict[str, float]] | None = None,
                  steps_override: int | None = None, exploration_steps: int | None = None,
-                 event_hooks: list[Callable[[Any], None]] | None = None) -> None:
+                 event_hooks: list[Callable[[Any], None]] | None = None,
+                 practice_max_steps: int | None = None) -> None:
         super().__init__(prepared, robots, speed=speed, threshold_overrides=threshold_overrides,
                          event_hooks=event_hooks)
+        # dry runs: the robot-gated practice also ends after this many fleet steps (flagged
+        # practice_rule_not_met if its rule was not met); None: only its rule or the experimenter
+        self.practice_max_steps = practice_max_steps
         self.steps_override = steps_override  # dry runs: fleet steps per condition instead of the config's
         self.exploration_steps = exploration_steps  # free exploration ends by itself after this many
         self.study = study
@@ -236,28 +262,41 @@ class SessionController(_Base):
                 elif step.kind == "practice_human_gated" and self.exploration_steps:
                     steps = int(self.exploration_steps)
                     title = "Practice: the human-gated interface"
+                elif step.kind == "practice_robot_gated" and self.practice_max_steps:
+                    steps = int(self.practice_max_steps)  # dry runs: no experimenter to end it
+                    title = "Practice: help the robots"
                 else:
-                    steps = 10**9  # practice: ends after one episode (robot-gated) or when told
+                    steps = 10**9  # practice: ends by its rule (see tick) or when the experimenter says
                     title = {"practice_operator_demo": "Practice: watch the experimenter",
-                             "practice_robot_gated": "Practice: one robot-gated episode",
+                             "practice_robot_gated": "Practice: help the robots",
                              "practice_human_gated": "Practice: the human-gated interface"}[step.kind]
                 cond = self._condition(name=step.condition or step.kind, algorithm=step.algorithm,
                                        emitter=emitter, steps=steps, robots=int(p.get("robots", 3)),
                                        online=bool(p.get("online_learning", False)), seed=seed)
                 game = None
                 if not human and p.get("cards"):
-                    game = self._new_game(p["cards"], emitter)
+                    # through the fleet's emitter: its counters (the export's) count the pairs too
+                    game = self._new_game(p["cards"], cond.fleet.emit)
                 instr = ("Watch all robots; take over a robot (its button or number key) when you think it "
                          "needs help, and hand it back when it can continue." if human else
                          "Play Concentration. When you hear the chime, help the robot shown with the keys.")
                 self._set(Activity("condition", title, instr, game=game, condition=cond, step_index=step.index))
             elif step.kind == "tlx":
-                # participants know the conditions as "Part 1..4", not by algorithm name
-                parts = {s.condition: f"Part {s.position}" for s in self.study.steps(self.pid)
-                         if s.kind == "condition"}
-                labels = {c: parts.get(c, c) for c in p["rates"]}
-                self._set(Activity("tlx", "Questionnaire", "Rate each part you did.",
-                                   tlx=dict(p, rates=p["rates"], labels=labels), step_index=step.index))
+                # participants know the conditions as "Part 2 of 4" with a neutral reminder,
+                # never by the algorithm's name; parts that did not complete are not asked
+                # unless [tlx] ask_incomplete (study.protocol.Study.tlx_questionnaire)
+                q = self.study.tlx_questionnaire(self.pid)
+                if q is None:
+                    self._complete("not asked: the part it rates did not complete")
+                    return
+                if q.weights_step:
+                    title, instr = ("Questionnaire: what made the work demanding",
+                                    "Answer each of the 15 comparisons, then Submit.")
+                else:
+                    title, instr = "Questionnaire", "Mark every scale for each part, then Submit."
+                labels = {x.condition: x.label for x in q.parts}
+                self._set(Activity("tlx", title, instr, tlx=dict(p, labels=labels),
+                                   questionnaire=q, step_index=step.index))
             else:  # pragma: no cover - the protocol has no other kinds
                 raise ThriftyError(f"unknown step kind {step.kind!r}")
         self._changed()
@@ -272,28 +311,44 @@ class SessionController(_Base):
             elif a.kind == "condition" and a.condition is not None:
                 cond = a.condition
                 step = self.study.current_step(self.pid)
-                practice_episode = step is not None and step.kind in ("practice_operator_demo", "practice_robot_gated")
-                if practice_episode and cond.fleet.counters.episodes >= 1 and not cond.fleet.finished:
-                    cond.stop("practice episode done")
+                kind = step.kind if step is not None else None
+                if not cond.fleet.finished:
+                    if kind == "practice_operator_demo" and cond.fleet.counters.episodes >= 1:
+                        cond.stop("practice episode done")
+                    elif kind == "practice_robot_gated" and practice_progress(cond, step.params)["met"]:
+                        cond.stop("practice done")
                 if cond.finished:
                     if cond.error:
                         self._abort(f"error: {cond.error}", problem=cond.error)
                     else:
-                        self._complete("condition finished")
+                        flags: tuple[str, ...] = ()
+                        if kind == "condition":
+                            _log_pace(cond)
+                        elif kind == "practice_robot_gated" and not practice_progress(cond, step.params)["met"]:
+                            flags = ("practice_rule_not_met",)
+                        self._complete("condition finished", flags=flags)
 
-    def _complete(self, note: str) -> None:
+    def practice_status(self) -> dict[str, Any] | None:
+        """The robot-gated practice's progress (None when that practice is not running)."""
+        a = self.activity
+        step = self.study.current_step(self.pid) if a.kind == "condition" else None
+        if step is None or step.kind != "practice_robot_gated" or a.condition is None:
+            return None
+        return practice_progress(a.condition, step.params)
+
+    def _complete(self, note: str, by: str = "app", flags: tuple[str, ...] = ()) -> None:
         self.recorder = None
         try:
-            self.study.complete(self.pid, note=note)
+            self.study.complete(self.pid, note=note, by=by, flags=flags)
         except ThriftyError as exc:
             self.message = str(exc)
             log.warning("could not complete the step: %s", exc)
         self._after_step()
 
-    def _abort(self, reason: str, problem: str | None = None) -> None:
+    def _abort(self, reason: str, problem: str | None = None, by: str = "app") -> None:
         self.recorder = None
         try:
-            self.study.abort(self.pid, reason)
+            self.study.abort(self.pid, reason, by=by)
         except ThriftyError as exc:  # e.g. the store still fails: the experimenter aborts later
             self.message = str(exc)
             log.warning("could not abort the step: %s", exc)
@@ -326,29 +381,79 @@ class SessionController(_Base):
                 return
             self.start_current()
 
-    def complete(self, note: str = "completed by the experimenter") -> None:
+    def complete(self, note: str = "", by: str = "experimenter") -> None:
+        """The experimenter's "Complete current part". A condition that has not run its fleet
+        steps is stopped and stored as ``ended_early`` (steps run vs planned, ``by``, ``note``);
+        a robot-gated practice ended before its rule was met gets flag ``practice_rule_not_met``."""
         with self.lock:
+            flags: tuple[str, ...] = ()
+            prog = self.practice_status()
+            if prog is not None and not prog["met"]:
+                flags = ("practice_rule_not_met",)
             cond = self.activity.condition
             if cond is not None and not cond.finished:
-                cond.stop("completed by the experimenter")
+                cond.stop(f"ended by the {by}")
                 cond.wait(10)
+                step = self.study.current_step(self.pid)
+                if step is not None and step.kind == "condition":
+                    _log_pace(cond)
             if self.study.current_step(self.pid) is not None and self.activity.kind != "tlx":
-                self._complete(note)
+                self._complete(note or f"ended by the {by}", by=by, flags=flags)
+
+    def running_status(self) -> dict[str, Any] | None:
+        """What ending the current part now would mean (the experimenter page's confirmation):
+        kind, title, fleet steps run and planned, whether it would be stored as ended early."""
+        a = self.activity
+        step = self.study.current_step(self.pid)
+        if step is None:
+            return None
+        out: dict[str, Any] = {"kind": step.kind, "title": a.title, "position": step.position,
+                               "ended_early": False, "steps_run": None, "steps_planned": None}
+        cond = a.condition
+        if cond is not None:
+            snap = cond.snapshot()
+            out.update(steps_run=snap.fleet_step, steps_planned=snap.steps)
+            out["ended_early"] = step.kind == "condition" and not cond.finished and snap.fleet_step < snap.steps
+        return out
 
     def abort(self, reason: str) -> None:
+        if not str(reason or "").strip():
+            raise ThriftyError("give a reason to abort the part (it is stored with the data)")
         with self.lock:
             cond = self.activity.condition
             if cond is not None and not cond.finished:
                 cond.stop("aborted")
                 cond.wait(10)
             if self.study.current_step(self.pid) is not None:
-                self._abort(reason or "aborted by the experimenter")
+                self._abort(reason.strip(), by="experimenter")
 
-    def submit_tlx(self, ratings: dict[str, dict[str, int]]) -> None:
+    def tlx_answer(self, code: Any) -> None:
+        """One mark on the questionnaire (``study.tlx.Questionnaire.answer``); kept until Submit."""
+        with self.lock:
+            q = self.activity.questionnaire if self.activity.kind == "tlx" else None
+            if q is None:
+                raise ThriftyError("no questionnaire is open")
+            q.answer(code)
+
+    def submit_tlx(self, ratings: dict[str, dict[str, int]] | None = None, pairwise: Any = None) -> None:
+        """Store the questionnaire's answers: the marks given with :meth:`tlx_answer` (refused,
+        naming what is missing, while any is unanswered), or ``ratings``/``pairwise`` directly."""
         with self.lock:
             if self.activity.kind != "tlx":
                 raise ThriftyError("no questionnaire is open")
-            self.study.submit_tlx(self.pid, ratings)
+            q = self.activity.questionnaire
+            if ratings is None and q is not None:
+                try:
+                    ratings, pairwise = q.payload()
+                except ThriftyError:
+                    q.show_missing = True  # the page names and outlines what is missing
+                    raise
+            try:
+                self.study.submit_tlx(self.pid, ratings or {}, pairwise)
+            except ThriftyError as exc:
+                if q is not None:
+                    q.refused = str(exc)
+                raise
             self._after_step()
 
     def _changed(self) -> None:
@@ -387,7 +492,7 @@ class DemoController(_Base):
                 self.recorder = None
                 instr = "Take over a robot with its button or number key; hand it back when it is fine."
             else:
-                game = self._new_game(self.cards, emitter)
+                game = self._new_game(self.cards, cond.fleet.emit)
                 instr = "Play Concentration; when the chime rings, help the robot with the keys."
             name = next((k for k, v in DEMO_ALGORITHMS.items() if v == algorithm), algorithm)
             self._set(Activity("condition", f"Demo: {name}", instr, game=game, condition=cond))

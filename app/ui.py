@@ -113,8 +113,13 @@ def robot_label(i: int, mode: str, successes: int, queue_position: int | None) -
 
 
 def counters_md(counters: dict[str, int], fleet_step: int, steps: int) -> str:
+    """The live counters (thrifty_core.counters: the one definition the export uses), labelled
+    with the export's column names. In human-gated mode take-overs are interventions, not help
+    requests (help requests stay 0, as in conditions.csv)."""
+    from thrifty_core.counters import COUNTER_LABELS
+
     c = counters
     step = f"Step {fleet_step}" if steps >= 10**8 else f"Step {min(fleet_step, steps)} / {steps}"
-    return (f"**{step}** · requests {c.get('requests', 0)} · "
-            f"context switches {c.get('context_switches', 0)} · human actions {c.get('human_actions', 0)} · "
-            f"robot actions {c.get('robot_actions', 0)} · successes {c.get('successes', 0)}")
+    shown = ("help_requests", "interventions", "context_switches", "human_actions", "robot_actions",
+             "robot_successes", "pairs_found")
+    return f"**{step}** · " + " · ".join(f"{COUNTER_LABELS[k]} {c.get(k, 0)}" for k in shown)

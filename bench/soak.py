@@ -107,9 +107,8 @@ def analyse(db: Path, rep: dict, rss: list[dict], robots: int) -> dict:
                     written[kind] = sum(r["type"] == kind and r["id"] < end_id for r in rows)
                     after[kind] = sum(r["type"] == kind and r["id"] > end_id for r in rows)
                     expected[kind] = d[key]
-                written["requests"] = sum(r["type"] in ("help_request", "takeover") and r["id"] < end_id
-                                          for r in rows)
-                expected["requests"] = d["total_requests"]
+                written["requests"] = sum(r["type"] == "help_request" and r["id"] < end_id for r in rows)
+                expected["requests"] = d["total_help_requests"]
                 lost = {k: max(0, expected[k] - written[k]) for k in expected}
                 lost_total += sum(lost.values())
                 info.update(steps=d["steps"], reason=d["reason"], written=written, expected=expected,

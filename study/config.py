@@ -37,6 +37,7 @@ HUMAN_GATED_ALGORITHMS = frozenset({"hgdagger"})
 GATINGS = ("robot", "human")
 ORDERINGS = ("latin", "random")
 TLX_MODES = ("paper", "per_condition", "full")
+TLX_PAIRWISE_WHEN = ("session", "each_part")
 
 DEFAULT_CONFIG_PATH = Path(__file__).with_name("default_study.toml")
 
@@ -70,8 +71,12 @@ class PracticeConfig:
 
     concentration: bool = True  # one Concentration game of ``concentration.practice_cards``
     operator_demo: bool = True  # the experimenter performs one robot-gated episode
-    robot_gated_episode: bool = True  # the participant performs one robot-gated episode
+    robot_gated_episode: bool = True  # the participant's robot-gated practice (rule below)
     robot_gated_algorithm: str = "thrifty"
+    # The robot-gated practice goes on (new episodes) until the participant has served at least
+    # one help request and handed it back (a finished intervention) and taken at least this many
+    # human steps in all, or the experimenter ends it.
+    robot_gated_min_human_actions: int = 1
     human_gated_exploration: bool = True  # free exploration of the human-gated interface
     human_gated_algorithm: str = "hgdagger"
     robots: int = 3
@@ -90,10 +95,15 @@ class TLXConfig:
     """``paper``: mental demand + frustration, 1-5, for every condition after all conditions.
     ``per_condition``: the same two scales right after each condition.
     ``full``: the six NASA-TLX subscales, 0-100 in steps of 5, right after each condition,
-    optionally with the 15 pairwise comparisons (weights)."""
+    optionally with the 15 pairwise comparisons (weights): once per session after all parts
+    (``pairwise_when = "session"``, the standard's way) or after each part's ratings
+    (``"each_part"``). ``ask_incomplete``: also ask about parts that did not complete (aborted,
+    ended early); their answers are flagged in tlx.csv. Off by default: they are not asked."""
 
     mode: str = "paper"
     pairwise_weights: bool = False
+    pairwise_when: str = "session"
+    ask_incomplete: bool = False
 
 
 @dataclass(frozen=True)
@@ -249,7 +259,8 @@ def config_from_dict(raw: dict[str, Any], source: str = "<dict>") -> StudyConfig
     pr = r.table(raw, "practice", "")
     r.check_keys(pr, {"concentration", "operator_demo", "robot_gated_episode",
                       "robot_gated_algorithm", "human_gated_exploration",
-                      "human_gated_algorithm", "robots"}, "practice.")
+                      "human_gated_algorithm", "robots", "robot_gated_min_human_actions"},
+                   "practice.")
     p_rg_alg = r.choice(pr, "robot_gated_algorithm", ALGORITHMS, "thrifty", "practice.")
     if p_rg_alg not in ROBOT_GATED_ALGORITHMS:
         raise r.fail("practice.robot_gated_algorithm", f"{p_rg_alg!r} is not robot-gated")
@@ -264,15 +275,19 @@ def config_from_dict(raw: dict[str, Any], source: str = "<dict>") -> StudyConfig
         human_gated_exploration=r.get(pr, "human_gated_exploration", bool, True, "practice."),
         human_gated_algorithm=p_hg_alg,
         robots=r.positive(pr, "robots", d_robots, "practice."),
+        robot_gated_min_human_actions=r.positive(
+            pr, "robot_gated_min_human_actions", PracticeConfig.robot_gated_min_human_actions,
+            "practice.", minimum=0),
     )
 
     tl = r.table(raw, "tlx", "")
-    r.check_keys(tl, {"mode", "pairwise_weights"}, "tlx.")
+    r.check_keys(tl, {"mode", "pairwise_weights", "pairwise_when", "ask_incomplete"}, "tlx.")
     tlx_mode = r.choice(tl, "mode", TLX_MODES, "paper", "tlx.")
     weights = r.get(tl, "pairwise_weights", bool, False, "tlx.")
     if weights and tlx_mode != "full":
         raise r.fail("tlx.pairwise_weights", "pairwise weights need tlx.mode = \"full\"")
-    tlx = TLXConfig(tlx_mode, weights)
+    when = r.choice(tl, "pairwise_when", TLX_PAIRWISE_WHEN, "session", "tlx.")
+    tlx = TLXConfig(tlx_mode, weights, when, r.get(tl, "ask_incomplete", bool, False, "tlx."))
 
     conds_raw = raw.get("conditions")
     if conds_raw is None:

@@ -17,11 +17,10 @@ from __future__ import annotations
 import csv
 import json
 import os
-import shutil
-import tempfile
+import shutil  # noqa: F401
+import tempfile  # noqa: F401
 import time
 from collections.abc import Iterator
-from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -30,6 +29,7 @@ import numpy as np
 
 from study.errors import ExportError
 from study.metrics import ConditionMetrics, condition_metrics
+from study.outdir import atomic_folder  # noqa: F401 - re-exported for older imports
 from study.protocol import Study
 from study.store import SOFTWARE, StoredEvent
 from thrifty_core.errors import DatasetError
@@ -48,15 +48,16 @@ CONDITIONS_COLUMNS = [
     "status", "flags", "attempts", "run_id", "fleet_steps", "robots", "robot_successes",
     "pairs_found", "episodes", "help_requests", "interventions", "human_actions",
     "robot_actions", "human_teleop_s", "total_s", "queue_wait_mean_s", "queue_wait_max_s",
-    "context_switches", "started_wall", "ended_wall",
+    "context_switches", "started_wall", "ended_wall", "steps_planned", "steps_run", "ended_by",
+    "end_reason", "speed", "nominal_step_s", "realtime_factor", "pace",
 ]
 EVENTS_COLUMNS = [
     "event_id", "participant_id", "run_id", "step_kind", "condition", "attempt", "robot",
     "type", "fleet_step", "t_mono", "t_wall", "data",
 ]
 TLX_COLUMNS = [
-    "participant_id", "condition", "algorithm", "position", "mode", "scale", "value",
-    "weight", "run_id", "t_wall",
+    "participant_id", "condition", "algorithm", "position", "part_status", "flagged", "mode",
+    "row_type", "scale", "value", "weight", "run_id", "t_wall",
 ]
 CSV_COLUMNS = {
     "participants.csv": PARTICIPANTS_COLUMNS,
@@ -83,44 +84,6 @@ def _cell(v: Any) -> Any:
 
 def _seconds(v: float | None) -> float | None:
     return None if v is None else round(float(v), 6)
-
-
-@contextmanager
-def atomic_folder(out_dir: str | Path, overwrite: bool = False) -> Iterator[Path]:
-    """Yield a temp folder; on success it becomes ``out_dir`` (which must be absent or empty,
-    unless ``overwrite``); on failure it is removed and ``out_dir`` is untouched."""
-    out = Path(out_dir)
-    if out.exists():
-        if not out.is_dir():
-            raise ExportError(f"{out}: exists and is not a folder")
-        if any(out.iterdir()) and not overwrite:
-            raise ExportError(f"{out}: the folder is not empty; choose a new or empty folder")
-    try:
-        out.parent.mkdir(parents=True, exist_ok=True)
-        tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.tmp-", dir=out.parent))
-    except OSError as e:
-        raise ExportError(f"{out}: cannot create the output folder ({e.strerror or e})") from None
-    try:
-        yield tmp
-        os.chmod(tmp, 0o755)
-        if out.exists():
-            if any(out.iterdir()):
-                old = out.with_name(f".{out.name}.old-{os.getpid()}-{time.time_ns()}")
-                os.rename(out, old)
-                os.rename(tmp, out)
-                shutil.rmtree(old, ignore_errors=True)
-            else:
-                out.rmdir()
-                os.rename(tmp, out)
-        else:
-            os.rename(tmp, out)
-    except OSError as e:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise ExportError(f"{out}: writing failed ({e.strerror or e}); nothing was written") \
-            from None
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
 
 
 def _write_csv(path: Path, columns: list[str], rows: Iterator[dict[str, Any]] | list) -> int:
@@ -153,17 +116,33 @@ class ConditionRow:
     started_wall: float | None
     ended_wall: float | None
     metrics: ConditionMetrics | None  # None for a condition that never started
+    steps_planned: int | None = None  # as stored when the attempt ended (else from its events)
+    steps_run: int | None = None
+    ended_by: str | None = None
+    end_reason: str = ""
+
+    @property
+    def ended_early(self) -> bool:
+        return self.status == "ended_early"
 
     def as_csv(self) -> dict[str, Any]:
         d: dict[str, Any] = {k: getattr(self, k) for k in (
             "participant_id", "participant_index", "position", "condition", "algorithm",
             "gating", "status", "flags", "attempts", "run_id", "robots", "started_wall",
-            "ended_wall")}
+            "ended_wall", "ended_by", "end_reason")}
         if self.metrics is not None:
             m = self.metrics.as_dict()
             for k in ("human_teleop_s", "total_s", "queue_wait_mean_s", "queue_wait_max_s"):
                 m[k] = _seconds(m[k])
+            if m["realtime_factor"] is not None:
+                m["realtime_factor"] = round(m["realtime_factor"], 4)
             d.update(m)
+            d["pace"] = self.metrics.pace
+            d["steps_run"] = self.metrics.fleet_steps
+        if self.steps_planned is not None:
+            d["steps_planned"] = self.steps_planned
+        if self.steps_run is not None:
+            d["steps_run"] = self.steps_run
         return d
 
 
@@ -194,7 +173,9 @@ def collect_condition_rows(study: Study) -> list[ConditionRow]:
             condition=r["condition"], algorithm=r["algorithm"], gating=r["gating"],
             status=r["status"], flags=r["flags"], attempts=attempts[key], run_id=r["id"],
             robots=params.get("robots"), started_wall=r["started_wall"],
-            ended_wall=r["ended_wall"], metrics=metrics))
+            ended_wall=r["ended_wall"], metrics=metrics, steps_planned=r.get("steps_planned"),
+            steps_run=r.get("steps_run"), ended_by=r.get("ended_by"),
+            end_reason=r["reason"] if r["status"] in ("ended_early", "aborted") else ""))
     out.sort(key=lambda c: (c.participant_index, c.position))
     return out
 
@@ -372,10 +353,53 @@ def write_transitions(study: Study, path: Path) -> dict[str, int]:
 
 
 # ------------------------------------------------------------------------------ export
+def tlx_rows(study: Study, run_by_id: dict[int, dict[str, Any]] | None = None) -> list[dict[str, Any]]:
+    """tlx.csv: one ``rating`` row per participant x part x scale as stored (weight: the
+    scale's pairwise weight 0-5, empty without weights), then for a part rated on all six
+    scales (``mode = "full"``) two ``score`` rows: ``raw_tlx`` (mean of the six) and, with
+    weights, ``weighted_tlx`` (sum of weight x rating / 15). ``part_status`` is the rated
+    condition run's status; ``flagged`` is 1 when it is not ``completed`` (an answer about a
+    part that did not complete: asked only with ``[tlx] ask_incomplete``)."""
+    from study import tlx as tlxmod
+
+    if run_by_id is None:
+        run_by_id = {r["id"]: r for r in _all_runs(study)}
+    names = {c.name: c for c in study.config.conditions}
+    out: list[dict[str, Any]] = []
+    groups: dict[tuple[str, str], list[dict[str, Any]]] = {}
+    for r in study.store.query(
+            "SELECT t.*, p.participant_id AS pid, p.idx AS pidx FROM tlx t JOIN participant p "
+            "ON p.id = t.participant ORDER BY p.idx, t.id"):
+        crun = run_by_id.get(r["condition_run"]) if r["condition_run"] else None
+        cond = names.get(r["condition"])
+        status = crun["status"] if crun else None
+        row = {"participant_id": r["pid"], "condition": r["condition"],
+               "algorithm": cond.algorithm if cond else None,
+               "position": crun["position"] if crun else None, "part_status": status,
+               "flagged": int(status != "completed"), "mode": r["mode"], "row_type": "rating",
+               "scale": r["scale"], "value": r["value"], "weight": r["weight"],
+               "run_id": r["condition_run"], "t_wall": r["t_wall"]}
+        groups.setdefault((r["pid"], r["condition"]), []).append(row)
+    for rows in groups.values():  # each part's ratings, then its scores
+        out += rows
+        ratings = {x["scale"]: x["value"] for x in rows}
+        if rows[0]["mode"] != "full" or set(ratings) != set(tlxmod.FULL_SCALE_KEYS):
+            continue
+        weights = {x["scale"]: x["weight"] for x in rows}
+        has_w = all(w is not None for w in weights.values())
+        sc = tlxmod.scores(ratings, weights if has_w else None)
+        for key in ("raw_tlx", "weighted_tlx"):
+            if sc[key] is not None:
+                out.append({**rows[-1], "row_type": "score", "scale": key, "value": sc[key],
+                            "weight": None})
+    return out
+
+
 def export_study(db_path: str | Path, out_dir: str | Path, *, overwrite: bool = False) -> Path:
     """Export the study at ``db_path`` into ``out_dir`` (absent or empty); return ``out_dir``."""
     out = Path(out_dir)
-    with Study.open(db_path) as study, atomic_folder(out, overwrite) as tmp:
+    with Study.open(db_path) as study, \
+            atomic_folder(out, overwrite, kind="export", protect=[db_path]) as tmp:
         counts: dict[str, Any] = {}
         participants = study.participants()
         by_pk = {p.row_id: p for p in participants}
@@ -422,19 +446,7 @@ def export_study(db_path: str | Path, out_dir: str | Path, *, overwrite: bool = 
                        "data": json.dumps(e.data, separators=(",", ":"), sort_keys=True)}
         counts["events.csv"] = _write_csv(tmp / "events.csv", EVENTS_COLUMNS, event_rows())
 
-        trow = []
-        for r in study.store.query(
-                "SELECT t.*, p.participant_id AS pid, p.idx AS pidx FROM tlx t JOIN participant p "
-                "ON p.id = t.participant ORDER BY p.idx, t.id"):
-            crun = run_by_id.get(r["condition_run"]) if r["condition_run"] else None
-            cond = study.config.condition(r["condition"]) if r["condition"] in {
-                c.name for c in study.config.conditions} else None
-            trow.append({"participant_id": r["pid"], "condition": r["condition"],
-                         "algorithm": cond.algorithm if cond else None,
-                         "position": crun["position"] if crun else None, "mode": r["mode"],
-                         "scale": r["scale"], "value": r["value"], "weight": r["weight"],
-                         "run_id": r["condition_run"], "t_wall": r["t_wall"]})
-        counts["tlx.csv"] = _write_csv(tmp / "tlx.csv", TLX_COLUMNS, trow)
+        counts["tlx.csv"] = _write_csv(tmp / "tlx.csv", TLX_COLUMNS, tlx_rows(study, run_by_id))
 
         counts[TRANSITIONS_FILE] = write_transitions(study, tmp / TRANSITIONS_FILE)
         (tmp / "study_config.json").write_text(

@@ -152,13 +152,18 @@ def run_step(study: Study, participant_id: str, step: Step, clock: FakeClock,
         emit("condition_end", reason="done", fleet_steps=p["fleet_steps"])
 
 
-def fake_tlx_answers(step: Step, rng: random.Random) -> tuple[dict[str, Any], Any]:
+def fake_tlx_answers(step: Step, rng: random.Random,
+                     asked: list[str] | None = None) -> tuple[dict[str, Any], Any]:
+    """Random answers for a TLX step; ``asked``: the parts it asks about (default: all it rates)."""
     p = step.params
     lo, hi, st = p["low"], p["high"], p["step"]
-    ratings = {c: {s: rng.randrange(lo, hi + 1, st) for s in p["scales"]} for c in p["rates"]}
+    rates = p["rates"] if asked is None else asked
+    ratings = {c: {s: rng.randrange(lo, hi + 1, st) for s in p["scales"]} for c in rates}
     pairwise = None
+    if "weights_for" in p:  # the session's pairwise step: the 15 choices, no ratings
+        return {}, {f"{a}|{b}": rng.choice((a, b)) for a, b in PAIRS}
     if p.get("pairwise"):
-        pairwise = {c: {f"{a}|{b}": rng.choice((a, b)) for a, b in PAIRS} for c in p["rates"]}
+        pairwise = {c: {f"{a}|{b}": rng.choice((a, b)) for a, b in PAIRS} for c in rates}
         assert set(FULL_SCALE_KEYS) == set(p["scales"])
     return ratings, pairwise
 
@@ -173,8 +178,12 @@ def drive_session(study: Study, participant_id: str, clock: FakeClock, *, seed: 
     n = 0
     while step is not None and (max_steps is None or n < max_steps):
         if step.kind == "tlx":
-            ratings, pairwise = fake_tlx_answers(step, rng)
-            study.submit_tlx(participant_id, ratings, pairwise)
+            q = study.tlx_questionnaire(participant_id)
+            if q is None:  # nothing to ask (the parts it rates did not complete)
+                study.complete(participant_id, note="not asked")
+            else:
+                ratings, pairwise = fake_tlx_answers(step, rng, [x.condition for x in q.parts])
+                study.submit_tlx(participant_id, ratings, pairwise)
         else:
             run_step(study, participant_id, step, clock, rng)
             study.complete(participant_id)
@@ -187,14 +196,16 @@ def drive_session(study: Study, participant_id: str, clock: FakeClock, *, seed: 
 
 
 def small_config(fleet_steps: int = 20, *, tlx_mode: str = "paper", pairwise: bool = False,
-                 ordering: str = "latin", **practice: bool):
+                 ordering: str = "latin", pairwise_when: str = "session",
+                 ask_incomplete: bool = False, **practice: bool):
     """The paper's design with short conditions (tests, demos)."""
     from study.config import config_from_dict, load_config
 
     d = load_config().to_dict()
     for c in d["conditions"]:
         c["fleet_steps"] = fleet_steps
-    d["tlx"] = {"mode": tlx_mode, "pairwise_weights": pairwise}
+    d["tlx"] = {"mode": tlx_mode, "pairwise_weights": pairwise, "pairwise_when": pairwise_when,
+                "ask_incomplete": ask_incomplete}
     d["study"]["ordering"] = ordering
     d["practice"].update(practice)
     return config_from_dict(d, source="small_config")

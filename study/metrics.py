@@ -1,5 +1,8 @@
 """Per-condition metrics derived from a run's events (definitions documented in docs/DATA.md).
 
+The counters are ``thrifty_core.counters.Counters`` folded over the stored events: the same
+definition the live fleet updates as it emits, so the pages and the export agree.
+
 All durations use ``t_mono`` (monotonic seconds) of events of one run attempt, which come from
 one process, so differences are meaningful.
 """
@@ -10,6 +13,8 @@ import math
 from collections.abc import Iterable, Sequence
 from dataclasses import asdict, dataclass
 from typing import Any, Protocol
+
+from thrifty_core.counters import SLOW_REALTIME_FACTOR, Counters
 
 
 class _Ev(Protocol):
@@ -39,9 +44,20 @@ class ConditionMetrics:
     queue_wait_mean_s: float | None
     queue_wait_max_s: float | None
     context_switches: int
+    steps_planned: int | None = None  # condition_start's planned fleet steps
+    speed: float | None = None  # the live run's speed (0 = unpaced); None if not recorded
+    nominal_step_s: float | None = None  # nominal fleet time step (env step / speed)
+    realtime_factor: float | None = None  # achieved against nominal; None when unpaced
 
     def as_dict(self) -> dict[str, Any]:
         return asdict(self)
+
+    @property
+    def pace(self) -> str:
+        """``unpaced`` (speed 0, or no pace recorded), ``slow`` (below 0.9x) or ``realtime``."""
+        if self.realtime_factor is None:
+            return "unpaced" if self.speed == 0 else ""  # "": no pace recorded (old data, fakes)
+        return "slow" if self.realtime_factor < SLOW_REALTIME_FACTOR else "realtime"
 
 
 def union_length(intervals: Iterable[tuple[float, float]]) -> float:
@@ -60,100 +76,40 @@ def union_length(intervals: Iterable[tuple[float, float]]) -> float:
     return total
 
 
-def _end_time(events: Sequence[_Ev]) -> float | None:
-    for e in reversed(events):
-        if e.type == "condition_end":
-            return e.t_mono
-    return events[-1].t_mono if events else None
-
-
-def _control_periods(events: Sequence[_Ev]) -> tuple[list[tuple[float, float]], int, int]:
-    """Pair control events per robot: (intervals, periods begun, periods ended by an event).
-
-    A period begins at ``help_served`` or ``takeover`` of a robot not already under human
-    control, and ends at that robot's next ``help_ended`` or ``handback``. A ``help_ended``
-    with no period open (e.g. a request withdrawn unserved at the end of the condition) ends
-    nothing. A period still open at the end closes at ``condition_end`` (or the run's last
-    event) without counting as an ending event."""
-    end = _end_time(events)
-    open_at: dict[Any, float] = {}
-    out: list[tuple[float, float]] = []
-    begun = ended = 0
-    for e in events:
-        if e.type in CONTROL_START:
-            if e.robot not in open_at:
-                open_at[e.robot] = e.t_mono
-                begun += 1
-        elif e.type in CONTROL_END and e.robot in open_at:
-            out.append((open_at.pop(e.robot), e.t_mono))
-            ended += 1
-    for start in open_at.values():
-        if end is not None:
-            out.append((start, max(start, end)))
-    return out, begun, ended
-
-
 def human_control_intervals(events: Sequence[_Ev]) -> list[tuple[float, float]]:
-    """(start, end) of each period a robot is under human control (see _control_periods)."""
-    return _control_periods(events)[0]
+    """(start, end) of each period a robot is under human control (``thrifty_core.counters``)."""
+    return Counters.fold(events).control_intervals()
 
 
 def queue_waits(events: Sequence[_Ev]) -> list[float]:
     """For each served request: ``help_served.t_mono - help_request.t_mono`` (same robot; the
     oldest unserved request of that robot). Requests never served are not included."""
-    pending: dict[Any, float] = {}
-    waits: list[float] = []
-    for e in events:
-        if e.type == "help_request":
-            pending.setdefault(e.robot, e.t_mono)
-        elif e.type == "help_served" and e.robot in pending:
-            waits.append(max(0.0, e.t_mono - pending.pop(e.robot)))
-    return waits
+    return list(Counters.fold(events).queue_waits)
 
 
 def condition_metrics(events: Sequence[_Ev]) -> ConditionMetrics:
-    """The metrics of one run attempt from its events (in id order)."""
-    events = list(events)
-    count = {t: 0 for t in ("success", "game_match", "episode_end", "help_request",
-                            "human_action", "robot_action")}
-    fleet_steps = None
-    max_step = -1
-    start = None
-    for e in events:
-        if e.type in count:
-            count[e.type] += 1
-        if e.type == "condition_start" and start is None:
-            start = e.t_mono
-        if e.type == "condition_end":
-            for key in ("fleet_steps", "steps"):
-                fs = e.data.get(key)
-                if isinstance(fs, int) and not isinstance(fs, bool):
-                    fleet_steps = fs
-                    break
-        if e.fleet_step is not None:
-            max_step = max(max_step, e.fleet_step)
-    if fleet_steps is None:
-        fleet_steps = max_step + 1
-    if start is None and events:
-        start = events[0].t_mono
-    end = _end_time(events)
-    total = None if start is None or end is None else max(0.0, end - start)
-    waits = queue_waits(events)
-    intervals, begun, ended = _control_periods(events)
+    """The metrics of one run attempt from its events (in id order): the counters are the fold
+    of ``thrifty_core.counters`` (the one the live pages show), the durations come from it."""
+    c = Counters.fold(events)
+    waits = c.queue_waits
     return ConditionMetrics(
-        fleet_steps=fleet_steps,
-        robot_successes=count["success"],
-        pairs_found=count["game_match"],
-        episodes=count["episode_end"],
-        help_requests=count["help_request"],
-        interventions=begun,
-        human_actions=count["human_action"],
-        robot_actions=count["robot_action"],
-        human_teleop_s=union_length(intervals),
-        total_s=total,
+        fleet_steps=c.fleet_steps,
+        robot_successes=c.robot_successes,
+        pairs_found=c.pairs_found,
+        episodes=c.episodes,
+        help_requests=c.help_requests,
+        interventions=c.interventions,
+        human_actions=c.human_actions,
+        robot_actions=c.robot_actions,
+        human_teleop_s=union_length(c.control_intervals()),
+        total_s=c.total_s,
         queue_wait_mean_s=sum(waits) / len(waits) if waits else None,
         queue_wait_max_s=max(waits) if waits else None,
-        context_switches=begun + ended,
+        context_switches=c.context_switches,
+        steps_planned=c.planned_steps,
+        speed=c.speed,
+        nominal_step_s=c.nominal_step_s,
+        realtime_factor=c.realtime_factor(),
     )
 
 

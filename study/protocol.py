@@ -5,15 +5,21 @@ the participant is added (so the condition order is stored, not recomputed):
 
 1. practice steps (those switched on in the config): ``practice_concentration`` (a 12-card
    game), ``practice_operator_demo`` (the experimenter performs one robot-gated episode),
-   ``practice_robot_gated`` (one robot-gated episode), ``practice_human_gated`` (free
+   ``practice_robot_gated`` (robot-gated practice: it goes on, new episodes, until the
+   participant has served one help request and handed it back and taken
+   ``practice.robot_gated_min_human_actions`` human steps, or the experimenter ends it),
+   ``practice_human_gated`` (free
    exploration of the human-gated interface);
 2. one ``condition`` step per condition, in the participant's order (Latin square row or seeded
    shuffle); with TLX mode ``per_condition`` or ``full`` each is followed by a ``tlx`` step;
 3. with TLX mode ``paper``: one ``tlx`` step rating every condition.
 
 Each step is a row of ``condition_run`` (one row per *attempt*). Status of an attempt:
-``pending -> active -> completed | aborted``, or ``active -> interrupted`` (crash; see
-:meth:`Study.resume`). Steps run strictly in order: :meth:`Study.next` refuses while a step is
+``pending -> active -> completed | ended_early | aborted``, or ``active -> interrupted``
+(crash; see :meth:`Study.resume`). ``ended_early``: a ``condition`` completed (e.g. by the
+experimenter) before it ran its planned fleet steps (its events say how many ran); like
+``completed`` it counts as done, so the session goes on, but its data are kept out of Table 7
+and the statistics unless asked for (``study.report``). Steps run strictly in order: :meth:`Study.next` refuses while a step is
 active, so a step must be completed or aborted before the next one (no skipping; aborting a
 step that has not started records it as ``aborted`` with flag ``not_run``).
 
@@ -61,7 +67,24 @@ STEP_KINDS: tuple[str, ...] = (
     "condition",
     "tlx",
 )
-FINISHED = ("completed", "aborted")
+FINISHED = ("completed", "ended_early", "aborted")  # done: the session may go on
+
+
+def _part_reminder(run: dict[str, Any]) -> str:
+    """A neutral reminder of a condition run for the TLX form: what the participant did and
+    when, never the algorithm's name."""
+    import time as _time
+
+    what = ("you watched the robots and took one over when you chose" if run.get("gating") == "human"
+            else "the robots called you for help; you played Concentration in between")
+    when = ""
+    if run.get("started_wall"):
+        when = _time.strftime("%H:%M", _time.localtime(run["started_wall"]))
+        if run.get("ended_wall"):
+            when += "–" + _time.strftime("%H:%M", _time.localtime(run["ended_wall"]))
+        when = f" ({when})"
+    note = "" if run.get("status") == "completed" else " — this part was stopped before its end"
+    return what + when + note
 
 
 def random_participant_id() -> str:
@@ -76,7 +99,7 @@ def validate_participant_id(pid: Any) -> str:
     return pid
 
 
-def build_plan(config: StudyConfig, order: list[int]) -> list[dict[str, Any]]:
+def build_plan(config: StudyConfig, order: list[int], participant_id: str = "") -> list[dict[str, Any]]:
     """The session's steps for a participant whose condition order is ``order``."""
     pr = config.practice
     task = {k: v for k, v in vars(config.task).items() if v is not None}
@@ -96,7 +119,8 @@ def build_plan(config: StudyConfig, order: list[int]) -> list[dict[str, Any]]:
     if pr.robot_gated_episode:
         add("practice_robot_gated",
             {"episodes": 1, "robots": pr.robots, "by": "participant", "task": task,
-             "cards": config.concentration.study_cards},
+             "cards": config.concentration.study_cards, "min_interventions": 1,
+             "min_human_actions": pr.robot_gated_min_human_actions},
             algorithm=pr.robot_gated_algorithm, gating="robot")
     if pr.human_gated_exploration:
         add("practice_human_gated",
@@ -104,8 +128,15 @@ def build_plan(config: StudyConfig, order: list[int]) -> list[dict[str, Any]]:
             algorithm=pr.human_gated_algorithm, gating="human")
     mode = config.tlx.mode
     rng = tlxmod.range_for(mode)
+    # pairwise weights: after each part's ratings, or once per session after all parts (its own
+    # ``tlx`` step, params ``weights_for``); ``pairs``: the comparisons in the order and with the
+    # sides this participant is shown (seeded, see study.tlx.pair_order)
+    each_part = config.tlx.pairwise_weights and config.tlx.pairwise_when == "each_part"
     tlx_common = {"mode": mode, "scales": list(tlxmod.scales_for(mode)), "low": rng.low,
-                  "high": rng.high, "step": rng.step, "pairwise": config.tlx.pairwise_weights}
+                  "high": rng.high, "step": rng.step, "pairwise": each_part}
+
+    def pairs(salt: str) -> list[list[str]]:
+        return [list(p) for p in tlxmod.pair_order(config.seed, participant_id, salt)]
     names = []
     for pos, ci in enumerate(order, start=1):
         c = config.conditions[ci]
@@ -118,10 +149,14 @@ def build_plan(config: StudyConfig, order: list[int]) -> list[dict[str, Any]]:
         add("condition", params, condition=c.name, position=pos, algorithm=c.algorithm,
             gating=c.gating)
         if mode in ("per_condition", "full"):
-            add("tlx", {**tlx_common, "rates": [c.name]}, condition=c.name, position=pos,
+            extra = {"pairs": pairs(f"part{pos}")} if each_part else {}
+            add("tlx", {**tlx_common, "rates": [c.name], **extra}, condition=c.name, position=pos,
                 algorithm=c.algorithm)
     if mode == "paper":
         add("tlx", {**tlx_common, "rates": names})
+    if config.tlx.pairwise_weights and not each_part:
+        add("tlx", {**tlx_common, "rates": [], "pairwise": True, "weights_for": names,
+                    "pairs": pairs("session")})
     return steps
 
 
@@ -145,6 +180,9 @@ class Step:
     owner: str | None = None
     started_wall: float | None = None
     ended_wall: float | None = None
+    steps_planned: int | None = None  # conditions: planned fleet steps (set when it ends)
+    steps_run: int | None = None  # conditions: fleet steps run (set when it ends)
+    ended_by: str | None = None  # who ended it: app, experimenter, ...
 
     @property
     def title(self) -> str:
@@ -154,12 +192,14 @@ class Step:
         if self.kind == "practice_operator_demo":
             return "Practice: the experimenter demonstrates one robot-gated episode"
         if self.kind == "practice_robot_gated":
-            return "Practice: one robot-gated episode"
+            return "Practice: robot-gated (until one help request is served and handed back)"
         if self.kind == "practice_human_gated":
             return "Practice: explore the human-gated interface"
         if self.kind == "condition":
             return (f"Condition {self.position}/{p.get('of')}: {self.condition} "
                     f"({self.algorithm}, {self.gating}-gated, {p.get('fleet_steps')} fleet steps)")
+        if self.kind == "tlx" and "weights_for" in p:
+            return "NASA-TLX: the 15 pairwise comparisons (weights for every part)"
         if self.kind == "tlx":
             rates = p.get("rates", [])
             what = ", ".join(rates) if len(rates) <= 1 else f"all {len(rates)} conditions"
@@ -201,6 +241,9 @@ class Progress:
                 extra.append(f"attempt {s.attempt}")
             if s.flags:
                 extra.append("flags " + ",".join(s.flags))
+            if s.status == "ended_early":
+                extra.append(f"ran {s.steps_run} of {s.steps_planned} fleet steps"
+                             + (f", ended by the {s.ended_by}" if s.ended_by else ""))
             if s.reason:
                 extra.append(f"reason: {s.reason}")
             tail = f"  [{'; '.join(extra)}]" if extra else ""
@@ -313,7 +356,7 @@ class Study:
                 "created_wall, note) VALUES (?,?,?,?,?,?)",
                 (participant_id, idx, source, json.dumps(names), self.clock.wall(), note))
             pk = cur.lastrowid
-            for i, s in enumerate(build_plan(self.config, order)):
+            for i, s in enumerate(build_plan(self.config, order, participant_id)):
                 conn.execute(
                     "INSERT INTO condition_run (participant, step_index, attempt, kind, "
                     "condition, position, algorithm, gating, params, status) "
@@ -354,7 +397,9 @@ class Study:
                     flags=_flags(row["flags"]), condition=row["condition"],
                     position=row["position"], algorithm=row["algorithm"], gating=row["gating"],
                     params=json.loads(row["params"]), reason=row["reason"], owner=row["owner"],
-                    started_wall=row["started_wall"], ended_wall=row["ended_wall"])
+                    started_wall=row["started_wall"], ended_wall=row["ended_wall"],
+                    steps_planned=row.get("steps_planned"), steps_run=row.get("steps_run"),
+                    ended_by=row.get("ended_by"))
 
     def steps(self, participant_id: str) -> list[Step]:
         """The session's steps (latest attempt of each), in order."""
@@ -441,8 +486,41 @@ class Study:
                 f"participant {pid!r}'s step {r['step_index'] + 1} was started on another "
                 f"machine ({r['owner']}); pass force=True if that program is closed")
 
-    def complete(self, participant_id: str, note: str = "") -> Step:
-        """Mark the active step completed (a ``tlx`` step completes via :meth:`submit_tlx`)."""
+    @staticmethod
+    def _steps_of_run(conn: Any, r: dict[str, Any]) -> tuple[int | None, int | None]:
+        """(planned, run) fleet steps of a condition attempt, from its events: the first
+        ``condition_start``'s planned steps (else the step's configured ``fleet_steps``) and the
+        last ``condition_end``'s steps (else the largest fleet_step + 1; None: no events)."""
+        planned = run = None
+        for typ, data in conn.execute(
+                "SELECT type, data FROM events WHERE condition_run = ? AND type IN "
+                "('condition_start', 'condition_end') ORDER BY id", (r["id"],)):
+            d = json.loads(data)
+            keys = ("planned_steps", "fleet_steps") if typ == "condition_start" \
+                else ("steps", "fleet_steps")
+            v = next((d[k] for k in keys if isinstance(d.get(k), int)
+                      and not isinstance(d.get(k), bool)), None)
+            if typ == "condition_start" and planned is None:
+                planned = v
+            elif typ == "condition_end" and v is not None:
+                run = v
+        if planned is None:
+            fs = json.loads(r["params"]).get("fleet_steps")
+            planned = fs if isinstance(fs, int) else None
+        if run is None:
+            m = conn.execute("SELECT MAX(fleet_step) FROM events WHERE condition_run = ?",
+                             (r["id"],)).fetchone()[0]
+            run = None if m is None else int(m) + 1
+        return planned, run
+
+    def complete(self, participant_id: str, note: str = "", by: str = "app",
+                 flags: tuple[str, ...] = ()) -> Step:
+        """Mark the active step done (a ``tlx`` step completes via :meth:`submit_tlx`).
+
+        A ``condition`` whose events show it ran fewer fleet steps than planned becomes
+        ``ended_early`` (not ``completed``), with ``steps_planned``, ``steps_run``, ``ended_by``
+        (``by``) and ``note`` as its reason; a condition that ran them all, or whose events do
+        not say, is ``completed``. Either way the session can go on with :meth:`next`."""
         p = self.participant(participant_id)
         wall, mono = self._now()
         with self.store.transaction("completing a step") as conn:
@@ -453,19 +531,30 @@ class Study:
                     raise ProtocolError(
                         f"the NASA-TLX step needs answers for {', '.join(required)}: "
                         "use submit_tlx()")
+            planned = ran = None
+            status = "completed"
+            if r["kind"] == "condition":
+                planned, ran = self._steps_of_run(conn, r)
+                if planned is not None and ran is not None and ran < planned:
+                    status = "ended_early"
+            new_flags = _add_flags(r["flags"], *flags, *(("ended_early",)
+                                                         if status == "ended_early" else ()))
             conn.execute(
-                "UPDATE condition_run SET status = 'completed', ended_wall = ?, ended_mono = ?, "
-                "reason = ? WHERE id = ?", (wall, mono, note, r["id"]))
-            r.update(status="completed", ended_wall=wall, reason=note)
+                "UPDATE condition_run SET status = ?, ended_wall = ?, ended_mono = ?, "
+                "reason = ?, flags = ?, steps_planned = ?, steps_run = ?, ended_by = ? "
+                "WHERE id = ?", (status, wall, mono, note, new_flags, planned, ran, by, r["id"]))
+            r.update(status=status, ended_wall=wall, reason=note, flags=new_flags,
+                     steps_planned=planned, steps_run=ran, ended_by=by)
         self._deactivate(p.row_id, r["id"])
         return self._step(r, p.participant_id)
 
-    def abort(self, participant_id: str, reason: str = "") -> Step:
+    def abort(self, participant_id: str, reason: str = "", by: str | None = None) -> Step:
         """Abort the active step, or (none active) mark the next step aborted without running
         it (flag ``not_run``). Either way the session can go on with :meth:`next`."""
-        return self._abort(participant_id, reason, ())
+        return self._abort(participant_id, reason, (), by)
 
-    def _abort(self, participant_id: str, reason: str, more_flags: tuple[str, ...]) -> Step:
+    def _abort(self, participant_id: str, reason: str, more_flags: tuple[str, ...],
+               by: str | None = None) -> Step:
         p = self.participant(participant_id)
         wall, mono = self._now()
         with self.store.transaction("aborting a step") as conn:
@@ -479,11 +568,15 @@ class Study:
                 raise ProtocolError(f"participant {participant_id!r}'s session is finished: "
                                     "nothing to abort")
             flags = _add_flags(r["flags"], *extra, *more_flags)
+            planned = ran = None
+            if r["kind"] == "condition" and r["status"] == "active":
+                planned, ran = self._steps_of_run(conn, r)
             conn.execute(
                 "UPDATE condition_run SET status = 'aborted', flags = ?, reason = ?, "
-                "ended_wall = ?, ended_mono = ? WHERE id = ?",
-                (flags, reason, wall, mono, r["id"]))
-            r.update(status="aborted", flags=flags, reason=reason, ended_wall=wall)
+                "ended_wall = ?, ended_mono = ?, steps_planned = ?, steps_run = ?, ended_by = ? "
+                "WHERE id = ?", (flags, reason, wall, mono, planned, ran, by, r["id"]))
+            r.update(status="aborted", flags=flags, reason=reason, ended_wall=wall,
+                     steps_planned=planned, steps_run=ran, ended_by=by)
         self._deactivate(p.row_id, r["id"])
         return self._step(r, p.participant_id)
 
@@ -565,21 +658,67 @@ class Study:
         return dict(zip([d[0] for d in cur.description], row))
 
     def _required_ratings(self, conn: Any, p: Participant, params: dict[str, Any]) -> list[str]:
-        """Conditions the TLX step must rate: those whose (latest) run completed."""
+        """Conditions the TLX step must rate: those whose (latest) run completed, and with
+        ``[tlx] ask_incomplete`` also those that ran but did not complete (any other status:
+        aborted, ended early, interrupted). For the session's pairwise step: the parts it
+        weights that have ratings (no ratings, nothing to weigh)."""
+        if "weights_for" in params:
+            rated = {r[0] for r in conn.execute(
+                "SELECT DISTINCT condition FROM tlx WHERE participant = ? AND mode = ?",
+                (p.row_id, params["mode"]))}
+            return [n for n in params["weights_for"] if n in rated]
         out = []
         for name in params.get("rates", []):
             r = self._condition_run(conn, p.row_id, name)
-            if r is not None and r["status"] == "completed":
+            if r is None:
+                continue
+            if r["status"] == "completed" or (
+                    self.config.tlx.ask_incomplete and r["status"] not in ("pending",)
+                    and "not_run" not in _flags(r["flags"])):
                 out.append(name)
         return out
+
+    def tlx_questionnaire(self, participant_id: str) -> tlxmod.Questionnaire | None:
+        """The active TLX step as the participant is asked it: the parts (named by their place
+        in the order with a neutral reminder, never the condition's name), the scales, the
+        comparisons in this participant's order. None when the step asks nothing (every part
+        it rates did not complete and ``ask_incomplete`` is off): complete it without answers."""
+        p = self.participant(participant_id)
+        with self.store._lock:
+            conn = self.store._conn
+            r = self._require_active(conn, p)
+            if r["kind"] != "tlx":
+                raise ProtocolError(f"the active step of {participant_id!r} is {r['kind']}, "
+                                    "not a NASA-TLX step")
+            params = json.loads(r["params"])
+            asked = self._required_ratings(conn, p, params)
+            runs = {n: self._condition_run(conn, p.row_id, n) for n in asked}
+        if not asked:
+            return None
+        pairs = params.get("pairs") or (tlxmod.pair_order(self.config.seed, participant_id,
+                                                          "session" if "weights_for" in params
+                                                          else f"part{r['position']}")
+                                        if params.get("pairwise") else None)
+        if "weights_for" in params:
+            return tlxmod.Questionnaire(params["mode"], [], pairs=pairs, weights_step=True)
+        parts = []
+        for name in sorted(asked, key=lambda n: runs[n]["position"] or 0):
+            run = runs[name]
+            parts.append(tlxmod.Part(name, f"Part {run['position']} of {len(self.config.conditions)}",
+                                     _part_reminder(run), run["status"] == "completed"))
+        return tlxmod.Questionnaire(params["mode"], parts, pairs=pairs if params.get("pairwise") else None)
 
     def submit_tlx(self, participant_id: str, ratings: Mapping[str, Mapping[str, int]],
                    pairwise: Mapping[str, Mapping[Any, str]] | None = None) -> Step:
         """Store the active TLX step's answers and complete it (one transaction).
 
-        ``ratings``: condition name -> {scale: value}. Every condition the step rates whose
-        run completed must be answered; aborted ones may be. ``pairwise`` (when the config asks
-        for weights): condition name -> the 15 pairwise choices (see ``study.tlx``)."""
+        ``ratings``: condition name -> {scale: value}. Every part the step asks about (see
+        :meth:`tlx_questionnaire`) must be answered, and no other. ``pairwise`` (when the step
+        asks the comparisons, ``pairwise_when = "each_part"``): condition name -> the 15
+        pairwise choices (see ``study.tlx``). The session's pairwise step
+        (``pairwise_when = "session"``, params ``weights_for``) takes ``ratings = {}`` and
+        ``pairwise`` = the 15 choices; it stores them once (``tlx_pairwise.condition`` = '')
+        and sets the weight of every rated part's rows."""
         p = self.participant(participant_id)
         wall, mono = self._now()
         if not isinstance(ratings, Mapping):
@@ -591,14 +730,21 @@ class Study:
                                     "not a NASA-TLX step")
             params = json.loads(r["params"])
             mode, rates, want_pairs = params["mode"], params["rates"], params.get("pairwise")
+            if "weights_for" in params:
+                self._store_session_weights(conn, p, r, params, ratings, pairwise, wall, mono)
+                rates = []  # nothing else to store
             unknown = [c for c in ratings if c not in rates]
             if unknown:
                 raise TLXError(f"this TLX step rates {', '.join(rates)}; not "
                                f"{', '.join(map(str, unknown))}")
-            required = self._required_ratings(conn, p, params)
+            required = [] if "weights_for" in params else self._required_ratings(conn, p, params)
             missing = [c for c in required if c not in ratings]
             if missing:
                 raise TLXError(f"TLX answers missing for {', '.join(missing)}")
+            not_asked = [c for c in ratings if c not in required]
+            if not_asked:
+                raise TLXError(f"{', '.join(map(str, not_asked))} did not complete: this study does "
+                               "not ask about it (set [tlx] ask_incomplete = true to ask)")
             clean: dict[str, dict[str, int]] = {}
             weights: dict[str, dict[str, int] | None] = {}
             for name in rates:
@@ -634,6 +780,38 @@ class Study:
             r.update(status="completed", ended_wall=wall)
         self._deactivate(p.row_id, r["id"])
         return self._step(r, p.participant_id)
+
+    def _store_session_weights(self, conn: Any, p: Participant, r: dict[str, Any],
+                               params: dict[str, Any], ratings: Any, pairwise: Any,
+                               wall: float, mono: float) -> None:
+        if ratings:
+            raise TLXError("the pairwise step takes no ratings (ratings = {})")
+        if not self._required_ratings(conn, p, params):
+            raise TLXError("no part has ratings to weigh: complete this step without answers")
+        if not isinstance(pairwise, Mapping) or not pairwise:
+            raise TLXError("the 15 pairwise comparisons are required")
+        weights = tlxmod.weights_from_pairwise(pairwise)
+        for pair, chosen in pairwise.items():
+            a, b = sorted(tlxmod._pair_key(pair))
+            conn.execute(
+                "INSERT INTO tlx_pairwise (participant, condition, tlx_run, scale_a, scale_b, "
+                "chosen, t_wall) VALUES (?,?,?,?,?,?,?)", (p.row_id, "", r["id"], a, b, chosen, wall))
+        for scale, w in weights.items():
+            conn.execute("UPDATE tlx SET weight = ? WHERE participant = ? AND mode = ? AND scale = ?",
+                         (w, p.row_id, params["mode"], scale))
+        conn.execute(
+            "UPDATE condition_run SET status = 'completed', ended_wall = ?, ended_mono = ? "
+            "WHERE id = ?", (wall, mono, r["id"]))
+        r.update(status="completed", ended_wall=wall)
+
+    def tlx_weights(self, participant_id: str) -> dict[str, dict[str, int]]:
+        """condition -> the weights stored with its ratings (parts without weights left out)."""
+        p = self.participant(participant_id)
+        out: dict[str, dict[str, int]] = {}
+        for row in self.store.query("SELECT condition, scale, weight FROM tlx WHERE participant = ? "
+                                    "AND weight IS NOT NULL ORDER BY id", [p.row_id]):
+            out.setdefault(row["condition"], {})[row["scale"]] = row["weight"]
+        return out
 
     def tlx_answers(self, participant_id: str) -> dict[str, dict[str, int]]:
         p = self.participant(participant_id)

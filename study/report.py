@@ -4,7 +4,10 @@
 ``wallclock.png`` (appendix Table 7 as bars), ``tlx.png`` (like Figure 4, right),
 ``scores.png`` (robot successes, pairs found) and ``interventions.png``. Statistics are over
 participants whose condition run **completed** (latest attempt); the sd is the sample standard
-deviation and is "n/a" with fewer than two participants.
+deviation and is "n/a" with fewer than two participants. Runs that **ended early** (stopped
+before their fleet steps) are listed in their own section and left out of Table 7, the figures
+and the statistics unless ``include_ended_early=True`` (then they are marked). Each run's
+real-time factor is shown; runs below 0.9x real time are flagged (their times are inflated).
 """
 
 from __future__ import annotations
@@ -14,8 +17,9 @@ import datetime as _dt
 from pathlib import Path
 from typing import Any
 
-from study.export import atomic_folder, collect_condition_rows
-from study.metrics import mean_sd
+from study.export import collect_condition_rows, tlx_rows
+from study.outdir import atomic_folder
+from study.metrics import SLOW_REALTIME_FACTOR, mean_sd
 from study.protocol import Study
 from study.tlx import SCALES
 
@@ -78,33 +82,58 @@ def _bars(ax: Any, labels: list[str], series: list[tuple[str, list[list[float]]]
         ax.legend(fontsize=8)
 
 
-def write_report(db_path: str | Path, out_dir: str | Path, *, overwrite: bool = False) -> Path:
-    """Write the report folder (absent or empty unless ``overwrite``); return its path."""
+def _rtf_cell(runs: list) -> str:
+    """Real-time factors of the runs: min-max (or one value); "unpaced" / "n/a" without."""
+    f = [r.metrics.realtime_factor for r in runs if r.metrics.realtime_factor is not None]
+    if not f:
+        return "unpaced" if any(r.metrics.pace == "unpaced" for r in runs) else "n/a"
+    lo, hi = min(f), max(f)
+    cell = f"{lo:.2f}x" if abs(hi - lo) < 0.005 else f"{lo:.2f}-{hi:.2f}x"
+    return cell + (" ⚠️" if lo < SLOW_REALTIME_FACTOR else "")
+
+
+def write_report(db_path: str | Path, out_dir: str | Path, *, overwrite: bool = False,
+                 include_ended_early: bool = False) -> Path:
+    """Write the report folder (absent or empty unless ``overwrite``); return its path.
+
+    ``include_ended_early``: count runs that ended before their fleet steps in Table 7 and the
+    statistics too (marked †); by default they are only listed in "Ended early"."""
     import matplotlib
 
     matplotlib.use("Agg", force=True)
     import matplotlib.pyplot as plt
 
     out = Path(out_dir)
-    with Study.open(db_path) as study, atomic_folder(out, overwrite) as tmp:
+    with Study.open(db_path) as study, \
+            atomic_folder(out, overwrite, kind="report", protect=[db_path]) as tmp:
         cfg = study.config
         names = [c.name for c in cfg.conditions]
         algo = {c.name: c.algorithm for c in cfg.conditions}
         rows = collect_condition_rows(study)
-        done = [r for r in rows if r.status == "completed" and r.metrics is not None]
-        excluded = [r for r in rows if r.status not in ("completed", "pending")]
+        early = [r for r in rows if r.status == "ended_early"]
+        counted = ("completed", "ended_early") if include_ended_early else ("completed",)
+        done = [r for r in rows if r.status in counted and r.metrics is not None]
+        excluded = [r for r in rows if r.status not in ("completed", "pending", "ended_early")]
+        early_in = {r.condition for r in done if r.status == "ended_early"}
+        mark = {n: " †" if n in early_in else "" for n in names}
         vals: dict[str, dict[str, list[float]]] = {n: {k: [] for k, _ in METRICS} for n in names}
         for r in done:
             md = r.metrics.as_dict()  # type: ignore[union-attr]
             for k, _ in METRICS:
                 if md[k] is not None:
                     vals[r.condition][k].append(float(md[k]))
-        tlx_rows = study.store.query("SELECT condition, scale, value, mode FROM tlx")
+        # TLX: answers about parts that completed (flagged ones, about parts that did not,
+        # are counted apart); full mode adds the raw and weighted TLX scores per part
         tlx_mode = cfg.tlx.mode
         scales = ["mental_demand", "frustration"] if tlx_mode != "full" else list(SCALES)
-        tlx: dict[str, dict[str, list[float]]] = {n: {s: [] for s in scales} for n in names}
-        for t in tlx_rows:
-            if t["condition"] in tlx and t["scale"] in tlx[t["condition"]]:
+        score_keys_tlx = ["raw_tlx", "weighted_tlx"] if tlx_mode == "full" else []
+        tlx: dict[str, dict[str, list[float]]] = {
+            n: {s: [] for s in scales + score_keys_tlx} for n in names}
+        tlx_flagged: set[tuple[str, str]] = set()
+        for t in tlx_rows(study):
+            if t["flagged"]:
+                tlx_flagged.add((t["participant_id"], t["condition"]))
+            elif t["condition"] in tlx and t["scale"] in tlx[t["condition"]]:
                 tlx[t["condition"]][t["scale"]].append(float(t["value"]))
         parts = study.study_progress()
 
@@ -112,19 +141,40 @@ def write_report(db_path: str | Path, out_dir: str | Path, *, overwrite: bool = 
         lines.append(f"Generated {_dt.datetime.now().astimezone().isoformat(timespec='seconds')}"
                      f" from `{Path(db_path).name}`.")
         finished = sum(p.state == "finished" for p in parts)
+        what = ("completed condition runs and runs that ended early (marked †)"
+                if include_ended_early else "completed condition runs only (not those that "
+                "ended early)")
         lines.append(f"Participants: {len(parts)} ({finished} finished). Statistics use "
-                     "completed condition runs only; values are mean ± sample sd over "
-                     "participants (n/a with fewer than 2).")
+                     f"{what}; values are mean ± sample sd over participants (n/a with fewer "
+                     "than 2).")
+        ran = [r for r in rows if r.metrics is not None and r.status != "pending"]
+        slow = [r for r in ran if r.metrics.realtime_factor is not None
+                and r.metrics.realtime_factor < SLOW_REALTIME_FACTOR]
+        if slow:
+            lines += ["", f"⚠️ **{len(slow)} run(s) ran below {SLOW_REALTIME_FACTOR}x real time** "
+                      "(the machine was too slow for the fleet clock): their wall clock times are "
+                      "inflated. " + ", ".join(
+                          f"{r.participant_id}/{r.condition} {r.metrics.realtime_factor:.2f}x"
+                          for r in slow)]
         lines += ["", "## Conditions", ""]
         lines += _table(["Condition", "Algorithm", "Gating", "Fleet steps", "Robots",
-                         "Completed runs"],
-                        [[c.name, c.algorithm, c.gating, _steps_cell(c.fleet_steps, done, c.name), str(c.robots),
-                          str(len([r for r in done if r.condition == c.name]))]
+                         "Completed runs", "Ended early", "Real-time factor"],
+                        [[c.name, c.algorithm, c.gating, _steps_cell(
+                            c.fleet_steps, [r for r in done if r.status == "completed"], c.name),
+                          str(c.robots),
+                          str(len([r for r in done if r.condition == c.name
+                                   and r.status == "completed"])),
+                          str(len([r for r in early if r.condition == c.name]))
+                          + (" (counted)" if include_ended_early and c.name in early_in else ""),
+                          _rtf_cell([r for r in done if r.condition == c.name])]
                          for c in cfg.conditions])
         lines += ["", "## Wall clock time (appendix Table 7)", ""]
         lines += _table(["Algorithm", "Human Wall Clock Time (s)", "Total Wall Clock Time (s)"],
-                        [[f"{n} ({algo[n]})", fmt_mean_sd(vals[n]["human_teleop_s"]),
+                        [[f"{n} ({algo[n]}){mark[n]}", fmt_mean_sd(vals[n]["human_teleop_s"]),
                           fmt_mean_sd(vals[n]["total_s"])] for n in names])
+        if early_in:
+            lines += ["", "† includes runs that ended before their fleet steps (see \"Ended "
+                      "early\")."]
         lines += ["", "![Wall clock time](wallclock.png)", "", "## Task scores", ""]
         score_keys = ["robot_successes", "pairs_found", "interventions", "help_requests",
                       "context_switches", "human_actions", "robot_actions", "queue_wait_mean_s"]
@@ -140,7 +190,39 @@ def write_report(db_path: str | Path, out_dir: str | Path, *, overwrite: bool = 
             lines.append("")
         lines += _table(["Condition"] + [SCALES[s].label for s in scales],
                         [[n] + [fmt_mean_sd(tlx[n][s]) for s in scales] for n in names])
+        if tlx_mode == "full":
+            weighted = cfg.tlx.pairwise_weights
+            lines += ["", "Workload scores beside the paper's two-scale form (mental demand and "
+                      "frustration): raw TLX = the mean of the six scales; weighted TLX = "
+                      "sum(weight x rating) / 15, weights = times each scale was chosen in the "
+                      "15 pairwise comparisons"
+                      + (f" (asked {'once per session' if cfg.tlx.pairwise_when == 'session' else 'after each part'})."
+                         if weighted else " (not asked in this study: n/a)."), ""]
+            lines += _table(["Condition", "Mental demand", "Frustration", "Raw TLX", "Weighted TLX"],
+                            [[n] + [fmt_mean_sd(tlx[n][k]) for k in
+                                    ("mental_demand", "frustration", "raw_tlx", "weighted_tlx")]
+                             for n in names])
+        if tlx_flagged:
+            lines += ["", f"{len(tlx_flagged)} questionnaire(s) about parts that did not complete "
+                      "(flagged in tlx.csv) are not in these statistics."]
         lines += ["", "![NASA-TLX](tlx.png)", ""]
+        if early:
+            lines += ["## Ended early", ""]
+            lines.append("Condition runs stopped before their planned fleet steps. "
+                         + ("They are counted in the statistics above (marked †)."
+                            if include_ended_early else
+                            "They are not in Table 7, the figures or the statistics (write the "
+                            "report with --include-ended-early to count them)."))
+            lines.append("")
+            lines += _table(["Participant", "Condition", "Fleet steps run", "Ended by",
+                             "Reason", "Real-time factor"],
+                            [[r.participant_id, r.condition,
+                              f"{r.steps_run if r.steps_run is not None else '?'} of "
+                              f"{r.steps_planned if r.steps_planned is not None else '?'}",
+                              r.ended_by or "-", r.end_reason or "-",
+                              _rtf_cell([r]) if r.metrics is not None else "n/a"]
+                             for r in early])
+            lines.append("")
         if excluded:
             lines += ["## Excluded runs", ""]
             lines += _table(["Participant", "Condition", "Status", "Flags", "Attempts"],
@@ -163,7 +245,7 @@ def write_report(db_path: str | Path, out_dir: str | Path, *, overwrite: bool = 
                     m, sd = mean_sd(vals[n][k])
                     w.writerow([n, algo[n], k, len(vals[n][k]), "" if m is None else repr(m),
                                 "" if sd is None else repr(sd)])
-                for s in scales:
+                for s in scales + score_keys_tlx:
                     m, sd = mean_sd(tlx[n][s])
                     w.writerow([n, algo[n], f"tlx_{s}", len(tlx[n][s]),
                                 "" if m is None else repr(m), "" if sd is None else repr(sd)])

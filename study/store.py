@@ -132,6 +132,48 @@ MIGRATIONS: list[tuple[int, str, list[str]]] = [
             "CREATE INDEX events_by_type ON events (type, condition_run)",
         ],
     ),
+    (
+        3,
+        "status ended_early (a condition ended before its fleet steps); steps planned/run and "
+        "who ended a step",
+        [
+            # SQLite cannot alter a CHECK constraint: rebuild the table (foreign keys are off
+            # during migrations, see apply_migrations; the ids, and so every reference, are kept)
+            """CREATE TABLE condition_run_v3 (
+                id INTEGER PRIMARY KEY,
+                participant INTEGER NOT NULL REFERENCES participant(id),
+                step_index INTEGER NOT NULL,
+                attempt INTEGER NOT NULL DEFAULT 1,
+                kind TEXT NOT NULL,
+                condition TEXT,
+                position INTEGER,
+                algorithm TEXT,
+                gating TEXT,
+                params TEXT NOT NULL DEFAULT '{}',
+                status TEXT NOT NULL CHECK (status IN
+                    ('pending', 'active', 'completed', 'ended_early', 'aborted', 'interrupted')),
+                flags TEXT NOT NULL DEFAULT '',
+                reason TEXT NOT NULL DEFAULT '',
+                owner TEXT,
+                started_wall REAL,
+                started_mono REAL,
+                ended_wall REAL,
+                ended_mono REAL,
+                steps_planned INTEGER,
+                steps_run INTEGER,
+                ended_by TEXT,
+                UNIQUE (participant, step_index, attempt)
+            )""",
+            """INSERT INTO condition_run_v3 (id, participant, step_index, attempt, kind,
+                condition, position, algorithm, gating, params, status, flags, reason, owner,
+                started_wall, started_mono, ended_wall, ended_mono)
+               SELECT id, participant, step_index, attempt, kind, condition, position, algorithm,
+                gating, params, status, flags, reason, owner, started_wall, started_mono,
+                ended_wall, ended_mono FROM condition_run""",
+            "DROP TABLE condition_run",
+            "ALTER TABLE condition_run_v3 RENAME TO condition_run",
+        ],
+    ),
 ]
 SCHEMA_VERSION = MIGRATIONS[-1][0]
 
@@ -145,22 +187,33 @@ def apply_migrations(conn: sqlite3.Connection, target: int = SCHEMA_VERSION) -> 
         "description TEXT NOT NULL, applied_wall REAL NOT NULL)"
     )
     current = conn.execute("SELECT COALESCE(MAX(version), 0) FROM schema_version").fetchone()[0]
-    for version, description, statements in MIGRATIONS:
-        if version <= current or version > target:
-            continue
-        conn.execute("BEGIN IMMEDIATE")
-        try:
-            for sql in statements:
-                conn.execute(sql)
-            conn.execute(
-                "INSERT INTO schema_version (version, description, applied_wall) VALUES (?,?,?)",
-                (version, description, time.time()),
-            )
-            conn.execute("COMMIT")
-        except BaseException:
-            conn.execute("ROLLBACK")
-            raise
-        current = version
+    # Foreign keys are off while migrating (SQLite's procedure for rebuilding a table: they
+    # cannot be switched inside a transaction), and checked before each migration commits.
+    fk = conn.execute("PRAGMA foreign_keys").fetchone()[0]
+    conn.execute("PRAGMA foreign_keys=OFF")
+    try:
+        for version, description, statements in MIGRATIONS:
+            if version <= current or version > target:
+                continue
+            conn.execute("BEGIN IMMEDIATE")
+            try:
+                for sql in statements:
+                    conn.execute(sql)
+                bad = conn.execute("PRAGMA foreign_key_check").fetchall()
+                if bad:
+                    raise sqlite3.IntegrityError(
+                        f"migration {version} would break {len(bad)} foreign key(s): {bad[:3]}")
+                conn.execute(
+                    "INSERT INTO schema_version (version, description, applied_wall) "
+                    "VALUES (?,?,?)", (version, description, time.time()),
+                )
+                conn.execute("COMMIT")
+            except BaseException:
+                conn.execute("ROLLBACK")
+                raise
+            current = version
+    finally:
+        conn.execute(f"PRAGMA foreign_keys={'ON' if fk else 'OFF'}")
     return current
 
 

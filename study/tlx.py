@@ -11,12 +11,23 @@ Modes (``[tlx] mode`` in the study config):
   exactly as the participant marked them, never flipped.
 * optional pairwise weights (``full`` only): the 15 comparisons "which of these two contributed
   more to your workload?"; a subscale's weight is how often it was chosen (0-5, sum 15); the
-  weighted workload is ``sum(weight * rating) / 15``.
+  weighted workload is ``sum(weight * rating) / 15``. ``[tlx] pairwise_when``: ``session``
+  (default, the standard's way: once, after all parts, weights for every part) or
+  ``each_part``. Pairs and sides are shown in a seeded random order per participant
+  (:func:`pair_order`).
+
+Administering it: :class:`Questionnaire` is one TLX step as the participant fills it in
+(``Study.tlx_questionnaire`` builds it; the page, ``app.tlx_form``, and the simulated person
+send its marks): no mark is pre-set, every scale and comparison is required, and what is
+missing is named as the participant sees it ("Part 2 of 4: Effort", "comparison 7 of 15").
+Parts that did not complete are not asked unless ``[tlx] ask_incomplete``.
 """
 
 from __future__ import annotations
 
+import hashlib
 import itertools
+import random
 from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any
@@ -172,3 +183,114 @@ def raw_tlx(ratings: Mapping[str, int]) -> float:
     """The unweighted ("raw TLX") mean of the full subscales."""
     validate_ratings("full", ratings)
     return sum(ratings[k] for k in FULL_SCALE_KEYS) / len(FULL_SCALE_KEYS)
+
+
+# --------------------------------------------------------------------------- administering it
+def pair_order(seed: int, participant_id: str, salt: str = "") -> list[tuple[str, str]]:
+    """The 15 comparisons in the order, and with the sides (left, right), shown to one
+    participant: a shuffle seeded by ``sha256(f"{seed}|{participant_id}|{salt}")`` (the study
+    seed, the participant ID and, for ``pairwise_when = "each_part"``, the step), so it is
+    random per participant and the same every time it is computed."""
+    digest = hashlib.sha256(f"{seed}|{participant_id}|{salt}".encode()).digest()
+    rng = random.Random(int.from_bytes(digest[:8], "big"))
+    pairs = list(PAIRS)
+    rng.shuffle(pairs)
+    return [(a, b) if rng.random() < 0.5 else (b, a) for a, b in pairs]
+
+
+def scores(ratings: Mapping[str, int], weights: Mapping[str, int] | None) -> dict[str, float | None]:
+    """``raw_tlx`` (mean of the six) and ``weighted_tlx`` (``sum(w * r) / 15``; None without
+    weights) of one part's full-mode ratings."""
+    return {"raw_tlx": raw_tlx(ratings),
+            "weighted_tlx": None if weights is None else weighted_workload(ratings, weights)}
+
+
+@dataclass(frozen=True)
+class Part:
+    """One part (condition run) the questionnaire asks about, as the participant knows it."""
+
+    condition: str  # the condition's name: stored with the answers, never shown
+    label: str  # "Part 2 of 4"
+    reminder: str  # a neutral reminder of what the part was (no algorithm name)
+    complete: bool = True  # its run completed (answers about other parts are flagged)
+
+
+class Questionnaire:
+    """One TLX step as the participant fills it in: nothing is pre-set, every scale of every
+    part and every comparison must be answered. Answers arrive one at a time (a radio mark on
+    the page: :meth:`answer`) and :meth:`payload` gives what ``Study.submit_tlx`` takes; it
+    refuses (naming what is missing) while anything is unanswered. Pure: no I/O, no threads
+    (the caller locks)."""
+
+    def __init__(self, mode: str, parts: list[Part], *, pairs: list[tuple[str, str]] | None = None,
+                 weights_step: bool = False) -> None:
+        self.mode = mode
+        self.scales = scales_for(mode) if parts else ()
+        self.range = range_for(mode)
+        self.parts = list(parts)
+        self.pairs = [tuple(p) for p in pairs] if pairs else []
+        self.weights_step = weights_step
+        self.ratings: dict[int, dict[str, int]] = {}
+        self.choices: dict[int, str] = {}
+        self.refused = ""  # the last refusal, for the page
+        self.show_missing = False  # after a refused Submit: mark what is missing
+
+    @property
+    def values(self) -> list[int]:
+        return list(range(self.range.low, self.range.high + 1, self.range.step))
+
+    def rate(self, part: int, scale: str, value: int) -> None:
+        if not 0 <= part < len(self.parts):
+            raise TLXError(f"no part {part} in this questionnaire")
+        if scale not in self.scales:
+            raise TLXError(f"no scale {scale!r} in this questionnaire")
+        if isinstance(value, bool) or not isinstance(value, int) or value not in self.values:
+            raise TLXError(f"{SCALES[scale].label}: {value!r} is not a mark of the scale")
+        self.ratings.setdefault(part, {})[scale] = value
+
+    def choose(self, pair: int, scale: str) -> None:
+        if not 0 <= pair < len(self.pairs):
+            raise TLXError(f"no comparison {pair} in this questionnaire")
+        if scale not in self.pairs[pair]:
+            raise TLXError(f"comparison {pair + 1}: {scale!r} is not one of its two scales")
+        self.choices[pair] = scale
+
+    def answer(self, code: Any) -> None:
+        """One mark from the page: ``r:<part>:<scale>:<value>`` or ``p:<pair>:<scale>``."""
+        if not isinstance(code, str) or len(code) > 64:
+            raise TLXError("a TLX answer must be a short string")
+        bits = code.split(":")
+        try:
+            if bits[0] == "r" and len(bits) == 4:
+                self.rate(int(bits[1]), bits[2], int(bits[3]))
+                return
+            if bits[0] == "p" and len(bits) == 3:
+                self.choose(int(bits[1]), bits[2])
+                return
+        except ValueError:
+            pass
+        raise TLXError(f"not a TLX answer: {code[:40]!r}")
+
+    def missing(self) -> list[str]:
+        """What is still unanswered, as the page names it ("Part 1 of 4: Effort", "comparison
+        7 of 15")."""
+        out = []
+        for k, part in enumerate(self.parts):
+            got = self.ratings.get(k, {})
+            out += [f"{part.label}: {SCALES[s].label}" for s in self.scales if s not in got]
+        n = len(self.pairs)
+        out += [f"comparison {i + 1} of {n}" for i in range(n) if i not in self.choices]
+        return out
+
+    def payload(self) -> tuple[dict[str, dict[str, int]], Any]:
+        """``(ratings, pairwise)`` for ``Study.submit_tlx``; refused while anything is missing."""
+        missing = self.missing()
+        if missing:
+            shown = ", ".join(missing[:8]) + (f" and {len(missing) - 8} more" if len(missing) > 8 else "")
+            raise TLXError(f"please answer every question before you submit; not answered yet: {shown}")
+        ratings = {p.condition: dict(self.ratings[k]) for k, p in enumerate(self.parts)}
+        pairwise: Any = None
+        if self.pairs:
+            choices = {f"{a}|{b}": self.choices[i] for i, (a, b) in enumerate(self.pairs)}
+            pairwise = choices if self.weights_step else {p.condition: choices for p in self.parts}
+        return ratings, pairwise

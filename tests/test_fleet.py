@@ -122,7 +122,7 @@ def test_condition_ends_after_the_configured_number_of_fleet_steps():
     end = sink.of_type("condition_end")
     assert len(end) == 1 and end[0].data["reason"] == "done" and end[0].data["steps"] == 350
     # x grows 0.02 per step: success after 50 steps, then a reset
-    assert fleet.counters.successes == 3 * 7
+    assert fleet.counters.robot_successes == 3 * 7
     assert all(r.mode is Mode.STOPPED for r in fleet.robots)
     assert fleet.tick() == []
 
@@ -236,7 +236,7 @@ def test_headless_human_gated_with_a_simulated_gate():
     tasks = [FakeTask(horizon=60), FakeTask(horizon=60)]
     run_headless(fleet, LocalBackend(tasks), ExpertResponder(take_over_at=0.5, hand_back_after=3))
     assert sink.of_type("takeover") and sink.of_type("handback")
-    assert fleet.counters.human_actions > 0 and fleet.counters.successes >= 1
+    assert fleet.counters.human_actions > 0 and fleet.counters.robot_successes >= 1
 
 
 def test_bad_robot_index():

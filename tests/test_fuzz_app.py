@@ -150,7 +150,9 @@ def app(tmp_path_factory):
     raw = {"study": {"name": "fuzz"}, "defaults": {"fleet_steps": 5000, "robots": 1},
            "practice": {"concentration": True, "operator_demo": False, "robot_gated_episode": False,
                         "human_gated_exploration": False, "robots": 1},
-           "concentration": {"practice_cards": 12, "study_cards": 12}, "tlx": {"mode": "paper"},
+           # the condition is ended early below: ask_incomplete = true still asks its questionnaire
+           "concentration": {"practice_cards": 12, "study_cards": 12},
+           "tlx": {"mode": "paper", "ask_incomplete": True},
            "conditions": [{"name": "ThriftyDAgger", "algorithm": "thrifty"}]}
     with Study.create(db, config_from_dict(raw)) as st:
         st.add_participant("F1")
@@ -324,29 +326,39 @@ def test_gui_callbacks_take_malformed_messages_without_harm(app, pages):
     ctrl.complete()
     ctrl.next()
     assert ctrl.activity.kind == "tlx"
-    wait_for(lambda: (page.pump(0.2), "Submit answers" in [m["props"].get("label") for m in page.gui.values()])[1],
-             30, "the questionnaire on the page")
-    sliders = [u for u, m in page.gui.items() if m["type"] == "GuiSliderMessage"]
-    submit = page.find("Button", "Submit answers")
-    assert len(sliders) == 2
-    # viser casts slider values to int and drops values it cannot cast (the slider keeps its
-    # value): start from an out-of-range value, so every submission below must be refused
-    # (True -> 1 and 4.5 -> 4 would be answers, not junk)
-    bad = [0] + [v for v in junk_values(rng) if not isinstance(v, bool)] + [6, -3]
-    for v in bad:  # out of range, NaN, inf, strings, bytes, lists, huge
-        for u in sliders:
-            page.update(u, value=v)
-        page.click(submit)
-        page.pump(0.3)
+    form = wait_for(lambda: (page.pump(0.2), page.html_containing("data-testid='tlx-form'"))[1], 30,
+                    "the questionnaire on the page")
+    assert " checked" not in form and form.count("type='radio'") == 2 * 5  # nothing pre-set
+    # the form's marks and its Submit come over the bridge (ui 'tlx'): junk marks are ignored,
+    # and every Submit before both scales are marked is refused (the page says what is missing)
+    ws = bridge_socket(app, page)
+    errors0 = app.bridge.stats.callback_errors
+    junk = [v for v in junk_values(rng)] + ["r:0:mental_demand:0", "r:0:mental_demand:6", "r:1:frustration:3",
+                                           "r:0:effort:3", "p:0:effort", "r:0:frustration:2.5", "r:-1:frustration:3",
+                                           "r::frustration:3", "r:0:frustration:" + "9" * 40, "submit "]
+    for v in junk:
+        frame = json.dumps({"t": "ui", "n": "tlx", "v": v}, default=str)
+        if len(frame) >= 2000:
+            continue  # bigger frames close the socket (the other test shows it)
+        ws.send(frame)
+        ws.send(json.dumps({"t": "ui", "n": "tlx", "v": "submit"}))
+        time.sleep(0.05)  # under the page rate limit
+    ws.send(json.dumps({"t": "ui", "n": "tlx", "v": "r:0:mental_demand:2"}))
+    ws.send(json.dumps({"t": "ui", "n": "tlx", "v": "submit"}))  # frustration is still missing
+    wait_for(lambda: (page.pump(0.2), page.html_containing("Not answered yet: Part 1 of 1: Frustration"))[1], 20,
+             "the refusal naming the missing scale")
     page.pump(1.0)
     assert ctrl.activity.kind == "tlx"  # no junk answer was stored
     assert db_rows(app, "SELECT COUNT(*) FROM tlx") == [(0,)]
-    assert "⚠️" in page.markdowns()
+    assert ctrl.activity.questionnaire.ratings == {0: {"mental_demand": 2}}
+    assert app.bridge.stats.callback_errors == errors0
+    # a viser-side click cannot answer either (no slider, no viser Submit button)
+    assert not [m for m in page.gui.values() if m["type"] == "GuiSliderMessage"]
     # and valid answers are stored exactly
-    for u, v in zip(sliders, (2, 5)):
-        page.update(u, value=v)
-    page.click(submit)
+    ws.send(json.dumps({"t": "ui", "n": "tlx", "v": "r:0:frustration:5"}))
+    ws.send(json.dumps({"t": "ui", "n": "tlx", "v": "submit"}))
     wait_for(lambda: ctrl.activity.kind == "done", 20, "the answers to be stored")
+    ws.close()
     assert sorted(r[0] for r in db_rows(app, "SELECT value FROM tlx")) == [2, 5]
     with sqlite3.connect(str(app.cfg.study)) as con:
         assert con.execute("PRAGMA quick_check").fetchone()[0] == "ok"
@@ -405,7 +417,7 @@ def test_cli_flags_with_junk_give_one_clear_error(argv, needle):
     (["--url", "http://127.0.0.1:1", "--participant", "../x"], "participant ID"),
     (["--url", "http://127.0.0.1:1", "--participant", "P1"], "--participant needs --experimenter-url"),
     (["--url", "http://127.0.0.1:1", "--chromium", "/no/such/chromium"], "no such file"),
-    (["--url", "http://127.0.0.1:1", "--report", "/no/such/dir/r.json"], "does not exist"),
+    (["--url", "http://127.0.0.1:1", "--report", "/proc/version/r.json"], "is not a folder"),
     (["--url", "http://127.0.0.1:1"], "cannot open http://127.0.0.1:1"),
     (["--url"], ""),
     (["--url", "http://x", "--key-interval-s", "fast"], ""),

@@ -16,6 +16,7 @@ from study.errors import ExportError, ProtocolError
 from study.export import CSV_COLUMNS, export_study
 from study.fake_driver import drive_session, run_step, small_config
 from study.protocol import Study
+from study.store import SCHEMA_VERSION
 from study.report import FIGURES, write_report
 from thrifty_core.events import FakeClock
 
@@ -139,7 +140,7 @@ def test_other_csvs(exported, study_db):
     assert {t["scale"] for t in tlx} == {"mental_demand", "frustration"}
     assert all(1 <= int(t["value"]) <= 5 for t in tlx)
     m = json.loads((exported / "manifest.json").read_text())
-    assert m["rows"]["events.csv"] == len(events) and m["schema_version"] == 2
+    assert m["rows"]["events.csv"] == len(events) and m["schema_version"] == SCHEMA_VERSION
 
 
 def test_hdf5(exported):
@@ -195,8 +196,13 @@ def test_export_folder_rules(study_db, tmp_path, monkeypatch):
     empty.mkdir()
     export_study(study_db, empty)
     assert (empty / "conditions.csv").is_file()
-    export_study(study_db, full, overwrite=True)
-    assert not (full / "keep.txt").exists() and (full / "events.csv").is_file()
+    # --overwrite replaces only an earlier export (its manifest lists every file), never keep.txt
+    with pytest.raises(ExportError, match="not a folder written by thrifty-study"):
+        export_study(study_db, full, overwrite=True)
+    assert sorted(p.name for p in full.iterdir()) == ["keep.txt"]
+    before = (empty / "events.csv").stat().st_ino
+    export_study(study_db, empty, overwrite=True)
+    assert (empty / "events.csv").is_file() and (empty / "events.csv").stat().st_ino != before
 
     def boom(*a, **k):
         raise RuntimeError("disk on fire")

@@ -46,7 +46,7 @@ def test_session_plan_and_latin_orders(study):
 
 def test_per_condition_and_practice_switches(tmp_path):
     cfg = small_config(5, tlx_mode="full", pairwise=True, operator_demo=False,
-                       concentration=False)
+                       concentration=False, pairwise_when="each_part")
     with Study.create(tmp_path / "s.sqlite", cfg, FakeClock()) as s:
         pid = s.add_participant("A")
         kinds = [x.kind for x in s.steps(pid)]
@@ -229,7 +229,7 @@ def test_tlx_aborted_condition_optional_and_wrong_step(study):
 
 def test_full_tlx_with_weights(tmp_path):
     from study.tlx import PAIRS
-    cfg = small_config(5, tlx_mode="full", pairwise=True, operator_demo=False,
+    cfg = small_config(5, tlx_mode="full", pairwise=True, pairwise_when="each_part", operator_demo=False,
                        concentration=False, robot_gated_episode=False,
                        human_gated_exploration=False)
     with Study.create(tmp_path / "s.sqlite", cfg, FakeClock()) as s:

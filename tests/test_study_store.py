@@ -26,9 +26,9 @@ def test_pragmas_and_schema(path):
         c = st._conn
         assert c.execute("PRAGMA journal_mode").fetchone()[0] == "wal"
         assert c.execute("PRAGMA synchronous").fetchone()[0] == 2  # FULL
-        assert st.schema_version() == SCHEMA_VERSION == 2
+        assert st.schema_version() == SCHEMA_VERSION == 3
         versions = [r["version"] for r in st.query("SELECT version FROM schema_version")]
-        assert versions == [1, 2]
+        assert versions == [1, 2, 3]
         cols = {r["name"] for r in st.query("PRAGMA table_info(events)")}
         assert cols == {"id", "participant", "condition_run", "type", "robot", "fleet_step",
                         "t_mono", "t_wall", "data", "arrays"}
@@ -98,7 +98,7 @@ def test_newer_schema_refused(path):
     c.commit()
     c.close()
     with pytest.raises(StoreError, match=r"newer thrifty-study \(schema version 99; this "
-                                         r"version reads up to 2\)"):
+                                         r"version reads up to 3\)"):
         Study.open(path)
 
 
@@ -184,8 +184,9 @@ def test_migration_from_version_1(tmp_path):
               "value, t_wall) VALUES (1, 'SafeDAgger', NULL, 1, 'paper', 'frustration', 4, 0)")
     c.close()
     with StudyStore.open(p) as st:
-        assert st.schema_version() == 2
-        assert [r["version"] for r in st.query("SELECT version FROM schema_version")] == [1, 2]
+        assert st.schema_version() == SCHEMA_VERSION
+        assert [r["version"] for r in st.query("SELECT version FROM schema_version")] == \
+            list(range(1, SCHEMA_VERSION + 1))
         row = st.query("SELECT scale, value, weight FROM tlx")[0]
         assert row == {"scale": "frustration", "value": 4, "weight": None}
         assert st.query("SELECT COUNT(*) AS n FROM tlx_pairwise")[0]["n"] == 0

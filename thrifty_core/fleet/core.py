@@ -31,6 +31,7 @@ from typing import Any, Callable, Protocol
 
 import numpy as np
 
+from thrifty_core.counters import CountingEmitter, Counters
 from thrifty_core.datasets import MODE_HUMAN, MODE_ROBOT
 from thrifty_core.errors import ThriftyError
 from thrifty_core.events import Emitter
@@ -129,14 +130,9 @@ class RobotState:
     last_risk: float = math.nan
 
 
-@dataclass
-class FleetCounters:
-    requests: int = 0
-    context_switches: int = 0
-    human_actions: int = 0
-    robot_actions: int = 0
-    successes: int = 0
-    episodes: int = 0
+# The fleet's counters are the one fold over its events (thrifty_core.counters): the fleet feeds
+# it every event it emits, so the live pages show what the export computes from the stored events.
+FleetCounters = Counters
 
 
 @dataclass
@@ -173,7 +169,8 @@ class Fleet:
         if steps < 1:
             raise ThriftyError(f"a condition needs at least one fleet time step, got {steps}")
         self.controller = controller
-        self.emit = emit
+        self.counters = Counters()
+        self.emit = CountingEmitter(emit, self.counters)  # every event the fleet emits is counted
         self.clock = emit.clock
         self.steps = int(steps)
         self.human_gated = (not controller.robot_gated) if human_gated is None else human_gated
@@ -182,7 +179,6 @@ class Fleet:
         self.serving: int | None = None
         self.fleet_step = 0
         self.finished = False
-        self.counters = FleetCounters()
         self._seeds = seeds or (lambda robot, episode: 1000 * robot + episode)
         self.human_noise_std = float(human_noise_std)
         self._rng = rng or np.random.default_rng(0)
@@ -287,20 +283,17 @@ class Fleet:
         if human:
             r.human_actions += 1
             r.episode_human_actions += 1
-            self.counters.human_actions += 1
             if r.request is not None:
                 r.request.human_actions += 1
         else:
             r.robot_actions += 1
             r.episode_robot_actions += 1
-            self.counters.robot_actions += 1
         if self.on_label is not None:
             self.on_label(Label(r.id, obs_before, cmd.label, obs, cmd.mode, bool(success), bool(done)))
         r.obs = obs
         cmds: list[Command] = []
         if success:
             r.successes += 1
-            self.counters.successes += 1
             self.emit("success", robot=r.id, fleet_step=self.fleet_step, episode=r.episode, t=r.t)
         if self.finished:
             r.mode = Mode.STOPPED  # a step that was in flight when the condition ended
@@ -344,9 +337,10 @@ class Fleet:
         return cmds
 
     # ------------------------------------------------------------------ the human
-    def human_key(self, robot: int, key: str) -> tuple[list[Command], str]:
+    def human_key(self, robot: int, key: str, shown: int | None = None) -> tuple[list[Command], str]:
         """A teleop key for ``robot``. Returns (commands, outcome) where outcome is
-        ``"ok"``, ``"queued"``, or why the key was refused (it is still logged)."""
+        ``"ok"``, ``"queued"``, or why the key was refused (it is still logged). ``shown``
+        (the robot the page showed, see :meth:`shown_key`) goes into the ``key_press`` event."""
         r = self._robot(robot)
         if r.mode is not Mode.HUMAN:
             self.emit("key_press", robot=robot, fleet_step=self.fleet_step, key=key, accepted=False,
@@ -358,7 +352,30 @@ class Fleet:
             self.emit("key_press", robot=robot, fleet_step=self.fleet_step, key=str(key)[:16],
                       accepted=False, why="unknown key")
             return [], str(exc)
-        return self._human_act(r, action, key)
+        return self._human_act(r, action, key, {} if shown is None else {"shown": int(shown)})
+
+    def shown_key(self, shown: int | None, key: str, hold: str | None = None,
+                  view: int | None = None) -> tuple[list[Command], str]:
+        """A teleop key from a page whose teleop view showed robot ``shown`` (None: none).
+
+        It is applied only if ``shown`` is the robot under human control now and the app has
+        no reason to hold it (``hold``, e.g. the page has not confirmed the new robot yet, or
+        the lockout after a switch runs). Otherwise it is recorded as ``key_dropped`` (shown
+        vs served robot) and returns ``(, "dropped")``; a key with no robot shown and none
+        served is a refused ``key_press`` as before. A key is never applied to a robot the
+        page did not show."""
+        served = self.serving
+        if hold is None and shown is not None and shown == served:
+            return self.human_key(shown, key, shown=shown)
+        if shown is None and served is None:
+            self.emit("key_press", fleet_step=self.fleet_step, key=str(key)[:16], accepted=False,
+                      why="no robot under human control")
+            return [], "no robot under human control"
+        if hold is None:
+            hold = "robot not shown" if shown != served else "held"
+        self.emit("key_dropped", robot=shown, fleet_step=self.fleet_step, key=str(key)[:16],
+                  shown=shown, served=served, why=str(hold)[:64], view=view)
+        return [], "dropped"
 
     def human_action(self, robot: int, action: np.ndarray) -> tuple[list[Command], str]:
         """A continuous supervisor action for ``robot`` (scripted supervisors, tests)."""
@@ -416,7 +433,7 @@ class Fleet:
             r.pending.clear()
         self.finished = True
         self.emit("condition_end", fleet_step=self.fleet_step, reason=reason, steps=self.fleet_step,
-                  **{f"total_{k}": v for k, v in vars(self.counters).items()})
+                  **{f"total_{k}": v for k, v in self.counters.as_dict().items()})
         self._changed()
         return []
 
@@ -440,20 +457,22 @@ class Fleet:
         r.seed = int(self._seeds(r.id, r.episode))
         return Reset(r.id, r.seed)
 
-    def _human_act(self, r: RobotState, action: np.ndarray, key: str | None) -> tuple[list[Command], str]:
+    def _human_act(self, r: RobotState, action: np.ndarray, key: str | None,
+                   extra: dict[str, Any] | None = None) -> tuple[list[Command], str]:
+        extra = extra or {}
         if r.request is not None and r.request.first_action_at is None:
             r.request.first_action_at = self.clock.monotonic()
         if r.busy:
             if len(r.pending) >= MAX_PENDING_HUMAN:
                 self.emit("key_press", robot=r.id, fleet_step=self.fleet_step, key=key, accepted=False,
-                          why="busy: too many presses while the robot moves")
+                          why="busy: too many presses while the robot moves", **extra)
                 return [], "busy"
             r.pending.append((key, action))
             self.emit("key_press", robot=r.id, fleet_step=self.fleet_step, key=key, accepted=True,
-                      queued=True)
+                      queued=True, **extra)
             return [], "queued"
         self.emit("key_press", robot=r.id, fleet_step=self.fleet_step, key=key, accepted=True,
-                  queued=False)
+                  queued=False, **extra)
         return [self._step_cmd(r, action, MODE_HUMAN, key=key)], "ok"
 
     def _request_help(self, r: RobotState, d: RobotDecision) -> None:
@@ -461,8 +480,6 @@ class Fleet:
         r.mode = Mode.WAITING
         r.request = HelpRequest(d.reason, now, self.fleet_step)
         pos = self.queue.push(QueueEntry(r.id, now, self.fleet_step, d.reason))
-        self.counters.requests += 1
-        self.counters.context_switches += 1
         self.emit("help_request", robot=r.id, fleet_step=self.fleet_step, reason=d.reason,
                   queue_position=pos, novelty=_num(d.novelty), risk=_num(d.risk),
                   chime=self.serving is None and pos == 1)
@@ -489,8 +506,6 @@ class Fleet:
         r.request = HelpRequest("human", now, self.fleet_step, served_at=now, source=source)
         r.teleop.reset(r.gripper)
         self.serving = r.id
-        self.counters.requests += 1
-        self.counters.context_switches += 1
         self.emit("takeover", robot=r.id, fleet_step=self.fleet_step, source=source)
 
     def _end_help(self, r: RobotState, how: str, why: str) -> None:
@@ -513,8 +528,6 @@ class Fleet:
         r.request = None
         r.pending.clear()
         r.mode = Mode.AUTONOMOUS
-        if how != "condition_end":
-            self.counters.context_switches += 1
         if self.serving == r.id:
             self.serving = None
 
@@ -531,7 +544,6 @@ class Fleet:
         self.emit("episode_end", robot=r.id, fleet_step=self.fleet_step, episode=r.episode,
                   success=success, steps=r.t, human_actions=r.episode_human_actions,
                   robot_actions=r.episode_robot_actions)
-        self.counters.episodes += 1
         r.episodes_done += 1
         r.episode += 1
 

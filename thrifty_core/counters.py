@@ -1,0 +1,202 @@
+"""The one definition of every counter of a condition, as a fold over its events.
+
+:class:`Counters` is updated event by event (:meth:`Counters.apply`). The live fleet feeds it
+each event as it emits it (:class:`CountingEmitter`), so the live page and the experimenter page
+read it during the condition; ``study.metrics`` folds the stored events of a run with the same
+class for the export and the report. There is no second implementation: the numbers a page
+shows at a condition's end are the numbers in ``conditions.csv``.
+
+Definitions (docs/DATA.md "Metric definitions"):
+
+* ``help_requests``: ``help_request`` events (robot-gated requests; a human-gated take-over is
+  not a request);
+* ``interventions``: control periods begun: ``help_served`` or ``takeover`` of a robot not
+  already under human control;
+* ``context_switches``: robot->human changes (interventions) plus human->robot changes: a
+  ``help_ended`` / ``handback`` that closes an open period, unless ``how`` is
+  ``condition_end`` (a period cut off by the end of the condition is not a switch);
+* ``human_actions`` / ``robot_actions`` / ``robot_successes`` / ``episodes`` /
+  ``pairs_found``: ``human_action`` / ``robot_action`` / ``success`` / ``episode_end`` /
+  ``game_match`` events.
+
+The fold also keeps what the durations need (control periods, queue waits, start and end
+times, the fleet steps and the pace): see :meth:`Counters.control_intervals`.
+"""
+
+from __future__ import annotations
+
+import threading
+from typing import Any, Protocol
+
+COUNTER_NAMES: tuple[str, ...] = (
+    "help_requests", "interventions", "context_switches", "human_actions", "robot_actions",
+    "robot_successes", "episodes", "pairs_found",
+)
+# label of each counter on the pages (the same words as the export's column names)
+COUNTER_LABELS: dict[str, str] = {
+    "help_requests": "help requests", "interventions": "interventions",
+    "context_switches": "context switches", "human_actions": "human actions",
+    "robot_actions": "robot actions", "robot_successes": "robot successes",
+    "episodes": "episodes", "pairs_found": "pairs found",
+}
+CONTROL_START = ("help_served", "takeover")  # robot -> human
+CONTROL_END = ("help_ended", "handback")  # human -> robot
+_SIMPLE = {"human_action": "human_actions", "robot_action": "robot_actions",
+           "success": "robot_successes", "episode_end": "episodes", "game_match": "pairs_found",
+           "help_request": "help_requests"}
+SLOW_REALTIME_FACTOR = 0.9  # below this a paced condition is flagged (timing depends on the machine)
+
+
+class EventLike(Protocol):
+    type: str
+    robot: int | None
+    fleet_step: int | None
+    t_mono: float
+    data: dict[str, Any]
+
+
+def realtime_factor(fleet_steps: int, nominal_step_s: float | None,
+                    elapsed_s: float | None) -> float | None:
+    """Achieved speed against nominal: ``fleet_steps * nominal_step_s / elapsed_s``.
+
+    1.0 = the fleet clock kept its nominal pace (one fleet time step per speed-scaled env step);
+    below 1 the machine was too slow. None when unpaced (``nominal_step_s`` None or 0: speed 0)
+    or nothing ran yet."""
+    if not nominal_step_s or not elapsed_s or elapsed_s <= 0 or fleet_steps <= 0:
+        return None
+    return fleet_steps * float(nominal_step_s) / float(elapsed_s)
+
+
+def _int(v: Any) -> int | None:
+    return v if isinstance(v, int) and not isinstance(v, bool) else None
+
+
+class Counters:
+    """The fold. Thread-safe (the fleet thread and the UI thread may both feed it)."""
+
+    def __init__(self) -> None:
+        self._lock = threading.Lock()
+        self.help_requests = 0
+        self.interventions = 0
+        self.context_switches = 0
+        self.human_actions = 0
+        self.robot_actions = 0
+        self.robot_successes = 0
+        self.episodes = 0
+        self.pairs_found = 0
+        self.handed_back = 0  # control periods ended by hand-back / cede / episode end
+        # for the durations
+        self.start_t: float | None = None  # first condition_start
+        self.end_t: float | None = None  # last condition_end
+        self.first_t: float | None = None
+        self.last_t: float | None = None
+        self.planned_steps: int | None = None
+        self.end_steps: int | None = None
+        self.max_fleet_step = -1
+        self.speed: float | None = None
+        self.nominal_step_s: float | None = None
+        self._open: dict[Any, float] = {}  # robot -> start of its open control period
+        self._closed: list[tuple[float, float]] = []
+        self._pending: dict[Any, float] = {}  # robot -> its oldest unserved request
+        self.queue_waits: list[float] = []
+
+    # ------------------------------------------------------------------ the fold
+    def apply(self, e: EventLike) -> None:
+        with self._lock:
+            t = float(e.t_mono)
+            if self.first_t is None:
+                self.first_t = t
+            self.last_t = t
+            if e.fleet_step is not None:
+                self.max_fleet_step = max(self.max_fleet_step, int(e.fleet_step))
+            name = _SIMPLE.get(e.type)
+            if name is not None:
+                setattr(self, name, getattr(self, name) + 1)
+            if e.type == "help_request":
+                self._pending.setdefault(e.robot, t)
+            if e.type == "help_served" and e.robot in self._pending:
+                self.queue_waits.append(max(0.0, t - self._pending.pop(e.robot)))
+            if e.type in CONTROL_START:
+                if e.robot not in self._open:
+                    self._open[e.robot] = t
+                    self.interventions += 1
+                    self.context_switches += 1
+            elif e.type in CONTROL_END and e.robot in self._open:
+                self._closed.append((self._open.pop(e.robot), t))
+                if (e.data or {}).get("how") != "condition_end":
+                    self.context_switches += 1
+                    self.handed_back += 1
+            elif e.type == "condition_start":
+                d = e.data or {}
+                if self.start_t is None:
+                    self.start_t = t
+                    self.planned_steps = _int(d.get("planned_steps", d.get("fleet_steps")))
+                    sp = d.get("speed")
+                    self.speed = float(sp) if isinstance(sp, (int, float)) and not isinstance(sp, bool) else None
+                    ns = d.get("nominal_step_s")
+                    self.nominal_step_s = float(ns) if isinstance(ns, (int, float)) and ns else None
+            elif e.type == "condition_end":
+                self.end_t = t
+                d = e.data or {}
+                for key in ("fleet_steps", "steps"):
+                    fs = _int(d.get(key))
+                    if fs is not None:
+                        self.end_steps = fs
+                        break
+
+    @classmethod
+    def fold(cls, events: Any) -> "Counters":
+        c = cls()
+        for e in events:
+            c.apply(e)
+        return c
+
+    # ------------------------------------------------------------------ reading
+    def as_dict(self) -> dict[str, int]:
+        """The counters by their export names (COUNTER_NAMES)."""
+        with self._lock:
+            return {k: getattr(self, k) for k in COUNTER_NAMES}
+
+    @property
+    def fleet_steps(self) -> int:
+        """``condition_end``'s fleet steps; without it the largest fleet_step + 1."""
+        return self.end_steps if self.end_steps is not None else self.max_fleet_step + 1
+
+    @property
+    def end_time(self) -> float | None:
+        return self.end_t if self.end_t is not None else self.last_t
+
+    @property
+    def total_s(self) -> float | None:
+        start = self.start_t if self.start_t is not None else self.first_t
+        end = self.end_time
+        return None if start is None or end is None else max(0.0, end - start)
+
+    def control_intervals(self) -> list[tuple[float, float]]:
+        """(start, end) of each control period; one still open closes at the end."""
+        with self._lock:
+            out = list(self._closed)
+            end = self.end_time
+            if end is not None:
+                out += [(s, max(s, end)) for s in self._open.values()]
+            return out
+
+    def realtime_factor(self) -> float | None:
+        return realtime_factor(self.fleet_steps, self.nominal_step_s, self.total_s)
+
+
+class CountingEmitter:
+    """An :class:`~thrifty_core.events.Emitter` that folds every event it emits into
+    ``counters`` (everything else is the wrapped emitter's: ``deferred``, ``clock``...)."""
+
+    def __init__(self, emitter: Any, counters: Counters) -> None:
+        self._emitter = emitter
+        self.counters = counters
+
+    def __call__(self, type: str, **kw: Any) -> Any:
+        ev = self._emitter(type, **kw)
+        self.counters.apply(ev)
+        return ev
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self._emitter, name)
