@@ -12,7 +12,8 @@ What it does, like a person at the page (every action goes through the browser):
   "Hand back" button (or after ``max_hold_steps`` steps);
 * **Concentration**: clicks cards, one flip every ``flip_interval_s``, remembering each face it
   saw with probability ``memory`` (an imperfect memory), never while a robot is served;
-* **NASA-TLX**: sets every slider with the keyboard and clicks "Submit answers";
+* **NASA-TLX**: clicks one radio mark of every scale and one side of every pairwise comparison
+  and clicks "Submit answers";
 * **the experimenter** (``experimenter_url``): starts the participant's session if none runs,
   clicks "Start next part" whenever the participant page waits, and "Complete current part"
   for practice parts that run longer than ``practice_timeout_s`` (the human-gated exploration
@@ -61,7 +62,8 @@ CHROMIUM_ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-backg
 VIEWPORT = {"width": 960, "height": 600}  # small: the page's 3D view renders in software on CPU-only machines
 PLAYWRIGHT_KEYS = {"space": "Space"}  # bridge key name -> Playwright key name (others: the letter)
 
-# The page's bridge: its token, its origin (the bridge port) and whether teleop is armed.
+# The page's bridge: its token, its origin (the bridge port) and whether teleop keys count
+# (armed, and the page confirmed the served robot's view and its lockout is over).
 _JS_LINK = """() => {
   const b = window.__thriftyBridge;
   if (!b || b.isClosed()) return null;
@@ -70,7 +72,8 @@ _JS_LINK = """() => {
     if (s.dataset.token === b.token) origin = s.dataset.origin;
   }
   return {token: b.token, origin: origin, connected: !!b.state.connected,
-          armed: document.body ? document.body.dataset.thriftyArmed === '1' : false};
+          armed: document.body ? document.body.dataset.thriftyArmed === '1'
+                 && document.body.dataset.thriftyKeys === '1' : false};
 }"""
 _JS_CARDS = """() => Array.from(document.querySelectorAll('[data-testid=concentration] img[data-card]'))
   .map(e => [parseInt(e.dataset.card), e.dataset.state, e.dataset.face || null])"""
@@ -140,6 +143,7 @@ class BotConfig:
     sample_s: float = 5.0
     """Seconds between the samples of the server's state in the report."""
     seed: int = 0
+    """Seed of the bot's random choices (which cards it remembers, random TLX answers)."""
     chromium: str | None = None
     """Path of the Chromium binary (default: `chromium` on PATH)."""
 
@@ -231,6 +235,7 @@ class BotReport:
 
     def write(self, path: Path) -> None:
         path = Path(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
         tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
         tmp.write_text(json.dumps(self.to_dict(), indent=1))
         tmp.replace(path)
@@ -408,7 +413,9 @@ class BrowserBot:
 
     def armed(self) -> bool:
         try:
-            return bool(self.page.evaluate("() => document.body && document.body.dataset.thriftyArmed === '1'"))
+            # armed, and the page confirmed the served robot's view and its key lockout is over
+            return bool(self.page.evaluate("() => document.body && document.body.dataset.thriftyArmed === '1'"
+                                           " && document.body.dataset.thriftyKeys === '1'"))
         except Exception:  # noqa: BLE001
             return False
 
@@ -733,34 +740,40 @@ class BrowserBot:
 
     # ------------------------------------------------------------------ TLX
     def _tlx(self, a: dict[str, Any], t: float) -> None:
+        """Mark every scale (a click on one of its radio marks) and every pairwise comparison
+        on the page, then click "Submit answers" (the page refuses a form with a gap)."""
         if self._tlx_version == a["version"] or t - self._part_started < 0.5:
             return
-        sliders = self.page.get_by_role("slider")
-        n = sliders.count()
-        submit = self.page.get_by_role("button", name="Submit answers")
-        if n == 0 or submit.count() == 0:
+        form = self.page.locator("[data-testid=tlx-form]")
+        if form.count() == 0:
             return
+        shape = self.page.evaluate(
+            "() => { const f = document.querySelector('[data-testid=tlx-form]'); if (!f) return null;"
+            " const g = [...f.querySelectorAll('fieldset[data-scale]')].map(e => [e.dataset.part, e.dataset.scale,"
+            " [...e.querySelectorAll('input')].map(i => Number(i.value))]);"
+            " const p = [...f.querySelectorAll('fieldset[data-pair]')].map(e => [e.dataset.pair,"
+            " [...e.querySelectorAll('input')].map(i => i.value)]);"
+            " return [g, p]; }")
+        if not shape:
+            return
+        groups, pairs = shape
         answers = []
-        for i in range(n):
-            s = sliders.nth(i)
-            lo, hi = float(s.get_attribute("aria-valuemin")), float(s.get_attribute("aria-valuemax"))
-            s.focus()
-            self.page.keyboard.press("Home")
-            self.page.keyboard.press("ArrowRight")
-            step = float(s.get_attribute("aria-valuenow")) - lo or 1.0
-            n_steps = int(round((hi - lo) / step))
+        for part, scale, values in groups:
             if self.cfg.tlx_value is not None:
-                k = int(round((min(max(self.cfg.tlx_value, lo), hi) - lo) / step))
+                v = min(values, key=lambda x: abs(x - self.cfg.tlx_value))
             else:
-                k = int(self.rng.integers(0, n_steps + 1))
-            self.page.keyboard.press("Home")
-            for _ in range(k):
-                self.page.keyboard.press("ArrowRight")
-            answers.append(float(s.get_attribute("aria-valuenow")))
-        click(self.page, submit)
+                v = values[int(self.rng.integers(0, len(values)))]
+            click(self.page, f"[data-testid=tlx-form] input[name='tlx-{part}-{scale}'][value='{v}']")
+            answers.append(float(v))
+        choices = []
+        for i, sides in pairs:
+            side = sides[int(self.rng.integers(0, 2))]
+            click(self.page, f"[data-testid=tlx-form] input[name='tlx-pair-{i}'][value='{side}']")
+            choices.append(side)
+        click(self.page, "[data-testid=tlx-submit]")
         self._tlx_version = a["version"]
         self.report.tlx_submitted += 1
-        self.report.tlx_answers.append({"t": round(t - self._t0, 2), "values": answers})
+        self.report.tlx_answers.append({"t": round(t - self._t0, 2), "values": answers, "choices": choices})
 
 
 # --------------------------------------------------------------------------- the CLI
@@ -780,8 +793,10 @@ class Bot(BotConfig):
     def run(self) -> int:
         cfg = self.config()
         cfg.validate()
-        if self.report is not None and not Path(self.report).parent.is_dir():
-            raise BotError(f"--report {self.report}: the folder {Path(self.report).parent} does not exist")
+        if self.report is not None:  # checked before the browser starts; missing folders are made
+            from thrifty_core.outpaths import check_output_file
+
+            check_output_file(self.report, flag="--report", overwrite=True)
         bot = BrowserBot(cfg)
         try:
             bot.open()

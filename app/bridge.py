@@ -16,13 +16,24 @@ disconnects (every reload is a new client and a new token).
 
 Messages (JSON text frames; binary frames, unknown types and bad fields are counted, dropped):
 
-* page -> Python: ``{"t": "key", "k": "w", "d": 1, "r": 0, "y": 0, "s": 17, "ts": 1.7e12}``
-  (key, down, auto-repeat, synthetic release after a window blur, page sequence number,
-  page time in ms since the epoch); ``{"t": "audio", "unlocked": 1}``;
-  ``{"t": "chime_ack", "played": 0|1}``.
-* Python -> page: ``hello`` (client id, teleop keys, armed, show sound prompt), ``arm``,
-  ``chime``, ``prompt``, ``msg`` (anything for page code: a ``thrifty-bridge-message`` DOM
-  event), ``close``.
+* page -> Python: ``{"t": "key", "k": "w", "d": 1, "r": 0, "y": 0, "s": 17, "ts": 1.7e12,
+  "rb": 1, "v": 4}`` (key, down, auto-repeat, synthetic release after a window blur, page
+  sequence number, page time in ms since the epoch, the robot the page showed when the key
+  was pressed (-1: none) and the view number it had confirmed); ``{"t": "audio", "unlocked":
+  1}``; ``{"t": "chime_ack", "played": 0|1}``; ``{"t": "view_ack", "v": 4, "rb": 1}`` (the
+  page shows view 4: robot 1).
+* Python -> page: ``hello`` (client id, teleop keys, armed, show sound prompt, camera keys
+  locked), ``arm``, ``view`` (the teleop view now shows robot ``robot``, view number ``v``;
+  the page puts "Now: Robot N" into its own DOM, waits for two animation frames and answers
+  ``view_ack``), ``ready`` (view ``v`` passed its lockout: keys now count), ``dropped`` (a key
+  the page sent was not applied: ``served``, ``shown``), ``chime``, ``prompt``, ``camera``
+  (lock or unlock W/A/S/D for viser's camera), ``msg`` (anything for page code: a
+  ``thrifty-bridge-message`` DOM event), ``close``.
+
+Teleop views (:meth:`KeyBridge.show_view`): the app tells the page which robot the teleop
+view shows; a key counts only when it carries the view number the page confirmed, that
+view's robot, and arrives ``lockout_s`` or more after the confirmation
+(:meth:`KeyBridge.key_hold`). The app drops (and records) every other key.
 
 Access token (``access_token``, the app's ``serve --token``): when set, a page's socket is
 refused (HTTP 403) unless it also sends ``access=<token>``; ``bridge.js`` takes it from the page
@@ -65,7 +76,7 @@ log = logging.getLogger("thrifty.bridge")
 WEB_ASSETS = Path(__file__).resolve().parent.parent / "web_assets"
 DIGIT_KEYS: tuple[str, ...] = tuple(str(d) for d in range(1, 10))
 BRIDGE_KEYS: frozenset[str] = frozenset(TELEOP_KEYS) | frozenset(DIGIT_KEYS)
-ASSET_VERSION = "2"
+ASSET_VERSION = "3"
 
 _CONTENT_TYPES = {
     ".js": "text/javascript; charset=utf-8",
@@ -99,6 +110,8 @@ class KeyEvent:
     seq: int
     client_time_ms: float
     received_time: float
+    shown_robot: int | None = None  # the robot the page's teleop view showed (None: none)
+    view: int | None = None  # the view number the page had confirmed when it was pressed
 
     @property
     def latency_ms(self) -> float:
@@ -121,6 +134,12 @@ class PageState:
     last_seq: int = 0
     seq_gaps: int = 0  # page sequence numbers skipped (frames lost on the page side)
     connects: int = 0
+    view: int = 0  # number of the last teleop view sent (show_view); 0: none yet
+    view_robot: int | None = None  # the robot that view shows
+    view_acked: int = 0  # the last view number the page confirmed it shows
+    view_acked_at: float | None = None  # time.monotonic() of that confirmation
+    ready_sent: int = 0  # the last view number told "ready" (lockout over)
+    camera_locked: bool = False  # W/A/S/D never reach viser's camera on this page
 
 
 @dataclass
@@ -141,6 +160,7 @@ class BridgeStats:
     dropped_binary: int = 0
     dropped_invalid: int = 0  # bad JSON, unknown type or key, bad fields
     dropped_unarmed: int = 0  # teleop keys from a page that is not armed
+    view_acks: int = 0  # teleop views the pages confirmed
     closed_oversize: int = 0  # connections closed for a frame over max_message_bytes
     closed_junk: int = 0  # connections closed after too many invalid frames
     callback_errors: int = 0
@@ -186,7 +206,15 @@ def parse_key_message(
     synthetic = _as_flag(msg.get("y", 0))
     seq = msg.get("s")
     ts = msg.get("ts")
+    shown = msg.get("rb", -1)
+    view = msg.get("v")
     if down is None or repeat is None or synthetic is None:
+        return None
+    if shown is None:
+        shown = -1
+    if not isinstance(shown, int) or isinstance(shown, bool) or not -1 <= shown < 64:
+        return None
+    if view is not None and (not isinstance(view, int) or isinstance(view, bool) or not 0 <= view < 2**53):
         return None
     if not isinstance(seq, int) or isinstance(seq, bool) or not 0 <= seq < 2**53:
         return None
@@ -201,6 +229,8 @@ def parse_key_message(
         seq=seq,
         client_time_ms=float(ts),
         received_time=received_time,
+        shown_robot=None if shown < 0 else shown,
+        view=view,
     )
 
 
@@ -236,6 +266,10 @@ class KeyBridge:
             docstring); ``on_denied(client_id)`` hears about pages refused for lacking it.
         debug_state: if set, ``GET /debug/state?token=...`` serves ``debug_state()`` as JSON
             (called on a worker thread; the access token, or without one a page token, required).
+        lockout_s: after a page confirms a new teleop view, its keys are held off this long
+            (:meth:`key_hold`); the page is told ``ready`` when it is over.
+        lock_camera_keys: W/A/S/D never reach viser's camera on any page (the app sets the
+            camera; an armed page sends them as teleop keys, an unarmed one drops them).
     """
 
     def __init__(
@@ -259,6 +293,8 @@ class KeyBridge:
         access_token: str | None = None,
         on_denied: Callable[[int], None] | None = None,
         debug_state: Callable[[], Mapping[str, Any]] | None = None,
+        lockout_s: float = 0.3,
+        lock_camera_keys: bool = False,
     ) -> None:
         if not 0 <= int(port) <= 65535:
             raise BridgeError(f"bridge port must be 0..65535, got {port}")
@@ -284,6 +320,10 @@ class KeyBridge:
         if access_token is not None and (not isinstance(access_token, str) or not access_token):
             raise BridgeError("access_token must be a non-empty string or None")
         self.access_token = access_token
+        if not (isinstance(lockout_s, (int, float)) and math.isfinite(lockout_s) and 0 <= lockout_s <= 10):
+            raise BridgeError(f"key lockout must be 0..10 s, got {lockout_s!r}")
+        self.lockout_s = float(lockout_s)
+        self.lock_camera_keys = bool(lock_camera_keys)
         self.on_denied = on_denied
         self.debug_state = debug_state
         self._rate = float(rate_hz)
@@ -371,6 +411,7 @@ class KeyBridge:
             ("__PORT__", str(self.port)),
             ("__ORIGIN__", self.public_origin or ""),
             ("__VERSION__", ASSET_VERSION),
+            ("__LOCK__", "1" if self.lock_camera_keys else ""),
         ):
             out = out.replace(placeholder, html.escape(value, quote=True))
         return out.strip()
@@ -418,6 +459,43 @@ class KeyBridge:
             page = self._pages.setdefault(client_id, PageState(client_id))
             page.armed = bool(armed)
         return self._send_to(client_id, {"t": "arm", "armed": bool(armed)})
+
+    def show_view(self, client_id: int, robot: int | None) -> int:
+        """Tell the page its teleop view now shows ``robot`` (None: no robot). Returns the new
+        view number. Until the page confirms it (``view_ack``) and ``lockout_s`` has passed,
+        :meth:`key_hold` holds its keys off. Kept and replayed when the page (re)connects."""
+        if robot is not None and (not isinstance(robot, int) or isinstance(robot, bool) or not 0 <= robot < 64):
+            raise BridgeError(f"teleop view robot must be 0..63 or None, got {robot!r}")
+        with self._lock:
+            page = self._pages.setdefault(client_id, PageState(client_id))
+            page.view += 1
+            page.view_robot = robot
+            seq = page.view
+        self._send_to(client_id, {"t": "view", "robot": robot, "v": seq})
+        return seq
+
+    def key_hold(self, client_id: int, event: KeyEvent, now: float | None = None) -> str | None:
+        """Why a teleop key from this page must not be applied now, or None if it may.
+
+        It may when it carries the page's current view number, that view is confirmed, the
+        robot it carries is the view's robot, and ``lockout_s`` has passed since the page
+        confirmed the view (``now``: ``time.monotonic()``)."""
+        t = time.monotonic() if now is None else now
+        with self._lock:
+            page = self._pages.get(client_id)
+            if page is None or page.view == 0:
+                return "no teleop view"
+            if page.view_acked != page.view or event.view != page.view:
+                return "view not confirmed"
+            if event.shown_robot != page.view_robot:
+                return "robot not shown"
+            if page.view_acked_at is None or t < page.view_acked_at + self.lockout_s:
+                return "lockout"
+            return None
+
+    def tell_dropped(self, client_id: int, served: int | None, shown: int | None) -> bool:
+        """Tell the page a key was not applied (it says "Now: Robot N")."""
+        return self._send_to(client_id, {"t": "dropped", "served": served, "shown": shown})
 
     def is_armed(self, client_id: int) -> bool:
         with self._lock:
@@ -719,6 +797,9 @@ class KeyBridge:
                 page.connects += 1
                 page.last_seq = 0
                 armed = page.armed
+                view = (page.view, page.view_robot) if page.view else None
+                page.view_acked = 0  # a (re)connected page confirms its view again
+                page.view_acked_at = None
                 self.stats.connections += 1
                 self._changed.notify_all()
         if client_id is None:  # token revoked between handshake and here
@@ -734,8 +815,11 @@ class KeyBridge:
                 "keys": list(TELEOP_KEYS),
                 "armed": armed,
                 "prompt": self.sound_prompt,
+                "camera_locked": self.lock_camera_keys,
             },
         )
+        if view is not None:
+            await self._send_json(ws, {"t": "view", "robot": view[1], "v": view[0]})
         self._notify_page(client_id, True)
         bucket = _TokenBucket(self._rate, self._burst)
         invalid_run = 0
@@ -833,6 +917,23 @@ class KeyBridge:
             with self._lock:
                 page.audio_unlocked = bool(msg.get("unlocked"))
             return True
+        if kind == "view_ack":
+            v, rb = msg.get("v"), msg.get("rb", -1)
+            if not (isinstance(v, int) and not isinstance(v, bool) and isinstance(rb, (int, type(None)))
+                    and not isinstance(rb, bool)):
+                with self._lock:
+                    self.stats.dropped_invalid += 1
+                return False
+            robot = None if rb is None or rb < 0 else rb
+            with self._lock:
+                ok = v == page.view and robot == page.view_robot and page.view_acked != v
+                if ok:
+                    page.view_acked = v
+                    page.view_acked_at = time.monotonic()
+                    self.stats.view_acks += 1
+            if ok and robot is not None:  # tell the page when its keys count (a timer on the loop)
+                self._loop.call_later(self.lockout_s, self._send_ready, client_id, v)
+            return True
         if kind == "chime_ack":
             with self._lock:
                 if _as_flag(msg.get("played")):
@@ -843,6 +944,14 @@ class KeyBridge:
         with self._lock:
             self.stats.dropped_invalid += 1
         return False
+
+    def _send_ready(self, client_id: int, view: int) -> None:
+        with self._lock:
+            page = self._pages.get(client_id)
+            if page is None or page.view != view or page.view_acked != view:
+                return  # a newer view came meanwhile
+            page.ready_sent = view
+        self._send_to(client_id, {"t": "ready", "v": view})
 
     def _deliver(self, client_id: int, event: KeyEvent) -> None:
         cb = self.on_key

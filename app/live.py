@@ -12,6 +12,7 @@ import logging
 import os
 import threading
 import time
+from collections import deque
 from concurrent.futures import Future, ProcessPoolExecutor
 from dataclasses import dataclass, field
 from multiprocessing import get_context
@@ -19,6 +20,7 @@ from typing import Any, Callable
 
 import numpy as np
 
+from thrifty_core.counters import SLOW_REALTIME_FACTOR, realtime_factor
 from thrifty_core.datasets import MODE_HUMAN
 from thrifty_core.events import Emitter, Event
 from thrifty_core.fleet import Fleet, Label, Mode
@@ -26,6 +28,8 @@ from thrifty_core.fleet.realtime import RealtimeDriver
 from thrifty_core.fleet.workers import ProcessRobot
 
 log = logging.getLogger(__name__)
+RECENT_PACE_S = 10.0  # the live pace warning looks at about this many seconds of fleet steps
+MIN_PACE_S = 3.0  # and says nothing before this much
 
 
 @dataclass
@@ -49,10 +53,25 @@ class Snapshot:
     serving: int | None
     queue: list[int]
     robots: list[RobotView]
-    counters: dict[str, int]
+    counters: dict[str, int]  # thrifty_core.counters.Counters.as_dict(): the export's names
     policy_version: int = 0
     retraining: bool = False
     error: str | None = None
+    # pace: achieved fleet steps per second against nominal (thrifty_core.counters.realtime_factor);
+    # None when unpaced (speed 0) or before the first steps
+    speed: float = 1.0
+    nominal_step_s: float | None = None
+    realtime_factor: float | None = None  # since condition_start (the export's, once finished)
+    elapsed_s: float = 0.0
+    # the same over the latest fleet steps (tick start to tick start, up to RECENT_PACE_S): what
+    # the warning uses while the condition runs, so the start-up resets do not raise it
+    recent_realtime_factor: float | None = None
+
+    @property
+    def slow(self) -> bool:
+        """Running below 0.9x real time: recently (while running), overall (once finished)."""
+        f = self.realtime_factor if self.finished else self.recent_realtime_factor
+        return f is not None and f < SLOW_REALTIME_FACTOR
 
 
 def _retrain(agent_bytes: bytes, obs: np.ndarray, act: np.ndarray, threads: int,
@@ -185,16 +204,23 @@ class LiveCondition:
         self.error: str | None = None
         self._on_error = on_error
         self.started_at: float | None = None
+        self.speed = float(speed)
+        # nominal fleet time step: the speed-scaled env step (docs/ARCHITECTURE.md); None: unpaced
+        self.nominal_step_s: float | None = self.driver.tick_period or None
+        self._slow_logged = False
+        self._ticks: deque[tuple[int, float]] = deque(maxlen=2000)  # (fleet step, its start)
         self._listener_lock = threading.Lock()
         emitter.add_listener(self._on_event)
 
     # ------------------------------------------------------------------ lifecycle
     def start(self) -> "LiveCondition":
         self.started_at = time.monotonic()
-        self.emitter("condition_start", algorithm=self.algorithm, name=self.name,
-                     planned_steps=self.fleet.steps, robots=len(self.robots),
-                     human_gated=self.fleet.human_gated,
-                     env_kwargs=self.robots[0].spec.env_kwargs, obs_layout=self.robots[0].spec.obs_layout)
+        # through the fleet's emitter: the counters' fold takes the planned steps and pace from it
+        self.fleet.emit("condition_start", algorithm=self.algorithm, name=self.name,
+                        planned_steps=self.fleet.steps, robots=len(self.robots),
+                        human_gated=self.fleet.human_gated, speed=self.speed,
+                        nominal_step_s=self.nominal_step_s, env_kwargs=self.robots[0].spec.env_kwargs,
+                        obs_layout=self.robots[0].spec.obs_layout)
         self.driver.start()
         return self
 
@@ -216,7 +242,7 @@ class LiveCondition:
         # the driver stopped with commands still running in the workers: wait for their replies
         # so the shared workers are free (not "busy") for the next condition
         for r in self.robots:
-            if r.busy:
+            if r.busy and r.alive:  # a dead worker never answers; the next part replaces it
                 try:
                     r.wait(15)
                 except Exception:  # noqa: BLE001 - a dead worker: the next condition reports it
@@ -236,6 +262,25 @@ class LiveCondition:
                            why="no robot under human control")
                 return []
             return fleet.human_key(target, key)[0]
+
+        self.driver.submit(apply)
+
+    def shown_key(self, key: str, shown: int | None, hold: str | None = None, view: int | None = None,
+                  on_dropped: Callable[[int | None, int | None], None] | None = None) -> None:
+        """A teleop key from the participant's page, which showed robot ``shown`` when it was
+        pressed. Applied only if ``shown`` is still the robot under human control (checked on
+        the driver thread, atomically with the fleet) and ``hold`` is None; otherwise recorded
+        as ``key_dropped`` and ``on_dropped(served, shown)`` is called (driver thread)."""
+
+        def apply(fleet: Fleet):
+            served = fleet.serving
+            cmds, outcome = fleet.shown_key(shown, key, hold=hold, view=view)
+            if outcome == "dropped" and on_dropped is not None:
+                try:
+                    on_dropped(served, shown)
+                except Exception:  # noqa: BLE001 - telling the page must not stop the fleet
+                    log.warning("on_dropped failed", exc_info=True)
+            return cmds
 
         self.driver.submit(apply)
 
@@ -276,13 +321,43 @@ class LiveCondition:
             f = self.fleet
             robots = [RobotView(r.id, r.mode.value, f.queue.position(r.id), r.successes, r.episode, r.t)
                       for r in f.robots]
-            return Snapshot(
+            c = f.counters
+            if f.finished and c.total_s is not None:  # the condition's own numbers, as exported
+                elapsed, rtf = c.total_s, c.realtime_factor()
+            else:
+                start = c.start_t if c.start_t is not None else self.started_at
+                elapsed = 0.0 if start is None else max(0.0, f.clock.monotonic() - start)
+                rtf = realtime_factor(f.fleet_step, self.nominal_step_s, elapsed)
+            recent = self._recent_pace(f.fleet_step, self.driver.last_tick_at)
+            snap = Snapshot(
                 name=self.name, algorithm=self.algorithm, human_gated=f.human_gated,
                 fleet_step=f.fleet_step, steps=f.steps, finished=f.finished, serving=f.serving,
-                queue=f.queue.robots(), robots=robots, counters=dict(vars(f.counters)),
+                queue=f.queue.robots(), robots=robots, counters=c.as_dict(),
                 policy_version=int(getattr(self.controller.agent, "version", 0)),
                 retraining=bool(self.online and self.online.busy), error=self.error,
+                speed=self.speed, nominal_step_s=self.nominal_step_s, realtime_factor=rtf,
+                elapsed_s=elapsed, recent_realtime_factor=recent,
             )
+        if snap.slow and not snap.finished and not self._slow_logged:
+            self._slow_logged = True
+            log.warning("condition %s runs at %.2fx real time (below %.1fx: this machine is too slow "
+                        "for the fleet clock; wall clock times will be inflated)", self.name,
+                        snap.recent_realtime_factor, SLOW_REALTIME_FACTOR)
+        return snap
+
+    def _recent_pace(self, step: int, tick_at: float) -> float | None:
+        """The real-time factor over the latest fleet steps (exact tick start times; called with
+        the driver lock held, by each snapshot)."""
+        if not self.nominal_step_s or step < 1:
+            return None
+        ticks = self._ticks
+        if not ticks or ticks[-1][0] != step:
+            ticks.append((step, tick_at))
+        s1, t1 = ticks[-1]
+        s0, t0 = next(((s, t) for s, t in ticks if t1 - t <= RECENT_PACE_S), ticks[-1])
+        if s1 <= s0 or t1 - t0 < MIN_PACE_S:
+            return None
+        return realtime_factor(s1 - s0, self.nominal_step_s, t1 - t0)
 
 
 __all__ = ["LiveCondition", "OnlineLearner", "Snapshot", "RobotView", "Mode"]

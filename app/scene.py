@@ -30,7 +30,7 @@ import re
 import threading
 import time
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 import numpy as np
@@ -556,6 +556,35 @@ class CameraPose:
             raise SceneError("camera position and look-at point must differ")
 
 
+def _fit_distance(target: np.ndarray, back: np.ndarray, fov: float, aspect: float, corners: np.ndarray,
+                  margin: float = 0.95) -> float:
+    """The smallest distance along ``back`` (unit vector, target -> camera) at which every
+    corner projects inside ``margin`` of a pinhole picture (vertical ``fov``, ``aspect``)."""
+    fwd = -back
+    right = np.cross(fwd, (0.0, 0.0, 1.0))
+    right /= np.linalg.norm(right)
+    up = np.cross(right, fwd)
+    half_h = np.tan(fov / 2.0)
+
+    def fits(dist: float) -> bool:
+        d = corners - (target + dist * back)
+        z = d @ fwd
+        if np.any(z <= 0.05):
+            return False
+        u = (d @ right) / (z * half_h * aspect)
+        v = (d @ up) / (z * half_h)
+        return bool(np.all(np.abs(u) <= margin) and np.all(np.abs(v) <= margin))
+
+    lo, hi = 0.5, 50.0
+    for _ in range(40):
+        mid = 0.5 * (lo + hi)
+        if fits(mid):
+            hi = mid
+        else:
+            lo = mid
+    return hi
+
+
 def apply_camera(target: Any, pose: CameraPose) -> None:
     """Move a client's camera (``client.camera``) or set ``server.initial_camera`` to ``pose``.
 
@@ -606,6 +635,8 @@ class RobotScene:
         options: SceneOptions | None = None,
         data: Any = None,
         table_center: Sequence[float] | None = None,
+        wxyz: Sequence[float] = (1.0, 0.0, 0.0, 0.0),
+        visible: bool = True,
     ) -> None:
         t0 = time.perf_counter()
         if not root.startswith("/") or root.endswith("/") or len(root) < 2:
@@ -621,7 +652,8 @@ class RobotScene:
         scene = server.scene
         self._scene = scene
         self.bodies, self.stats = collect_body_meshes(model, self.options)
-        self.root_frame = scene.add_frame(root, show_axes=False, position=tuple(off))
+        self.root_frame = scene.add_frame(root, show_axes=False, position=tuple(off),
+                                          wxyz=tuple(float(v) for v in wxyz), visible=bool(visible))
         self._body_ids = np.array([b.body_id for b in self.bodies], dtype=np.int64)
         self._frames = []
         self._meshes = []
@@ -776,6 +808,7 @@ class FleetScene:
         root: str = "/robots",
         lights: bool = True,
         floor: bool = True,
+        side_view: bool = False,
     ) -> None:
         if len(models) == 0:
             raise SceneError("a fleet scene needs at least one model")
@@ -820,6 +853,33 @@ class FleetScene:
                 )
             )
         self.last_update_seconds = 0.0
+        self._last_data: list[Any | None] = [None] * len(models) if datas is None else list(datas)
+        # The teleop view's second viewpoint: one more copy of the model, turned so the camera
+        # sees the served robot's right (+y) side, mirroring that robot's poses (show_side).
+        self.side: RobotScene | None = None
+        self.side_robot: int | None = None
+        if side_view:
+            opts = options or SceneOptions()
+            # the arm, gripper, table top, pegs and nut; not the pedestal nor the table legs
+            opts = replace(opts, exclude_patterns=opts.exclude_patterns + self.SIDE_EXCLUDE)
+            self.side = RobotScene(server, models[0], root=f"{root}_side", label="Side view",
+                                   options=opts, visible=False)
+            # a pale backdrop behind it (its -y side) frames it like a picture-in-picture
+            cx, cz = self.SIDE_ANCHOR[0], self.SIDE_ANCHOR[2]
+            bv, bf = box_mesh((0.66, 0.01, 0.56))
+            self.side_backdrop = server.scene.add_mesh_simple(
+                f"{root}_side/backdrop", bv.astype(np.float32), bf.astype(np.uint32), color=(206, 216, 228),
+                position=(cx, -0.55, cz), cast_shadow=False, receive_shadow=False)
+
+    # Where the side view sits in the teleop camera's picture: its table centre at these
+    # fractions of the half width / half height right of / above the centre, this many times
+    # farther than the served robot (so it looks smaller, like a picture-in-picture). It is
+    # turned about z so that its right (+y) side faces the camera: depth in the front view
+    # (x: W/S) is left/right in the side view (W moves the gripper to the right).
+    SIDE_SCREEN = (0.55, 0.47)
+    SIDE_DEPTH = 2.55
+    SIDE_ANCHOR = (-0.12, 0.0, 1.2)  # the side view's centre in its model frame (table to arm)
+    SIDE_EXCLUDE = (r"^fixed_mount", r"^mount", r"^table/.*leg")
 
     def _add_lights(self) -> None:
         scene = self.server.scene
@@ -848,9 +908,13 @@ class FleetScene:
             raise SceneError(f"got {len(datas)} data objects for {len(self.robots)} robots")
         t0 = time.perf_counter()
         with self._lock, self.server.atomic():
-            for robot, data in zip(self.robots, datas):
+            for i, (robot, data) in enumerate(zip(self.robots, datas)):
                 if data is not None:
                     robot.update(data)
+                    self._last_data[i] = data
+            side = self.side_robot
+            if self.side is not None and side is not None and datas[side] is not None:
+                self.side.update(datas[side])
         self.last_update_seconds = time.perf_counter() - t0
         return self.last_update_seconds
 
@@ -865,19 +929,20 @@ class FleetScene:
 
     # -------------------------------------------------------------- cameras
     def overview_pose(self, fov: float = 0.9, aspect: float = 16.0 / 9.0) -> CameraPose:
-        """In front of the fleet (+x), a little above the tables, every robot in view
-        (for a canvas of the given width/height ``aspect``)."""
+        """In front of the fleet (+x), a little above the tables, every robot in view and as
+        large as the canvas allows (for a canvas of the given width/height ``aspect``): the
+        closest camera, on a fixed viewing direction, that has every robot's table, base and
+        arm inside the picture."""
         n = self.layout.n
-        width = (n - 1) * self.layout.spacing + 1.3  # robots plus their tables' half widths
-        aspect = float(min(max(aspect, 0.4), 3.0))
-        half_h = np.tan(fov / 2.0)
-        dist = max(2.0, (width / 2.0) / (half_h * aspect) * 1.15)
-        target = (-0.2, 0.0, 0.95)
-        return CameraPose(
-            position=(target[0] + dist * 0.9, 0.0, target[2] + dist * 0.42),
-            look_at=target,
-            fov=fov,
-        )
+        half_y = (n - 1) / 2.0 * self.layout.spacing + 0.45  # outer tables' edges
+        aspect = float(min(max(aspect, 0.4), 3.0)) if np.isfinite(aspect) else 16.0 / 9.0
+        target = np.array([-0.15, 0.0, 1.05])
+        el = 0.38  # radians above the horizon
+        back = np.array([np.cos(el), 0.0, np.sin(el)])
+        corners = np.array([[x, y, z] for x in (-0.75, 0.45) for y in (-half_y, half_y) for z in (0.55, 1.75)])
+        dist = _fit_distance(target, back, fov, aspect, corners, margin=0.94)
+        return CameraPose(position=tuple(float(v) for v in target + dist * back),
+                          look_at=tuple(float(v) for v in target), fov=fov)
 
     def robot_pose(self, i: int, fov: float = 0.8, aspect: float = 16.0 / 9.0) -> CameraPose:
         """Close behind-the-table view of robot ``i`` (for the teleoperated robot); farther
@@ -892,6 +957,47 @@ class FleetScene:
         return CameraPose(
             position=(target[0] + dist, target[1], target[2] + 0.6 * dist / 1.45), look_at=target, fov=fov
         )
+
+    def side_pose(self, i: int, aspect: float = 16.0 / 9.0) -> tuple[tuple[float, float, float],
+                                                                   tuple[float, float, float, float]]:
+        """Position and orientation (wxyz) of the side view's root when robot ``i`` is in the
+        teleop view: up and to the right of it in the teleop camera's picture
+        (:attr:`SIDE_SCREEN`), farther away, its +y side facing the camera."""
+        pose = self.robot_pose(i, aspect=aspect)
+        p, t = np.asarray(pose.position, float), np.asarray(pose.look_at, float)
+        fwd = (t - p) / np.linalg.norm(t - p)
+        right = np.cross(fwd, (0.0, 0.0, 1.0))
+        right /= np.linalg.norm(right)
+        up = np.cross(right, fwd)
+        aspect = float(min(max(aspect, 0.4), 3.0)) if np.isfinite(aspect) else 16.0 / 9.0
+        half_h = np.tan((pose.fov or 0.8) / 2.0)
+        d = self.SIDE_DEPTH * float(np.linalg.norm(t - p))
+        su, sv = self.SIDE_SCREEN
+        centre = p + d * (fwd + su * half_h * aspect * right + sv * half_h * up)
+        # yaw: the model's +y axis points at the camera (seen level, from the side)
+        to_cam = p - centre
+        yaw = float(np.arctan2(to_cam[1], to_cam[0])) - np.pi / 2.0
+        wxyz = (float(np.cos(yaw / 2.0)), 0.0, 0.0, float(np.sin(yaw / 2.0)))
+        anchor = quat_to_matrix(np.asarray(wxyz)) @ np.asarray(self.SIDE_ANCHOR, float)
+        return tuple(float(v) for v in centre - anchor), wxyz
+
+    def show_side(self, robot: int | None, aspect: float = 16.0 / 9.0) -> None:
+        """Show the side view of robot ``robot`` (0-based) beside the teleop view, or hide it."""
+        if self.side is None:
+            return
+        if robot is not None and not 0 <= robot < len(self.robots):
+            raise SceneError(f"robot index must be in 0..{len(self.robots) - 1}, got {robot}")
+        with self._lock, self.server.atomic():
+            self.side_robot = robot
+            if robot is None:
+                self.side.root_frame.visible = False
+                return
+            self.side.root_frame.position, self.side.root_frame.wxyz = self.side_pose(robot, aspect)
+            self.side.set_label(f"Robot {robot + 1} · side view")
+            last = self._last_data[robot]
+            if last is not None and getattr(last, "xpos", None) is not None:
+                self.side.update(last)
+            self.side.root_frame.visible = True
 
     def set_initial_camera(self) -> None:
         """Make the overview the camera of new clients and of the page's "Reset View"."""

@@ -65,6 +65,10 @@ class ServeConfig:
     prepare_only: bool = False
     debug_endpoint: bool = False
     blackout: bool | None = None  # None: on in study mode, off in demo mode
+    # after the teleop view switches robot, keys are held off until the page confirms it shows
+    # the new robot, plus this many seconds (app.bridge.KeyBridge.key_hold)
+    key_lockout_s: float = 0.3
+    side_view: bool = True  # the teleop view adds a side view of the served robot (app.scene)
     # algorithm -> threshold values set on every agent loaded for it (demos of a rule, tests)
     threshold_overrides: dict[str, dict[str, float]] = field(default_factory=dict)
     prepare: PrepareConfig = field(default_factory=PrepareConfig)
@@ -80,11 +84,67 @@ class ServeConfig:
             raise ThriftyError(f"--robots must be 1..6, got {self.robots}")
         if self.speed < 0:
             raise ThriftyError(f"--speed must be >= 0 (0 = as fast as possible), got {self.speed}")
+        if not 0 <= self.key_lockout_s <= 5:
+            raise ThriftyError(f"the key lockout must be 0..5 s, got {self.key_lockout_s}")
         if self.host not in LOOPBACK and not self.token:
             raise ThriftyError(f"binding to {self.host} exposes the study on the network: "
                                "pass --token SECRET (clients then open the page with ?token=SECRET)")
         if not self.demo and self.study is None and not self.prepare_only:
-            raise ThriftyError("give --study FILE.db (create one with `thrifty-study study create`) or --demo")
+            raise ThriftyError("give --study FILE.db (created with the paper's design if it does not "
+                               "exist) or --demo")
+        self._validate_inputs()
+
+    def _validate_inputs(self) -> None:
+        """Everything a start-up would refuse after minutes of preparation, refused now: the
+        participant ID, the study file (a real one, or a new path), a writable cache."""
+        import math
+
+        from thrifty_core.outpaths import check_output_dir
+
+        if not math.isfinite(self.speed):
+            raise ThriftyError(f"--speed must be a finite number >= 0, got {self.speed}")
+        if self.participant is not None:
+            from study.protocol import validate_participant_id
+
+            if self.study is None:
+                raise ThriftyError("--participant needs --study (a participant belongs to a study)")
+            validate_participant_id(self.participant)
+        if self.study is not None and not self.demo:
+            from study.api import check_new_study_file, check_study_file
+
+            if os.path.lexists(self.study):
+                from study.protocol import Study
+
+                check_study_file(self.study)
+                Study.open(self.study, readonly=True).close()  # a thrifty-study file, or refused
+            else:
+                check_new_study_file(self.study)
+        check_output_dir(self.cache or default_cache_dir(), flag="--cache")
+
+    def check_ports(self, experimenter_host: str) -> None:
+        """Refuse a port that is taken, naming it and the flag that changes it (viser would
+        silently move to the next free port, and the printed URL would be wrong)."""
+        import socket
+
+        wanted = [("--port", self.port, self.host)]
+        if not self.prepare_only:
+            wanted.append(("--bridge-port", self.bridge_port, self.host))
+            if self.study is not None and not self.demo:
+                wanted.append(("--experimenter-port", self.experimenter_port, experimenter_host))
+        for flag, port, host in wanted:
+            if port == 0:
+                continue
+            try:
+                family, kind, proto, _, addr = socket.getaddrinfo(host, port, type=socket.SOCK_STREAM)[0]
+            except socket.gaierror as e:
+                raise ThriftyError(f"--host {host}: cannot resolve it ({e.strerror})") from None
+            with socket.socket(family, kind, proto) as sock:
+                sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+                try:
+                    sock.bind(addr)
+                except OSError as e:
+                    raise ThriftyError(f"port {port} on {host} is not free ({e.strerror}); "
+                                       f"choose another with {flag} PORT") from None
 
 
 def _rss_kb() -> int | None:
@@ -229,38 +289,9 @@ class ClientUI:
                     "Connecting… If this stays, open the study link that ends in `?token=...`.")
 
     def _build_tlx(self, activity: Activity) -> None:
-        gui = self.client.gui
-        p = activity.tlx or {}
-        scales = p.get("scales", ["mental_demand", "frustration"])
-        low, high, step = p.get("low", 1), p.get("high", 5), p.get("step", 1)
-        sliders: dict[tuple[str, str], Any] = {}
-        self._add(gui.add_markdown(
-            f"Rate each part from **{low}** (very low) to **{high}** (very high).", order=10))
-        labels = p.get("labels", {})
-        mid = low + step * round((high - low) / step / 2)
-        order = sorted(p.get("rates", []), key=lambda c: labels.get(c, c))
-        for k, cond in enumerate(order):
-            folder = self._add(gui.add_folder(labels.get(cond, cond), order=11 + k * 0.01))
-            with folder:
-                for scale in scales:
-                    sliders[(cond, scale)] = gui.add_slider(scale.replace("_", " ").capitalize(), min=low,
-                                                            max=high, step=step, initial_value=mid)
-        submit = self._add(gui.add_button("Submit answers", order=12, color="blue"))
-        error = self._add(gui.add_markdown("", order=13))
+        from app import tlx_form  # the NASA-TLX form (radio marks, nothing pre-set)
 
-        def on_submit(_ev: Any) -> None:
-            answers: dict[str, dict[str, int]] = {}
-            try:
-                for (cond, scale), s in sliders.items():
-                    v = float(s.value)
-                    if not np.isfinite(v):
-                        raise ThriftyError(f"{scale.replace('_', ' ')}: not a number; move its slider")
-                    answers.setdefault(cond, {})[scale] = int(round(v))
-                self.app.submit_tlx(self.client.client_id, answers)
-            except (ThriftyError, ValueError, TypeError, OverflowError) as exc:
-                error.content = f"⚠️ {exc}"
-
-        submit.on_click(on_submit)
+        tlx_form.build(self, activity)
 
     # ------------------------------------------------------------ refreshing
     def refresh(self, activity: Activity, snap: Any) -> None:
@@ -289,19 +320,30 @@ class ThriftyApp:
     """The whole live app. ``run()`` blocks until interrupted."""
 
     def __init__(self, cfg: ServeConfig) -> None:
+        cfg.validate()  # before the heavy imports: a refusal comes at once
+        self.cfg = cfg
+        cfg.check_ports(self.experimenter_host)
         import viser
 
-        cfg.validate()
-        self.cfg = cfg
-        if cfg.study is not None and not Path(cfg.study).exists():
+        self.startup_error: BaseException | None = None
+        self._created_study: tuple[Path, list[Path]] | None = None  # removed if start-up fails
+        if cfg.study is not None and not cfg.demo and not Path(cfg.study).exists():
             from study.protocol import Study
+            from thrifty_core.outpaths import created_parents
 
-            Path(cfg.study).parent.mkdir(parents=True, exist_ok=True)
-            Study.create(cfg.study).close()  # the paper's design; see study/default_study.toml
+            self._created_study = (Path(cfg.study),
+                                   [p for p in Path(cfg.study).absolute().parents if not p.exists()])
+            with created_parents(cfg.study):
+                Study.create(cfg.study).close()  # the paper's design; see study/default_study.toml
             log.info("created study %s with the default design", cfg.study)
         self.demo = cfg.demo
         self.blackout = (not cfg.demo) if cfg.blackout is None else cfg.blackout
         self.server = viser.ViserServer(host=cfg.host, port=cfg.port, label="thrifty-study", verbose=False)
+        if cfg.port and self.server.get_port() != cfg.port:  # taken since check_ports
+            got = self.server.get_port()
+            self.server.stop()
+            raise ThriftyError(f"port {cfg.port} on {cfg.host} is not free (another program took it; "
+                               f"viser moved to {got}); choose another with --port PORT")
         self.server.gui.configure_theme(control_width="large", show_share_button=False, show_logo=False,
                                         brand_color=(28, 126, 214))
         self.server.gui.main_panel.dock_right()
@@ -323,6 +365,9 @@ class ThriftyApp:
         self.experimenter = None
         self._poses: list[_Poses] = []
         self._serving_shown: Any = "init"
+        self._view_sent: Any = None  # (participant client, robot) last told to the page
+        self._view_next: Any = None  # ... to be told on the next UI tick
+        self._aspect_shown: float | None = None  # the participant canvas the view was framed for
         self._black = None
         self._idle_text = False
         self.stats = {"ui_ticks": 0, "scene_updates": 0, "pose_updates": 0, "last_scene_ms": 0.0}
@@ -349,7 +394,8 @@ class ThriftyApp:
 
     def _progress(self, stage: str, frac: float, detail: str) -> None:
         self._prep_md.content = f"### Preparing thrifty-study…\n\n**{stage}**: {detail}"
-        self._prep_bar.value = max(0.0, min(100.0, 100.0 * frac))
+        # one bar over the whole start-up: it never goes back (app.prepare.ProgressPlan)
+        self._prep_bar.value = max(self._prep_bar.value, min(100.0, 100.0 * frac))
         log.info("prepare %s %.0f%% %s", stage, 100 * frac, detail)
 
     def start(self) -> "ThriftyApp":
@@ -376,6 +422,7 @@ class ThriftyApp:
                     robots_box["error"] = exc
 
             booter = threading.Thread(target=boot, daemon=True)
+            self._boot = (booter, robots_box)  # joined and closed if start-up fails
             if not self.cfg.prepare_only:  # the simulators start while the policies are prepared
                 self._progress("simulators", 0.0, f"starting {self.cfg.robots} robot simulators")
                 booter.start()
@@ -392,13 +439,15 @@ class ThriftyApp:
             self._progress("scene", 0.95, "building the 3D scene")
             model = self.robots[0].model
             self.scene = FleetScene(self.server, [model] * len(self.robots),
-                                    options=SceneOptions(color_overrides=PEG_TASK_COLORS))
+                                    options=SceneOptions(color_overrides=PEG_TASK_COLORS),
+                                    side_view=self.cfg.side_view)
             self.scene.set_initial_camera()
             self._poses = [_Poses(r) for r in self.robots]
             self.bridge = KeyBridge(self.server, host=self.cfg.host, port=self.cfg.bridge_port,
                                     on_key=self._on_key, on_ui=self._on_ui, on_page=self._on_page,
                                     access_token=self.access_token, on_denied=self._on_denied,
-                                    debug_state=self.debug_state if self.cfg.debug_endpoint else None)
+                                    debug_state=self.debug_state if self.cfg.debug_endpoint else None,
+                                    lockout_s=self.cfg.key_lockout_s, lock_camera_keys=True)
             for client in list(self.server.get_clients().values()):
                 self.bridge.inject(client)
             if self.demo:
@@ -414,13 +463,28 @@ class ThriftyApp:
                 from app.experimenter import ExperimenterPage
 
                 self.experimenter = ExperimenterPage(self, self.experimenter_host, self.cfg.experimenter_port)
+                got = self.experimenter.server.get_port()
+                if self.cfg.experimenter_port and got != self.cfg.experimenter_port:
+                    raise ThriftyError(f"port {self.cfg.experimenter_port} on {self.experimenter_host} "
+                                       "is not free (another program took it during start-up); "
+                                       "choose another with --experimenter-port PORT")
             self._prep_md.remove()
             self._prep_bar.remove()
             self.ready.set()
             threading.Thread(target=self._ui_loop, name="thrifty-ui", daemon=True).start()
         except BaseException as exc:  # noqa: BLE001 - show it on the page and in the log
-            log.exception("start-up failed")
+            if isinstance(exc, (ThriftyError, OSError)):
+                log.error("start-up failed: %s", exc)  # a user's problem: one line, no traceback
+            else:
+                log.exception("start-up failed")
+            self.startup_error = exc
             self.message = f"start-up failed: {exc}"
+            booter, box = getattr(self, "_boot", (None, {}))
+            if booter is not None and booter.ident is not None:
+                booter.join(120)  # simulators still starting: wait, then close them
+            if not self.robots:
+                for r in box.get("robots") or []:
+                    r.close()
             self._prep_md.content = f"### thrifty-study could not start\n\n⚠️ {exc}"
             self._prep_bar.visible = False
             self.ready.set()
@@ -465,13 +529,24 @@ class ThriftyApp:
             return
         ctrl = self.controller
         if ev.key in "123456789" and len(ev.key) == 1:
-            self.take_over(client_id, int(ev.key) - 1, "key")
-        else:
-            ctrl.key(ev.key)
+            self.take_over(client_id, int(ev.key) - 1, "key")  # not a teleop key: never held
+            return
+        # a teleop key counts only for the robot the page showed when it was pressed, once the
+        # page confirmed the current view and its lockout passed (docs/DATA.md, key_dropped)
+        cond = ctrl.activity.condition
+        if cond is None or cond.finished:
+            return
+        hold = self.bridge.key_hold(client_id, ev) if self.bridge is not None else None
+        cond.shown_key(ev.key, ev.shown_robot, hold=hold, view=ev.view,
+                       on_dropped=lambda served, shown: self.bridge.tell_dropped(client_id, served, shown))
 
     def _on_ui(self, client_id: int, name: str, value: Any) -> None:
         if name == "flip" and self._is_participant(client_id) and self.controller is not None:
             self.controller.flip(value)
+        elif name == "tlx" and self.controller is not None:
+            from app import tlx_form
+
+            tlx_form.on_ui(self, client_id, value)
 
     def take_over(self, client_id: int, robot: int, source: str) -> None:
         if self._is_participant(client_id) and self.controller is not None:
@@ -481,12 +556,13 @@ class ThriftyApp:
         if self._is_participant(client_id) and self.controller is not None:
             self.controller.hand_back()
 
-    def submit_tlx(self, client_id: int, answers: dict[str, dict[str, int]]) -> None:
+    def submit_tlx(self, client_id: int, answers: dict[str, dict[str, int]] | None = None,
+                   pairwise: Any = None) -> None:
         if not self._is_participant(client_id):
             raise ThriftyError("only the participant's page can answer")
         if not isinstance(self.controller, SessionController):
             raise ThriftyError("no session is running")
-        self.controller.submit_tlx(answers)
+        self.controller.submit_tlx(answers, pairwise)
 
     def switch_algorithm(self, algorithm: str) -> None:
         if isinstance(self.controller, DemoController) and algorithm != self.controller.algorithm:
@@ -597,6 +673,7 @@ class ThriftyApp:
             self.stats["scene_updates"] += 1
             self.stats["last_scene_ms"] = 1000 * self.scene.last_update_seconds
         self._apply_view(activity, snap)
+        self._sync_page_view(snap)
         # pages
         with self.lock:
             uis = list(self.clients.values())
@@ -633,7 +710,15 @@ class ThriftyApp:
             view = ("all", n_used, snap.serving)  # demo: every robot, the served one in front
         else:
             view = ("one", snap.serving)  # the paper's teleop screen: one robot, or black
+        # the cameras and the side view are framed for the participant's canvas: again when its
+        # shape changes (the page reports it after it loaded, and on every resize)
+        aspect = self._participant_aspect()
+        if self._aspect_shown is None or abs(aspect - self._aspect_shown) > 0.02:
+            self._aspect_shown = aspect
+            self._serving_shown = "init"
+        focus = view[1] if view[0] == "one" else (view[2] if view[0] == "all" else None)
         if view == self._serving_shown:
+            self._reframe_resized(focus)
             return
         self._serving_shown = view
         black = view[0] == "none" or (view[0] == "one" and view[1] is None)
@@ -648,15 +733,67 @@ class ThriftyApp:
             rs.root_frame.visible = vis
             rs.label.visible = vis
         self._set_black(black, idle_text)
-        focus = view[1] if view[0] == "one" else (view[2] if view[0] == "all" else None)
         with self.lock:
             uis = list(self.clients.values())
+        # the teleop view's second viewpoint: a side view of the served robot (app.scene)
+        scene.show_side(view[1] if view[0] == "one" and self.cfg.side_view else None, aspect=aspect)
+        # every page's camera frames what the view shows: observers see what the participant sees
         for ui in uis:
-            if ui.role == "participant":
-                try:
-                    self.scene.focus_client(ui.client, focus)
-                except Exception:  # noqa: BLE001
-                    pass
+            if ui.role in ("participant", "observer"):
+                self._frame(ui, focus)
+
+    def _frame(self, ui: ClientUI, focus: int | None) -> None:
+        try:
+            ui.framed_aspect = float(ui.client.camera.aspect)
+        except Exception:  # noqa: BLE001 - not reported yet
+            ui.framed_aspect = None
+        try:
+            self.scene.focus_client(ui.client, focus)
+        except Exception:  # noqa: BLE001 - the page went away
+            pass
+
+    def _reframe_resized(self, focus: int | None) -> None:
+        """An observer's canvas changed shape (it loaded, or was resized): frame it again."""
+        with self.lock:
+            uis = [ui for ui in self.clients.values() if ui.role == "observer"]
+        for ui in uis:
+            try:
+                aspect = float(ui.client.camera.aspect)
+            except Exception:  # noqa: BLE001
+                continue
+            old = getattr(ui, "framed_aspect", None)
+            if np.isfinite(aspect) and (old is None or not np.isfinite(old) or abs(aspect - old) > 0.02):
+                self._frame(ui, focus)
+
+    def _participant_aspect(self) -> float:
+        """Width / height of the participant's 3D canvas (16:9 until the page reports it)."""
+        with self.lock:
+            ui = self.clients.get(self.participant) if self.participant is not None else None
+        try:
+            aspect = float(ui.client.camera.aspect) if ui is not None else 16.0 / 9.0
+        except Exception:  # noqa: BLE001 - the page has not reported its canvas yet
+            aspect = 16.0 / 9.0
+        return aspect if np.isfinite(aspect) and aspect > 0 else 16.0 / 9.0
+
+    def _sync_page_view(self, snap: Any) -> None:
+        """Tell the participant's page which robot its teleop view shows (after the scene
+        messages for that view went out): its keys count only for that robot, once the page has
+        confirmed it (app.bridge.KeyBridge.show_view / key_hold)."""
+        if self.bridge is None:
+            return
+        robot = snap.serving if snap is not None and not snap.finished else None
+        want = (self.participant, robot)
+        if self.participant is None or want == self._view_sent:
+            self._view_next = None
+            return
+        if self._view_next != want:  # one UI tick later: viser has flushed the scene's messages
+            self._view_next = want
+            return
+        try:
+            self.bridge.show_view(self.participant, robot)
+            self._view_sent = want
+        except Exception:  # noqa: BLE001 - the page went away; the next page gets it
+            log.debug("show_view failed", exc_info=True)
 
     def _set_black(self, black: bool, idle_text: bool = True) -> None:
         if self._black == black and self._idle_text == (black and idle_text):
@@ -720,7 +857,7 @@ class ThriftyApp:
                 c = {"name": cond.name, "algorithm": cond.algorithm, "human_gated": fleet.human_gated,
                      "fleet_step": fleet.fleet_step, "steps": fleet.steps, "finished": cond.finished,
                      "serving": fleet.serving, "queue": fleet.queue.robots(),
-                     "counters": dict(vars(fleet.counters)), "error": cond.error, "robots": robots,
+                     "counters": fleet.counters.as_dict(), "error": cond.error, "robots": robots,
                      "driver": {"ticks": cond.driver.stats.ticks,
                                 "control_steps": cond.driver.stats.control_steps}}
                 lat = cond.driver.stats.human_latency[-20:]
@@ -774,11 +911,20 @@ class ThriftyApp:
                   flush=True)
         try:
             while not self.stopping.is_set():
-                if self.cfg.prepare_only and self.ready.is_set():
-                    break
+                if self.ready.is_set() and (self.cfg.prepare_only or self.startup_error is not None):
+                    break  # prepared, or start-up failed: the process ends (non-zero on failure)
                 time.sleep(0.5)
         except KeyboardInterrupt:
             pass
         finally:
             self.stop()
+        exc = self.startup_error
+        if exc is not None:
+            if self._created_study is not None:  # a study this start made, still empty: removed
+                from study.api import remove_new_study
+
+                remove_new_study(*self._created_study)
+            if isinstance(exc, (ThriftyError, OSError)):
+                raise ThriftyError(f"start-up failed: {exc}") from None
+            raise exc  # the CLI reports it as an internal error (exit 1, traceback in a file)
         return 0 if not self.message else 1

@@ -114,7 +114,9 @@ def test_a_request_chimes_and_keys_move_the_robot_until_it_cedes(app, page):
     before = np.array(cond.fleet.robots[served].obs[eef])
     chimes_before = app.bridge.page(app.participant).chimes_played
     n_human = len(events(app, "human_action"))
-    wait_for(lambda: page.evaluate("document.body.dataset.thriftyArmed") == "1", 10, "the page to arm")
+    # armed, and the page confirmed it shows the served robot (keys count after its lockout)
+    wait_for(lambda: page.evaluate("document.body.dataset.thriftyArmed + document.body.dataset.thriftyKeys")
+             == "11", 10, "the page to arm")
     page.keyboard.press("s")  # +x: toward the viewer
     wait_for(lambda: len(events(app, "human_action")) > n_human, 15, "the key to execute")
     ev = events(app, "human_action")[-1]
@@ -178,7 +180,7 @@ def test_human_gated_take_over_and_hand_back(app, page):
     assert take and take[-1].robot == 1 and take[-1].data["source"] == "key"
     steps_before = cond.fleet.robots[1].t
     wait_for(lambda: app.bridge.is_armed(app.participant) and page.evaluate(
-        "document.body.dataset.thriftyArmed") == "1", 10, "the page to arm")
+        "document.body.dataset.thriftyArmed + document.body.dataset.thriftyKeys") == "11", 10, "the page to arm")
     page.keyboard.press("r")
     wait_for(lambda: cond.fleet.robots[1].t > steps_before, 15, "the held robot to step")
     # holding W drives the held robot, not viser's camera

@@ -35,7 +35,7 @@ pytestmark = pytest.mark.browser
 CHROMIUM = shutil.which("chromium")
 TOKEN = "crash-test-token"
 ALWAYS_ASK_CEDE = {"delta_h": -1.0, "beta_h": 2.0, "delta_r": 1e9, "beta_r": 2.0}
-STEPS = 100
+STEPS = 300  # long enough that the page (slow to confirm its first view under load) gets keys in
 
 
 
@@ -83,7 +83,7 @@ def test_sigkill_mid_condition_then_restart_loses_no_acknowledged_event(tmp_path
         st.add_participant("K1")
     cache = Path(os.environ.get("THRIFTY_TEST_CACHE", Path(tempfile.gettempdir()) / "thrifty-test-cache"))
     cfg = ServeConfig(study=db, participant="K1", port=free_port(), experimenter_port=free_port(),
-                      bridge_port=free_port(), cache=cache, speed=2.0, robots=2, debug_endpoint=True, token=TOKEN,
+                      bridge_port=free_port(), cache=cache, speed=4.0, robots=2, debug_endpoint=True, token=TOKEN,
                       prepare=PrepareConfig(demos=2, q_rollouts=1, policy_steps=60, q_steps=60, workers=1),
                       threshold_overrides={"thrifty": ALWAYS_ASK_CEDE})
     log_path = tmp_path / "server.log"
@@ -128,7 +128,7 @@ def test_sigkill_mid_condition_then_restart_loses_no_acknowledged_event(tmp_path
         rows = list(in_run.values())  # what the bot saw was read before this snapshot
         assert sum(e[1] == "human_action" for e in rows) >= seen_counters.get("human_actions", 0), note
         assert sum(e[1] == "robot_action" for e in rows) >= seen_counters.get("robot_actions", 0), note
-        assert sum(e[1] == "help_request" for e in rows) >= seen_counters.get("requests", 0), note
+        assert sum(e[1] == "help_request" for e in rows) >= seen_counters.get("help_requests", 0), note
         assert sum(e[1] == "human_action" for e in rows) >= acked_presses, note
         assert acked_presses >= 1 and seen_counters.get("human_actions", 0) >= 1, note
         print(f"SIGKILL after {len(in_run)} committed events of the condition ({len(committed)} in the file); "

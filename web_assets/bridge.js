@@ -5,6 +5,7 @@
  * (web_assets/bridge_loader.html). The loader passes two data attributes on this <script>:
  *   data-token   the per-viser-client secret the Python side issued for this page
  *   data-origin  http(s)://host:port of the bridge server (serves this file and /ws)
+ *   data-lock    "1": W/A/S/D never reach viser's camera on this page (also in "hello")
  *
  * What it does:
  *  - Capture-phase keydown/keyup listeners on window. While teleop is armed for this page,
@@ -15,7 +16,15 @@
  *    never drives a robot.
  *  - Every teleop key down/up goes to Python as JSON over a websocket authenticated with the
  *    token: {t:"key", k, d (1 down / 0 up), r (auto-repeat), y (synthetic release), s (seq),
- *    ts (ms since epoch)}. A window blur releases held keys (y=1): browsers drop the keyup.
+ *    ts (ms since epoch), rb (the robot this page shows, -1 none), v (the view number it
+ *    confirmed)}. A window blur releases held keys (y=1): browsers drop the keyup.
+ *  - Teleop views: Python says {t:"view", robot, v} when the teleop view switches robot. The
+ *    page writes "Now: Robot N" into its own badge (#thrifty-now), waits two animation frames
+ *    (the badge is on screen) and answers {t:"view_ack", v, rb}; only from then on do its keys
+ *    carry the new robot. {t:"ready", v} (the server's lockout is over) sets
+ *    body[data-thrifty-keys]="1"; {t:"dropped", served} flashes "Now: Robot N" when a key was
+ *    not applied. A hidden tab draws no frames, so it never confirms a view.
+ *  - hello.camera_locked: W/A/S/D never reach viser's camera, armed or not (the app moves it).
  *  - The page URL's ?token= (the study's access token, `serve --token`) goes along as
  *    &access=...; without it a server with a token refuses the socket.
  *  - Chimes: Web Audio two-tone bell. Audio is locked until the page has had a user gesture;
@@ -74,7 +83,16 @@
     audioUnlocked: false,
     audioState: "none",
     lastMessage: null,
+    // from the loader (data-lock), so that it holds from the first key, before "hello" is read
+    cameraLocked: script.dataset.lock === "1",
+    view: 0, // the view number this page confirmed it shows
+    shownRobot: null, // the robot of that view (null: none)
+    keysReady: false, // the server's lockout for that view is over
+    dropped: 0, // "dropped" notices received
   };
+  var viewToken = 0; // the latest view message (older pending renders are abandoned)
+  var nowEl = null;
+  var noticeTimer = null;
 
   var ws = null;
   var retryMs = 250;
@@ -144,7 +162,101 @@
   }
 
   function sendKey(name, down, repeat, synthetic) {
-    return send({ t: "key", k: name, d: down ? 1 : 0, r: repeat ? 1 : 0, y: synthetic ? 1 : 0 });
+    return send({
+      t: "key", k: name, d: down ? 1 : 0, r: repeat ? 1 : 0, y: synthetic ? 1 : 0,
+      rb: state.shownRobot === null ? -1 : state.shownRobot, v: state.view,
+    });
+  }
+
+  // ------------------------------------------------------------------ teleop view badge
+  function ensureNow() {
+    if (nowEl || !document.body) return nowEl;
+    nowEl = document.createElement("div");
+    nowEl.id = "thrifty-now";
+    nowEl.setAttribute("data-testid", "thrifty-now");
+    nowEl.setAttribute("role", "status");
+    nowEl.setAttribute("aria-live", "assertive");
+    var s = nowEl.style;
+    s.position = "fixed";
+    s.top = "12px";
+    s.left = "50%";
+    s.transform = "translateX(-50%)";
+    s.zIndex = "10000";
+    s.padding = "6px 16px";
+    s.font = "700 18px system-ui, sans-serif";
+    s.color = "#fff";
+    s.borderRadius = "8px";
+    s.boxShadow = "0 2px 10px rgba(0,0,0,0.25)";
+    s.pointerEvents = "none";
+    s.display = "none";
+    document.body.appendChild(nowEl);
+    return nowEl;
+  }
+
+  function paintNow() {
+    var el = ensureNow();
+    if (!el) return;
+    var robot = state.shownRobot;
+    el.dataset.robot = robot === null ? "" : String(robot);
+    el.dataset.ready = state.keysReady ? "1" : "0";
+    if (robot === null) {
+      el.style.display = "none";
+      return;
+    }
+    var flashing = noticeTimer !== null;
+    el.textContent = (flashing ? "Key not sent. " : "") + "Now: Robot " + (robot + 1) +
+      (flashing || state.keysReady ? "" : " (get ready)");
+    el.style.background = flashing ? "#c92a2a" : state.keysReady ? "#2b8a3e" : "#495057";
+    el.style.display = "block";
+  }
+
+  function onView(robot, v) {
+    var token = ++viewToken;
+    state.keysReady = false;
+    if (document.body) document.body.dataset.thriftyKeys = "0";
+    var el = ensureNow();
+    if (el) {
+      el.dataset.pending = String(v);
+      // the new robot goes on screen first; the keys carry it once it has been drawn
+      el.textContent = robot === null ? "" : "Now: Robot " + (robot + 1) + " (get ready)";
+      el.style.background = "#495057";
+      el.style.display = robot === null ? "none" : "block";
+    }
+    var raf = window.requestAnimationFrame || function (f) { return setTimeout(f, 16); };
+    raf(function () {
+      raf(function () {
+        if (token !== viewToken || state.closed) return; // a newer view came meanwhile
+        state.view = v;
+        state.shownRobot = robot;
+        if (el) delete el.dataset.pending;
+        paintNow();
+        send({ t: "view_ack", v: v, rb: robot === null ? -1 : robot });
+      });
+    });
+  }
+
+  function onReady(v) {
+    if (v !== state.view || state.shownRobot === null) return; // keys count for a shown robot only
+    state.keysReady = true;
+    if (document.body) document.body.dataset.thriftyKeys = "1";
+    paintNow();
+  }
+
+  function onDropped(served) {
+    state.dropped += 1;
+    if (noticeTimer !== null) clearTimeout(noticeTimer);
+    noticeTimer = setTimeout(function () {
+      noticeTimer = null;
+      paintNow();
+    }, 1500);
+    var el = ensureNow();
+    if (el) {
+      el.dataset.dropped = String(state.dropped);
+      var robot = typeof served === "number" ? served : null;
+      el.textContent = robot === null ? "Key not sent: no robot under your control" : "Key not sent. Now: Robot " + (robot + 1);
+      el.style.background = "#c92a2a";
+      el.style.display = "block";
+    }
   }
 
   function releaseHeld(onlyTeleop) {
@@ -167,7 +279,7 @@
     }
     var teleop = name !== null && teleopKeys[name] === 1;
     var cameraKey = CAMERA_CODES[event.code] === 1 && !(event.ctrlKey || event.metaKey || event.altKey);
-    if (state.armed && (teleop || cameraKey)) {
+    if ((state.armed && (teleop || cameraKey)) || (state.cameraLocked && cameraKey)) {
       event.preventDefault();
       event.stopImmediatePropagation();
       stoppedCodes[event.code] = true;
@@ -359,12 +471,22 @@
         teleopKeys = keys;
       }
       showPrompt = msg.prompt !== false;
+      state.cameraLocked = !!msg.camera_locked;
       setArmed(!!msg.armed);
       if (showPrompt) ensurePrompt();
       else hidePrompt();
       if (state.audioUnlocked) send({ t: "audio", unlocked: 1, state: state.audioState });
     } else if (msg.t === "arm") {
       setArmed(!!msg.armed);
+    } else if (msg.t === "view") {
+      var robot = typeof msg.robot === "number" && msg.robot >= 0 ? msg.robot : null;
+      if (typeof msg.v === "number") onView(robot, msg.v);
+    } else if (msg.t === "ready") {
+      onReady(msg.v);
+    } else if (msg.t === "dropped") {
+      onDropped(msg.served);
+    } else if (msg.t === "camera") {
+      state.cameraLocked = !!msg.locked;
     } else if (msg.t === "chime") {
       var result = chime(msg.volume);
       send({ t: "chime_ack", played: result === "played" ? 1 : 0, id: msg.id });
@@ -440,6 +562,8 @@
     ws = null;
     state.connected = false;
     hidePrompt();
+    if (nowEl && nowEl.parentNode) nowEl.parentNode.removeChild(nowEl);
+    nowEl = null;
   }
 
   window.addEventListener("keydown", onKeyDown, true);
