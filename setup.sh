@@ -10,7 +10,8 @@ command -v "$PY" >/dev/null 2>&1 || PY=python3
 # later torch would pull a multi-GB CUDA build. Elsewhere add:
 #   --index-url https://download.pytorch.org/whl/cpu
 .venv/bin/pip install --quiet "torch==2.13.0"
-.venv/bin/pip install --quiet -e '.[test]'
+# the sweep extra (Ray) too, so that CI tests `thrifty-study sweep`
+.venv/bin/pip install --quiet -e '.[test,sweep]'
 .venv/bin/python - <<'PY'
 import torch
 if torch.version.cuda:

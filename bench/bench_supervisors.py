@@ -40,8 +40,10 @@ def run_config(
     noise_std: float,
     horizon: int | None,
     verbose: bool,
+    physics: str = "lite",
 ) -> dict:
-    task = make_task(task_name, action_scale=action_scale, noise_std=noise_std, horizon=horizon)
+    task = make_task(task_name, action_scale=action_scale, noise_std=noise_std, horizon=horizon,
+                     physics=physics)
     sup = make_supervisor(task.spec, mode=mode)
     rows = []
     t_start = time.perf_counter()

@@ -44,6 +44,7 @@ from thrifty_core.rollouts import autonomous_rollouts, concat_transitions, episo
 from thrifty_core.tasks import make_task
 
 SEED_ROLLOUTS = 300_000
+SEED_MAX = 100_000  # keeps every derived seed (SEED_ONLINE + 10_000 * seed + episode) < 2**32
 SEED_EVAL = 0
 BC_DEMO_FACTOR = {"peg": 1.5, "stack": 2.0}
 STATE_VERSION = 1
@@ -67,6 +68,8 @@ class ExperimentConfig:
     q_steps: int | None = None  # override Q gradient steps (quick runs)
     demos_file: str | None = None  # reuse demos from an HDF5 file instead of collecting
     horizon: int | None = None  # None: the task's (175); smaller only for quick tests
+    physics: str = "lite"  # robosuite's lite_physics (its default, True) or "classic" (False)
+    rollout_workers: int = 1  # >1: eval and Q rollouts in that many simulator processes, batched policy
 
     def validate(self) -> None:
         from thrifty_core.learning.gating import get_algorithm
@@ -82,6 +85,36 @@ class ExperimentConfig:
             raise ThriftyError("--q-rollouts must be >= 0")
         if not 0 < self.alpha_h < 1:
             raise ThriftyError(f"--alpha-h must be in (0, 1), got {self.alpha_h}")
+        # everything a later phase would refuse is refused here, before the run folder exists
+        if not 0 <= self.seed <= SEED_MAX:
+            raise ThriftyError(f"--seed must be 0..{SEED_MAX}, got {self.seed}")
+        for name in ("policy_steps", "q_steps", "horizon"):
+            v = getattr(self, name)
+            if v is not None and v < 1:
+                raise ThriftyError(f"--{name.replace('_', '-')} must be >= 1, got {v}")
+        if isinstance(self.rollout_workers, bool) or not isinstance(self.rollout_workers, int) \
+                or not 1 <= self.rollout_workers <= 64:
+            raise ThriftyError(f"--rollout-workers must be 1..64, got {self.rollout_workers}")
+        if self.physics not in ("lite", "classic"):
+            raise ThriftyError(f"--physics must be lite or classic, got {self.physics!r}")
+        for name in ("demo_mode", "supervisor_mode"):
+            if getattr(self, name) not in ("keys", "continuous"):
+                raise ThriftyError(f"--{name.replace('_', '-')} must be keys or continuous, "
+                                   f"got {getattr(self, name)!r}")
+        if self.bc_demo_factor is not None and not 0 < self.bc_demo_factor <= 100:
+            raise ThriftyError(f"bc_demo_factor must be in (0, 100], got {self.bc_demo_factor}")
+        if self.demos_file is not None:
+            p = Path(self.demos_file)
+            if not p.is_file():
+                raise ThriftyError(f"--demos-file {p}: no such file")
+            try:
+                with open(p, "rb") as f:
+                    sig = f.read(8)
+            except OSError as e:
+                raise ThriftyError(f"--demos-file {p}: cannot read it ({e.strerror})") from None
+            if sig != b"\x89HDF\r\n\x1a\n":
+                raise ThriftyError(f"--demos-file {p}: not an HDF5 file (write one with "
+                                   "`thrifty-study demos`)")
 
     @property
     def n_demos(self) -> int:
@@ -192,14 +225,32 @@ def _f(x: Any) -> float | str:
     return "" if math.isnan(x) else round(x, 6)
 
 
+def stored_config_diff(out: str | os.PathLike[str], config: ExperimentConfig) -> list[str]:
+    """The fields in which the run in ``out`` (its ``config.json``) differs from ``config``
+    (empty: the same run). Fields added after a run started take their defaults."""
+    cfg_path = Path(out) / "config.json"
+    try:
+        old = json.loads(cfg_path.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError):
+        raise ThriftyError(f"{cfg_path} is corrupt; remove {out} to start over") from None
+    if not isinstance(old, dict):
+        raise ThriftyError(f"{cfg_path} is corrupt; remove {out} to start over")
+    new = asdict(config)
+    old = {**asdict(ExperimentConfig(algo=config.algo)), **old}
+    return sorted(k for k in old.keys() | new.keys() if old.get(k) != new.get(k))
+
+
 class Experiment:
     """A resumable Algorithm-1 run; see the module docstring."""
 
     def __init__(self, config: ExperimentConfig, out: str | os.PathLike[str],
                  progress: Callable[[str, int, int], None] | None = None, log: Callable[[str], None] = print) -> None:
+        from thrifty_core.outpaths import check_output_dir
+
         config.validate()
         self.config = config
         self.out = Path(out)
+        check_output_dir(self.out, flag="--out")  # a file, or unwritable: refused, nothing made
         self.progress = progress or (lambda stage, done, total: None)
         self.log = log
         self.task = None
@@ -213,15 +264,8 @@ class Experiment:
         """Returns True when resuming an existing run in ``out``."""
         cfg_path = self.out / "config.json"
         if cfg_path.exists():
-            try:
-                old = json.loads(cfg_path.read_text())
-            except json.JSONDecodeError:
-                raise ThriftyError(f"{cfg_path} is corrupt; remove {self.out} to start over") from None
-            new = asdict(self.config)
-            # fields added after a run started take their defaults when it is resumed
-            old = {**asdict(ExperimentConfig(algo=self.config.algo)), **old}
-            if old != new:
-                diff = sorted(k for k in old.keys() | new.keys() if old.get(k) != new.get(k))
+            diff = stored_config_diff(self.out, self.config)
+            if diff:
                 raise ThriftyError(f"{self.out} holds a run with a different configuration "
                                    f"({', '.join(diff)}); use another --out or the same flags to resume")
             return (self.out / "state.json").exists()
@@ -259,7 +303,10 @@ class Experiment:
             self.dr = {k: z[k] for k in z.files}
 
     def _task_options(self) -> dict[str, Any]:
-        return {} if self.config.horizon is None else {"horizon": int(self.config.horizon)}
+        opts: dict[str, Any] = {"physics": self.config.physics}
+        if self.config.horizon is not None:
+            opts["horizon"] = int(self.config.horizon)
+        return opts
 
     # ------------------------------------------------------------------ phases
     def _demos(self) -> list:
@@ -281,7 +328,15 @@ class Experiment:
         return eps
 
     def _rollouts(self, n: int, seed0: int, stage: str) -> tuple[dict[str, np.ndarray], int]:
-        """``n`` autonomous episodes of pi_r: transitions for D_r and the success count."""
+        """``n`` autonomous episodes of pi_r: transitions for D_r and the success count (in
+        ``rollout_workers`` simulator processes with one batched policy call per step when > 1)."""
+        if self.config.rollout_workers > 1 and n > 1:
+            from thrifty_core.parallel_rollouts import parallel_rollouts
+
+            trans, successes, _ = parallel_rollouts(
+                self.config.task, self._task_options(), lambda obs: self.agent.evaluate(obs).action,
+                range(seed0, seed0 + n), self.config.rollout_workers, lambda i: self.progress(stage, i, n))
+            return trans, successes
         trans, successes, _ = autonomous_rollouts(
             self.task, lambda obs: self.agent.evaluate(obs).action, range(seed0, seed0 + n),
             lambda i: self.progress(stage, i, n))

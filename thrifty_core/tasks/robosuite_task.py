@@ -31,6 +31,10 @@ PROPRIO_LAYOUT: tuple[tuple[str, int], ...] = (
 CONTROL_FREQ = 20.0
 SETTLE_STEPS = 10
 GRIPPER_OPEN = -1.0
+PHYSICS_MODES = ("lite", "classic")
+"""robosuite's ``lite_physics``: ``lite`` (True, robosuite 1.5.2's default for our envs:
+mj_step1/mj_step2 per substep) or ``classic`` (False: mj_forward + mj_step per substep)."""
+DEFAULT_PHYSICS = "lite"
 GRIPPER_STATE_DIM = 2  # robosuite's ramped gripper command (see get_state)
 
 _ROBOSUITE: Any = None
@@ -99,7 +103,10 @@ class RobosuiteTask:
         horizon: int | None = None,
         settle_steps: int = SETTLE_STEPS,
         seed: int | None = None,
+        physics: str = DEFAULT_PHYSICS,
     ) -> None:
+        if physics not in PHYSICS_MODES:
+            raise ThriftyError(f"physics must be {' or '.join(PHYSICS_MODES)}, got {physics!r}")
         if noise_std < 0 or not np.isfinite(noise_std):
             raise ThriftyError(f"noise std must be >= 0, got {noise_std}")
         horizon = self.HORIZON if horizon is None else int(horizon)
@@ -118,6 +125,7 @@ class RobosuiteTask:
             ignore_done=True,
             control_freq=CONTROL_FREQ,
             hard_reset=False,
+            lite_physics=physics == "lite",  # recorded in env_kwargs (datasets' env_args)
             **self._env_kwargs(),
         )
         self._env = suite.make(
@@ -141,6 +149,7 @@ class RobosuiteTask:
                 "settle_steps": settle_steps,
             },
         )
+        self.physics = physics
         self._noise_rng = np.random.default_rng(seed)
         self._t = 0
         self._gripper = GRIPPER_OPEN

@@ -1,0 +1,217 @@
+"""`thrifty-study sweep`: a grid of resumable experiments on a local Ray, and its bad input."""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import socket
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from app.cli import main
+from thrifty_core.sweep import OVERRIDE_KEYS, load_sweep
+
+TINY = {"online_steps": 50, "iteration_steps": 25, "demos": 2, "eval_episodes": 2, "q_rollouts": 1,
+        "policy_steps": 20, "q_steps": 20, "horizon": 30}
+
+
+def write_config(path: Path, *, tasks=("peg",), algorithms=("thrifty",), seeds=(0,), out="grid",
+                 overrides=None, extra="") -> Path:
+    ov = TINY if overrides is None else overrides
+    lines = ["[sweep]", f"tasks = {json.dumps(list(tasks))}", f"algorithms = {json.dumps(list(algorithms))}",
+             f"seeds = {json.dumps(list(seeds))}", f"out = {json.dumps(out)}", "", "[overrides]"]
+    lines += [f"{k} = {json.dumps(v)}" for k, v in ov.items()]
+    path.write_text("\n".join(lines) + "\n" + extra)
+    return path
+
+
+def snapshot(folder: Path) -> list[str]:
+    return sorted(str(p.relative_to(folder)) for p in folder.rglob("*"))
+
+
+def refused(capsys, args: list[str]) -> str:
+    assert main(args) == 2
+    err = capsys.readouterr().err
+    lines = err.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("thrifty-study: error: "), err
+    return lines[0]
+
+
+@pytest.mark.parametrize("kwargs, expected", [
+    ({"algorithms": ["thrifty", "thrify"]}, "unknown algorithm 'thrify'"),
+    ({"tasks": ["peg", "nut"]}, "unknown task 'nut'"),
+    ({"overrides": {"online_step": 10}}, "unknown key 'online_step'"),
+    ({"overrides": {"online-steps": 10}}, "did you mean 'online_steps'"),
+    ({"overrides": {"eval_episodes": "ten"}}, "eval_episodes must be int"),
+    ({"overrides": {"eval_episodes": 0}}, "eval_episodes must be >= 1"),
+    ({"seeds": []}, "seeds is empty"),
+    ({"seeds": [0, 0]}, "lists a seed twice"),
+    ({"algorithms": []}, "algorithms is empty"),
+    ({"extra": "[sweeps]\nx = 1\n"}, "unknown table or key 'sweeps'"),
+])
+def test_bad_configs_are_refused_with_one_line_and_nothing_made(tmp_path, capsys, kwargs, expected):
+    cfg = write_config(tmp_path / "sweep.toml", **kwargs)
+    before = snapshot(tmp_path)
+    line = refused(capsys, ["sweep", str(cfg)])
+    assert expected in line and "sweep.toml" in line
+    assert snapshot(tmp_path) == before  # no out folder, no Ray
+
+
+def test_an_unreachable_address_fails_fast_before_anything_is_made(tmp_path, capsys):
+    cfg = write_config(tmp_path / "sweep.toml")
+    with socket.socket() as s:  # a port nobody listens on
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    line = refused(capsys, ["sweep", str(cfg), "--address", f"127.0.0.1:{port}"])
+    assert f"--address 127.0.0.1:{port}: cannot reach a Ray cluster there" in line
+    line = refused(capsys, ["sweep", str(cfg), "--address", "nohostport"])
+    assert "give HOST:PORT" in line
+    assert snapshot(tmp_path) == ["sweep.toml"]
+
+
+def test_an_out_folder_with_runs_of_another_config_is_refused(tmp_path, capsys):
+    cfg = write_config(tmp_path / "sweep.toml")
+    run = tmp_path / "grid" / "peg-thrifty-seed0"
+    run.mkdir(parents=True)
+    from dataclasses import asdict
+
+    from thrifty_core.experiment import ExperimentConfig
+
+    (run / "config.json").write_text(json.dumps(asdict(ExperimentConfig(algo="thrifty", **{**TINY, "demos": 3}))))
+    before = snapshot(tmp_path)
+    line = refused(capsys, ["sweep", str(cfg)])
+    assert snapshot(tmp_path) == before
+    assert "holds runs of another config: peg-thrifty-seed0 differs in demos" in line
+    # a run folder that is no cell of this grid, and a stray file, are refused too
+    (run / "config.json").unlink()
+    run.rmdir()
+    other = tmp_path / "grid" / "peg-bc-seed7"
+    other.mkdir()
+    (other / "config.json").write_text("{}")
+    assert "not part of this sweep (peg-bc-seed7)" in refused(capsys, ["sweep", str(cfg)])
+    assert snapshot(tmp_path / "grid") == ["peg-bc-seed7", "peg-bc-seed7/config.json"]  # nothing added
+
+
+def test_paths_are_relative_to_the_config_and_overrides_are_experiment_options(tmp_path):
+    (tmp_path / "demos.hdf5").write_bytes(b"\x89HDF\r\n\x1a\n")
+    cfg = load_sweep(write_config(tmp_path / "sweep.toml", algorithms=["thrifty", "bc"], seeds=[3, 4],
+                                  overrides={"demos_file": "demos.hdf5", "alpha_h": 0.02}))
+    assert cfg.out == tmp_path / "grid"
+    names = [c.name for c in cfg.cells()]
+    assert names == ["peg-thrifty-seed3", "peg-thrifty-seed4", "peg-bc-seed3", "peg-bc-seed4"]
+    c = cfg.cells()[1].config
+    assert (c.algo, c.seed, c.alpha_h, c.demos_file) == ("thrifty", 4, 0.02, str(tmp_path / "demos.hdf5"))
+    assert {"online_steps", "eval_episodes", "q_rollouts", "horizon", "demos_file"} <= set(OVERRIDE_KEYS)
+    assert not {"algo", "task", "seed"} & set(OVERRIDE_KEYS)
+
+
+QUICK = {"online_steps": 20, "iteration_steps": 20, "demos": 2, "eval_episodes": 1, "q_rollouts": 1,
+         "policy_steps": 5, "q_steps": 5, "horizon": 20}
+
+
+def run_sweep_cli(cfg: Path, cwd: Path) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "app.cli", "sweep", str(cfg)], capture_output=True, text=True,
+                          env={**os.environ, "OMP_NUM_THREADS": "1"}, cwd=cwd, timeout=600)
+
+
+def test_a_tiny_grid_on_local_ray_reports_a_failed_run_and_skips_finished_ones(tmp_path):
+    """Two runs on a local Ray: BC needs 1.5x the demos file's 2 demos and fails, ThriftyDAgger
+    finishes; the failure does not stop it. Without the failed run, a re-run skips the finished
+    one (no Ray) and prints the table."""
+    pytest.importorskip("ray")
+    from thrifty_core.demos import write_demos
+
+    write_demos(tmp_path / "demos.hdf5", "peg", 2, mode="continuous")
+    cfg = write_config(tmp_path / "sweep.toml", algorithms=["thrifty", "bc"],
+                       overrides={**QUICK, "demos_file": "demos.hdf5"})
+    first = run_sweep_cli(cfg, tmp_path)
+    grid = tmp_path / "grid"
+    assert first.returncode == 1, first.stderr
+    assert f"FAILED {grid / 'peg-bc-seed0'}: ThriftyError:" in first.stderr
+    assert "has 2 successful demos; 3 needed" in first.stderr
+    assert "thrifty-study: 1 run(s) failed; first: " in first.stderr
+    summary = json.loads((grid / "peg-thrifty-seed0" / "summary.json").read_text())
+    assert summary["phase"] == "complete" and summary["auto_episodes"] == 1 and summary["online_steps"] >= 20
+    assert "| Ours: ThriftyDAgger |" in first.stdout and "Behavior Cloning" not in first.stdout
+    assert "1 of 2 runs finished (0 before this sweep), 1 failed" in first.stdout
+    assert "has 2 successful demos" in (grid / "logs" / "peg-bc-seed0.log").read_text()
+    assert "| Ours: ThriftyDAgger |" in (grid / "table.md").read_text()
+    state = (grid / "peg-thrifty-seed0" / "state.json").read_text()
+
+    shutil.rmtree(grid / "peg-bc-seed0")
+    write_config(tmp_path / "sweep.toml", algorithms=["thrifty"], overrides={**QUICK, "demos_file": "demos.hdf5"})
+    second = run_sweep_cli(cfg, tmp_path)
+    assert second.returncode == 0, second.stderr
+    assert f"skip {grid / 'peg-thrifty-seed0'} (finished)" in second.stderr and "on Ray" not in second.stderr
+    assert (grid / "peg-thrifty-seed0" / "state.json").read_text() == state  # not run again
+    assert "1 of 1 runs finished (1 before this sweep), 0 failed" in second.stdout
+    assert "| Ours: ThriftyDAgger |" in second.stdout
+
+
+@pytest.mark.slow
+def test_a_failed_run_succeeds_on_a_re_run_while_the_finished_one_is_skipped(tmp_path):
+    """As above on a local Ray, then with 3 demos in the file the re-run finishes BC and skips
+    ThriftyDAgger; the table holds both."""
+    pytest.importorskip("ray")
+    from thrifty_core.demos import write_demos
+
+    demos = tmp_path / "demos.hdf5"
+    write_demos(demos, "peg", 2, mode="continuous")
+    cfg = write_config(tmp_path / "sweep.toml", algorithms=["thrifty", "bc"],
+                       overrides={**TINY, "demos_file": "demos.hdf5"})
+    first = run_sweep_cli(cfg, tmp_path)
+    grid = tmp_path / "grid"
+    assert first.returncode == 1, first.stderr
+    assert f"FAILED {grid / 'peg-bc-seed0'}: ThriftyError:" in first.stderr
+    thrifty_state = (grid / "peg-thrifty-seed0" / "state.json").read_text()
+
+    write_demos(demos, "peg", 3, mode="continuous", overwrite=True)
+    second = run_sweep_cli(cfg, tmp_path)
+    assert second.returncode == 0, second.stderr
+    assert f"skip {grid / 'peg-thrifty-seed0'} (finished)" in second.stderr
+    assert (grid / "peg-thrifty-seed0" / "state.json").read_text() == thrifty_state  # not run again
+    bc = json.loads((grid / "peg-bc-seed0" / "summary.json").read_text())
+    assert bc["algo"] == "bc" and bc["auto_episodes"] == 2
+    table = (grid / "table.md").read_text()
+    assert "| Behavior Cloning |" in table and "| Ours: ThriftyDAgger |" in table
+    assert (grid / "table.csv").read_text().count("\n") == 3  # header + 2 rows
+    assert "2 of 2 runs finished (1 before this sweep), 0 failed" in second.stdout
+
+
+HEAD = """
+import sys, time, ray
+ctx = ray.init(num_cpus=2, include_dashboard=False)
+print(ctx.address_info["gcs_address"], flush=True)
+time.sleep(600)
+"""
+
+
+@pytest.mark.slow
+def test_a_grid_runs_on_an_existing_ray_cluster(tmp_path):
+    """--address: the runs go to a Ray cluster that another process started (and keeps)."""
+    pytest.importorskip("ray")
+    from thrifty_core.demos import write_demos
+
+    write_demos(tmp_path / "demos.hdf5", "peg", 3, mode="continuous")
+    cfg = write_config(tmp_path / "sweep.toml", algorithms=["bc"], seeds=[0, 1],
+                       overrides={**QUICK, "demos_file": "demos.hdf5"})
+    head = subprocess.Popen([sys.executable, "-c", HEAD], stdout=subprocess.PIPE, stderr=subprocess.DEVNULL,
+                            text=True)
+    try:
+        address = head.stdout.readline().strip()
+        assert ":" in address, address
+        res = subprocess.run([sys.executable, "-m", "app.cli", "sweep", str(cfg), "--address", address],
+                             capture_output=True, text=True, cwd=tmp_path, timeout=600)
+        assert res.returncode == 0, res.stderr
+        assert "2 of 2 runs finished (0 before this sweep), 0 failed" in res.stdout
+        for seed in (0, 1):
+            s = json.loads((tmp_path / "grid" / f"peg-bc-seed{seed}" / "summary.json").read_text())
+            assert (s["algo"], s["seed"], s["auto_episodes"]) == ("bc", seed, 1)
+        assert head.poll() is None  # the cluster is still up: the sweep did not stop it
+    finally:
+        head.terminate()
+        head.wait(timeout=60)

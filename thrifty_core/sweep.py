@@ -1,0 +1,423 @@
+"""A grid of experiments (algorithms x seeds x tasks, with shared overrides) run as Ray tasks.
+
+The config is TOML (``thrifty-study sweep CONFIG.toml``)::
+
+    [sweep]
+    tasks = ["peg"]
+    algorithms = ["thrifty", "hgdagger", "bc"]
+    seeds = [0, 1, 2]
+    out = "runs/sweep"            # relative paths are relative to this file's folder
+
+    [overrides]                   # optional: `thrifty-study experiment` options, with underscores
+    online_steps = 2000
+    eval_episodes = 10
+    demos_file = "runs/peg_demos45.hdf5"
+
+Every cell is one resumable experiment folder (:class:`thrifty_core.experiment.Experiment`),
+``OUT/<task>-<algo>-seed<seed>/``, with its log in ``OUT/logs/``. A re-run of the same config
+skips finished runs and resumes interrupted ones; an ``OUT`` that holds anything else (a run
+of another configuration, a foreign file) is refused before anything starts. A run that fails
+is reported with its folder and error; the others go on. At the end the table of every
+finished run is printed and written to ``OUT/table.md`` and ``OUT/table.csv``.
+
+Everything up to :func:`run_sweep` is pure (no Ray): the config is read and checked, and
+every cell's configuration validated, before Ray is imported or a folder is made.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import re
+import socket
+import sys
+import time
+import tomllib
+import typing
+from dataclasses import asdict, dataclass, field, fields
+from pathlib import Path
+from typing import Any, Callable
+
+from thrifty_core.errors import ThriftyError
+from thrifty_core.experiment import ExperimentConfig, stored_config_diff
+
+SWEEP_KEYS = ("tasks", "algorithms", "seeds", "out")
+NOT_OPTIONS = {"algo", "task", "seed", "bc_demo_factor", "demo_mode"}
+"""ExperimentConfig fields that are not overrides: the grid's axes, and settings `experiment` does not expose."""
+OVERRIDE_KEYS = tuple(f.name for f in fields(ExperimentConfig) if f.name not in NOT_OPTIONS)
+OWN_FILES = {"sweep.json", "table.md", "table.csv", "logs"}
+"""What the sweep itself keeps in OUT next to the run folders."""
+ADDRESS_TIMEOUT_S = 5.0
+
+
+@dataclass
+class Cell:
+    """One run of the grid."""
+
+    name: str
+    folder: Path
+    config: ExperimentConfig
+
+    @property
+    def finished(self) -> bool:
+        try:
+            state = json.loads((self.folder / "state.json").read_text())
+        except (OSError, ValueError):
+            return False
+        return state.get("phase") == "complete" and (self.folder / "summary.json").is_file()
+
+
+@dataclass
+class SweepConfig:
+    tasks: list[str]
+    algorithms: list[str]
+    seeds: list[int]
+    out: Path
+    overrides: dict[str, Any] = field(default_factory=dict)
+    source: Path | None = None
+
+    def cells(self) -> list[Cell]:
+        out = []
+        for task in self.tasks:
+            for algo in self.algorithms:
+                for seed in self.seeds:
+                    name = f"{task}-{algo}-seed{seed}"
+                    cfg = ExperimentConfig(algo=algo, task=task, seed=seed, **self.overrides)
+                    out.append(Cell(name, self.out / name, cfg))
+        return out
+
+    def record(self) -> dict[str, Any]:
+        return {"tasks": self.tasks, "algorithms": self.algorithms, "seeds": self.seeds,
+                "overrides": self.overrides}
+
+
+def _where(path: Path, key: str) -> str:
+    return f"{path}: {key}"
+
+
+def _string_list(raw: dict, key: str, path: Path) -> list[str]:
+    v = raw[key]
+    if not isinstance(v, list) or not all(isinstance(x, str) for x in v):
+        raise ThriftyError(f"{_where(path, '[sweep] ' + key)} must be a list of names, got {v!r}")
+    if not v:
+        raise ThriftyError(f"{_where(path, '[sweep] ' + key)} is empty; give at least one")
+    if len(set(v)) != len(v):
+        raise ThriftyError(f"{_where(path, '[sweep] ' + key)} lists a name twice: {v!r}")
+    return list(v)
+
+
+def _check_override(path: Path, key: str, value: Any, hint: Any) -> Any:
+    """``value`` has the type of ExperimentConfig's field ``key`` (``hint``)."""
+    allowed = set(typing.get_args(hint)) or {hint}
+    ok = False
+    if int in allowed and isinstance(value, int) and not isinstance(value, bool):
+        ok = True
+    elif float in allowed and isinstance(value, (int, float)) and not isinstance(value, bool):
+        ok = math.isfinite(value)
+        value = float(value)
+    elif str in allowed and isinstance(value, str):
+        ok = True
+    if not ok:
+        want = " or ".join(sorted(t.__name__ for t in allowed if t is not type(None)))
+        raise ThriftyError(f"{_where(path, '[overrides] ' + key)} must be {want}, got {value!r}")
+    return value
+
+
+def load_sweep(path: str | os.PathLike[str]) -> SweepConfig:
+    """Read and check a sweep config; every cell's ExperimentConfig is validated too."""
+    path = Path(path)
+    if not path.is_file():
+        raise ThriftyError(f"{path}: no such file")
+    try:
+        raw = tomllib.loads(path.read_text(encoding="utf-8"))
+    except tomllib.TOMLDecodeError as e:
+        raise ThriftyError(f"{path}: not valid TOML ({e})") from None
+    except UnicodeDecodeError:
+        raise ThriftyError(f"{path}: not a text (UTF-8) file") from None
+    extra = sorted(set(raw) - {"sweep", "overrides"})
+    if extra:
+        raise ThriftyError(f"{path}: unknown table or key {extra[0]!r}; a sweep config has [sweep] "
+                           "and [overrides]")
+    sw = raw.get("sweep")
+    if not isinstance(sw, dict):
+        raise ThriftyError(f"{path}: no [sweep] table (with {', '.join(SWEEP_KEYS)})")
+    unknown = sorted(set(sw) - set(SWEEP_KEYS))
+    if unknown:
+        raise ThriftyError(f"{_where(path, '[sweep]')} unknown key {unknown[0]!r}; "
+                           f"the keys are {', '.join(SWEEP_KEYS)}")
+    missing = [k for k in SWEEP_KEYS if k not in sw]
+    if missing:
+        raise ThriftyError(f"{_where(path, '[sweep]')} needs {', '.join(missing)}")
+    from thrifty_core.learning.gating import ALGORITHM_NAMES
+    from thrifty_core.tasks import TASK_NAMES
+
+    tasks = _string_list(sw, "tasks", path)
+    for t in tasks:
+        if t not in TASK_NAMES:
+            raise ThriftyError(f"{_where(path, '[sweep] tasks')}: unknown task {t!r}; "
+                               f"choose from {', '.join(TASK_NAMES)}")
+    algos = _string_list(sw, "algorithms", path)
+    for a in algos:
+        if a not in ALGORITHM_NAMES:
+            raise ThriftyError(f"{_where(path, '[sweep] algorithms')}: unknown algorithm {a!r}; "
+                               f"choose from {', '.join(ALGORITHM_NAMES)}")
+    seeds = sw["seeds"]
+    if not isinstance(seeds, list) or not all(isinstance(s, int) and not isinstance(s, bool) for s in seeds):
+        raise ThriftyError(f"{_where(path, '[sweep] seeds')} must be a list of integers, got {seeds!r}")
+    if not seeds:
+        raise ThriftyError(f"{_where(path, '[sweep] seeds')} is empty; give at least one seed")
+    if len(set(seeds)) != len(seeds):
+        raise ThriftyError(f"{_where(path, '[sweep] seeds')} lists a seed twice: {seeds!r}")
+    if not isinstance(sw["out"], str) or not sw["out"].strip():
+        raise ThriftyError(f"{_where(path, '[sweep] out')} must be a folder name, got {sw['out']!r}")
+    base = path.resolve().parent
+    out = Path(os.path.normpath(base / sw["out"]))
+    ov = raw.get("overrides", {})
+    if not isinstance(ov, dict):
+        raise ThriftyError(f"{path}: overrides must be a table ([overrides])")
+    hints = typing.get_type_hints(ExperimentConfig)
+    overrides: dict[str, Any] = {}
+    for key, value in ov.items():
+        if key not in OVERRIDE_KEYS:
+            near = f" (did you mean {key.replace('-', '_')!r}?)" if key.replace("-", "_") in OVERRIDE_KEYS else ""
+            raise ThriftyError(f"{_where(path, '[overrides]')} unknown key {key!r}{near}; "
+                               f"the keys are {', '.join(OVERRIDE_KEYS)}")
+        overrides[key] = _check_override(path, key, value, hints[key])
+    if "demos_file" in overrides:
+        overrides["demos_file"] = os.path.normpath(base / overrides["demos_file"])
+    cfg = SweepConfig(tasks, algos, list(seeds), out, overrides, source=path)
+    for cell in cfg.cells():
+        try:
+            cell.config.validate()
+        except ThriftyError as e:  # the flag names of `experiment`, as keys of this file
+            msg = re.sub(r"--([a-z][a-z-]*)", lambda m: m.group(1).replace("-", "_"), str(e))
+            raise ThriftyError(f"{path}: run {cell.name}: {msg}") from None
+    return cfg
+
+
+def check_out(cfg: SweepConfig) -> tuple[list[Cell], list[Cell]]:
+    """The grid's cells, split into (finished, to run); refuses an OUT holding anything else.
+
+    Allowed in OUT: the sweep's own files (``sweep.json``, ``table.md``, ``table.csv``,
+    ``logs/``), and run folders of this grid whose ``config.json`` is the cell's configuration
+    (or that are still empty)."""
+    from thrifty_core.outpaths import check_output_dir
+
+    out = cfg.out
+    check_output_dir(out, flag="[sweep] out")
+    cells = cfg.cells()
+    by_name = {c.name: c for c in cells}
+    if out.is_dir():
+        for entry in sorted(out.iterdir()):
+            if entry.name in OWN_FILES or entry.name.startswith(".thrifty-probe-"):
+                continue
+            cell = by_name.get(entry.name)
+            if cell is None:
+                what = "a run folder" if (entry / "config.json").exists() else "something"
+                raise ThriftyError(f"{out} holds {what} that is not part of this sweep ({entry.name}); "
+                                   "use another out folder, or the config that made it")
+            if not entry.is_dir():
+                raise ThriftyError(f"{out}: {entry.name} is not a run folder; move it away")
+            if (entry / "config.json").exists():
+                diff = stored_config_diff(entry, cell.config)
+                if diff:
+                    raise ThriftyError(f"{out} holds runs of another config: {entry.name} differs in "
+                                       f"{', '.join(diff)}; use another out folder or that config")
+            elif any(entry.iterdir()):
+                raise ThriftyError(f"{entry} is not an experiment folder; move it away")
+    finished = [c for c in cells if c.finished]
+    return finished, [c for c in cells if not c.finished]
+
+
+def check_address(address: str, timeout: float = ADDRESS_TIMEOUT_S) -> None:
+    """A Ray address that answers on TCP within ``timeout`` s (``auto`` is left to Ray)."""
+    if address == "auto":
+        return
+    hostport = address.removeprefix("ray://")
+    host, sep, port = hostport.rpartition(":")
+    if not sep or not host or not port.isdigit() or not 0 < int(port) < 65536:
+        raise ThriftyError(f"--address {address!r}: give HOST:PORT (e.g. 10.0.0.5:6379), "
+                           "ray://HOST:PORT or auto")
+    try:
+        with socket.create_connection((host.strip("[]"), int(port)), timeout=timeout):
+            pass
+    except OSError as e:
+        why = "timed out" if isinstance(e, TimeoutError) else (e.strerror or str(e))
+        raise ThriftyError(f"--address {address}: cannot reach a Ray cluster there ({why})") from None
+
+
+def ray_available() -> None:
+    import importlib.util
+
+    if importlib.util.find_spec("ray") is None:
+        raise ThriftyError("the sweep runs on Ray, which is not installed: pip install -e '.[sweep]'")
+
+
+# ---------------------------------------------------------------------------- Ray side
+
+class _Progress:
+    """A Ray actor: the latest (stage, done, total) of every running cell."""
+
+    def __init__(self) -> None:
+        self.state: dict[str, tuple[str, int, int]] = {}
+
+    def update(self, name: str, stage: str, done: int, total: int) -> None:
+        self.state[name] = (stage, done, total)
+
+    def snapshot(self) -> dict[str, tuple[str, int, int]]:
+        return dict(self.state)
+
+
+def run_cell(name: str, folder: str, config: dict[str, Any], log_path: str, progress: Any = None) -> dict[str, Any]:
+    """One cell (in a Ray worker): the experiment, its log in ``log_path``; never raises."""
+    from thrifty_core.experiment import Experiment
+
+    t0 = time.time()
+    last = [0.0]
+
+    def on_progress(stage: str, done: int, total: int) -> None:
+        now = time.monotonic()
+        if progress is not None and (now - last[0] >= 1.0 or done >= total):
+            last[0] = now
+            progress.update.remote(name, stage, done, total)
+
+    result = {"name": name, "folder": folder, "ok": False, "error": None, "summary": None}
+    try:
+        import torch
+
+        torch.set_num_threads(1)  # one run per core
+        with open(log_path, "a", encoding="utf-8") as logf:
+            def log(msg: str) -> None:
+                logf.write(f"{time.strftime('%H:%M:%S')} {msg}\n")
+                logf.flush()
+
+            log(f"start {name} in {folder}")
+            try:
+                summary = Experiment(ExperimentConfig(**config), folder, progress=on_progress, log=log).run()
+            except BaseException:  # reported to the driver, the grid goes on
+                import traceback
+
+                logf.write(traceback.format_exc())
+                raise
+            log(f"done {name}")
+        result.update(ok=True, summary=summary)
+    except BaseException as e:  # noqa: BLE001
+        result["error"] = " ".join(f"{type(e).__name__}: {e}".split())[:500]
+    result["seconds"] = time.time() - t0
+    return result
+
+
+@dataclass
+class SweepResult:
+    finished: list[str]  # folders with a summary, in grid order (skipped ones included)
+    skipped: list[str]
+    failed: list[tuple[str, str]]  # (folder, error)
+    table: str
+    seconds: float
+
+
+def _init_ray(address: str | None, num_cpus: int | None) -> None:
+    import logging
+
+    os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")
+    os.environ.setdefault("RAY_DEDUP_LOGS", "0")
+    import ray
+
+    kw: dict[str, Any] = dict(include_dashboard=False, log_to_driver=False, configure_logging=True,
+                              logging_level=logging.ERROR)
+    try:
+        if address is None:
+            ray.init(num_cpus=num_cpus or os.cpu_count() or 1, **kw)
+        else:
+            ray.init(address=address, **kw)
+    except ConnectionError as e:
+        raise ThriftyError(f"--address {address}: cannot connect to Ray ({' '.join(str(e).split())[:200]})") from None
+
+
+def run_sweep(cfg: SweepConfig, *, address: str | None = None, num_cpus: int | None = None,
+              log: Callable[[str], None] = lambda m: print(m, file=sys.stderr, flush=True),
+              bar: Any = None) -> SweepResult:
+    """Run the grid's unfinished cells on Ray (local: one run per core); see the module docstring.
+
+    ``bar``: an optional tqdm-like progress bar (``total``, ``n``, ``update``, ``set_postfix_str``)
+    advanced once per finished cell."""
+    finished, todo = check_out(cfg)
+    if address is not None:
+        check_address(address)
+    if todo:
+        ray_available()
+    t0 = time.time()
+    cells = cfg.cells()
+    done_names = {c.name for c in finished}
+    failed: list[tuple[str, str]] = []
+    for c in finished:
+        log(f"skip {c.folder} (finished)")
+    if bar is not None:
+        bar.total = len(cells)
+        bar.update(len(finished))
+    if todo:
+        cfg.out.mkdir(parents=True, exist_ok=True)
+        (cfg.out / "logs").mkdir(exist_ok=True)
+        (cfg.out / "sweep.json").write_text(json.dumps(cfg.record(), indent=2, sort_keys=True))
+        _init_ray(address, num_cpus)
+        import ray
+
+        pending: dict[Any, Cell] = {}
+        shown = ""
+        try:
+            progress = ray.remote(num_cpus=0)(_Progress).remote()
+            remote = ray.remote(num_cpus=1, max_calls=1, max_retries=0)(run_cell)
+            for c in todo:
+                ref = remote.remote(c.name, str(c.folder), asdict(c.config),
+                                    str(cfg.out / "logs" / f"{c.name}.log"), progress)
+                pending[ref] = c
+            log(f"sweep: {len(todo)} run(s) on Ray ({len(finished)} finished before), "
+                f"{int(ray.cluster_resources().get('CPU', 0))} CPU(s)")
+            while pending:
+                ready, _ = ray.wait(list(pending), num_returns=1, timeout=2.0)
+                for ref in ready:
+                    cell = pending.pop(ref)
+                    try:
+                        res = ray.get(ref)
+                    except Exception as e:  # noqa: BLE001 - a worker died (memory, signal)
+                        res = {"ok": False, "error": " ".join(f"{type(e).__name__}: {e}".split())[:500]}
+                    if res["ok"]:
+                        done_names.add(cell.name)
+                        s = res["summary"]
+                        auto = f"auto {s.get('auto_success')}/{s.get('auto_episodes')}"
+                        log(f"done {cell.folder} ({auto}, {res['seconds']:.0f} s)")
+                    else:
+                        failed.append((str(cell.folder), res["error"]))
+                        log(f"FAILED {cell.folder}: {res['error']} (log: {cfg.out / 'logs' / (cell.name + '.log')})")
+                    if bar is not None:
+                        bar.update(1)
+                if bar is not None and pending:
+                    try:
+                        snap = ray.get(progress.snapshot.remote(), timeout=5)
+                    except Exception:  # noqa: BLE001 - progress is best effort
+                        snap = {}
+                    running = [f"{n} {s[0]} {s[1]}/{s[2]}" for n, s in snap.items()
+                               if n in {c.name for c in pending.values()}]
+                    postfix = "; ".join(running)[:200]
+                    if postfix != shown:
+                        shown = postfix
+                        bar.set_postfix_str(postfix)
+        finally:  # interrupted: stop what still runs (each run resumes on the next sweep)
+            for ref in pending:
+                try:
+                    ray.cancel(ref, force=True)
+                except Exception:  # noqa: BLE001 - already finished or gone
+                    pass
+            ray.shutdown()
+    from thrifty_core.tables import aggregate, csv_text, load_summaries, markdown
+
+    ok_folders = [c.folder for c in cells if c.name in done_names]
+    table = ""
+    if ok_folders:
+        rows = aggregate(load_summaries(ok_folders))
+        table = markdown(rows)
+        (cfg.out / "table.md").write_text(table)
+        (cfg.out / "table.csv").write_text(csv_text(rows))
+    return SweepResult([str(f) for f in ok_folders], [str(c.folder) for c in finished], failed, table,
+                       time.time() - t0)
