@@ -445,8 +445,12 @@ def test_the_observer_frames_the_served_robot_and_its_w_does_not_move_its_camera
         st = obs.evaluate("window.__thriftyBridge.state")
         assert st["cameraLocked"] and st["stopped"] >= 4, {k: st[k] for k in ("closed", "stopped", "sent", "received", "audioUnlocked", "seq", "notSent", "ignoredTyping")}
         if cond.snapshot().serving == served:  # (a switch would re-frame it on purpose)
-            moved = (client.camera.position, pos0, client.camera.look_at, look0)
-            assert np.linalg.norm(np.array(client.camera.position) - pos0) < 1e-6, moved
+            moved = (client.camera.position, pos0, client.camera.look_at, look0, client.camera.aspect)
+            if np.linalg.norm(np.array(client.camera.position) - pos0) > 1e-6:
+                # the only allowed move: the server's own framing, redone for a canvas that changed
+                # shape (bring_to_front can re-layout the page); never a camera moved by W
+                want = app.scene.robot_pose(served, aspect=float(client.camera.aspect))
+                assert np.allclose(client.camera.position, want.position, atol=1e-3), moved
             assert np.linalg.norm(np.array(client.camera.look_at) - look0) < 1e-6, moved
         assert app.bridge.stats.key_events == keys0  # and they are not sent either
     finally:
