@@ -16,13 +16,12 @@ from __future__ import annotations
 
 import os
 import shutil
-import tempfile
 import time
 from pathlib import Path
 
 import pytest
 
-from waiting import free_port, wait_for  # noqa: E402
+from waiting import free_port, running_app, policy_cache, tiny_prepare, wait_for  # noqa: E402
 
 pytestmark = pytest.mark.browser
 
@@ -43,8 +42,7 @@ def shot(page, name: str) -> None:
 def app(tmp_path_factory):
     if CHROMIUM is None:
         pytest.skip("Debian chromium is not installed (apt-get install -y chromium)")
-    from app.prepare import PrepareConfig
-    from app.server import ServeConfig, ThriftyApp
+    from app.server import ServeConfig
     from study.config import config_from_dict
     from study.protocol import Study
 
@@ -59,18 +57,11 @@ def app(tmp_path_factory):
                           {"name": "HG-DAgger", "algorithm": "hgdagger"}]}
     with Study.create(db, config_from_dict(raw)) as st:
         st.add_participant(PID)
-    cache = Path(os.environ.get("THRIFTY_TEST_CACHE", Path(tempfile.gettempdir()) / "thrifty-test-cache"))
     cfg = ServeConfig(study=db, port=free_port(), experimenter_port=free_port(), bridge_port=free_port(),
-                      cache=cache, speed=2.0, robots=2,
-                      prepare=PrepareConfig(demos=2, q_rollouts=1, policy_steps=60, q_steps=60, workers=1),
+                      cache=policy_cache(), speed=2.0, robots=2,
+                      prepare=tiny_prepare(),
                       threshold_overrides={"thrifty": ALWAYS_ASK_CEDE})
-    a = ThriftyApp(cfg).start()
-    try:
-        assert a.ready.wait(900), "the app did not get ready"
-        assert not a.message, a.message
-        yield a
-    finally:
-        a.stop()
+    yield from running_app(cfg)
 
 
 @pytest.fixture(scope="module")

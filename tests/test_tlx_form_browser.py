@@ -14,13 +14,12 @@ import os
 import random
 import shutil
 import sqlite3
-import tempfile
 import time
 from pathlib import Path
 
 import pytest
 
-from waiting import free_port, wait_for  # noqa: E402
+from waiting import free_port, running_app, policy_cache, tiny_prepare, wait_for  # noqa: E402
 
 pytestmark = pytest.mark.browser
 
@@ -35,8 +34,7 @@ FORM = "[data-testid=tlx-form]"
 def app(tmp_path_factory):
     if CHROMIUM is None:
         pytest.skip("Debian chromium is not installed (apt-get install -y chromium)")
-    from app.prepare import PrepareConfig
-    from app.server import ServeConfig, ThriftyApp
+    from app.server import ServeConfig
     from study.config import config_from_dict
     from study.fake_driver import run_step
     from study.protocol import Study
@@ -56,17 +54,10 @@ def app(tmp_path_factory):
             step = st.next(pid)  # the first condition, run by the fake driver
             run_step(st, pid, step, st.clock, rng)
             st.complete(pid)
-    cache = Path(os.environ.get("THRIFTY_TEST_CACHE", Path(tempfile.gettempdir()) / "thrifty-test-cache"))
     cfg = ServeConfig(study=db, participant="M1", port=free_port(), experimenter_port=free_port(),
-                      bridge_port=free_port(), cache=cache, speed=2.0, robots=1,
-                      prepare=PrepareConfig(demos=2, q_rollouts=1, policy_steps=60, q_steps=60, workers=1))
-    a = ThriftyApp(cfg).start()
-    try:
-        assert a.ready.wait(900), "the app did not get ready"
-        assert not a.message, a.message
-        yield a
-    finally:
-        a.stop()
+                      bridge_port=free_port(), cache=policy_cache(), speed=2.0, robots=1,
+                      prepare=tiny_prepare())
+    yield from running_app(cfg)
 
 
 @pytest.fixture(scope="module")
