@@ -43,9 +43,10 @@ import time
 import urllib.error
 import urllib.parse
 import urllib.request
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 import numpy as np
 
@@ -54,11 +55,19 @@ from thrifty_core.errors import ThriftyError
 
 log = logging.getLogger(__name__)
 
-CHROMIUM_ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-background-networking",
-                 "--disable-component-update", "--disable-sync", "--no-first-run",
-                 # a hidden or occluded tab must keep its timers and sockets running
-                 "--disable-background-timer-throttling", "--disable-renderer-backgrounding",
-                 "--disable-backgrounding-occluded-windows"]
+CHROMIUM_ARGS = [
+    "--headless",
+    "--no-sandbox",
+    "--disable-gpu",
+    "--disable-background-networking",
+    "--disable-component-update",
+    "--disable-sync",
+    "--no-first-run",
+    # a hidden or occluded tab must keep its timers and sockets running
+    "--disable-background-timer-throttling",
+    "--disable-renderer-backgrounding",
+    "--disable-backgrounding-occluded-windows",
+]
 VIEWPORT = {"width": 960, "height": 600}  # small: the page's 3D view renders in software on CPU-only machines
 PLAYWRIGHT_KEYS = {"space": "Space"}  # bridge key name -> Playwright key name (others: the letter)
 
@@ -161,13 +170,22 @@ class BotConfig:
                 parts.port  # noqa: B018 - raises on a bad port
             except ValueError as exc:
                 raise BotError(f"--{name.replace('_', '-')}: {exc}") from None
-        for name in ("reaction_s", "key_interval_s", "flip_interval_s", "next_delay_s", "practice_timeout_s",
-                     "exploration_s", "sample_s"):
+        for name in (
+            "reaction_s",
+            "key_interval_s",
+            "flip_interval_s",
+            "next_delay_s",
+            "practice_timeout_s",
+            "exploration_s",
+            "sample_s",
+        ):
             v = getattr(self, name)
             if not isinstance(v, (int, float)) or not np.isfinite(v) or not 0 <= v <= 3600:
                 raise BotError(f"--{name.replace('_', '-')} must be 0..3600 seconds, got {v!r}")
         if not 0.0 <= self.memory <= 1.0:
-            raise BotError(f"--memory must be in [0, 1] (probability of remembering a card), got {self.memory}")
+            raise BotError(
+                f"--memory must be in [0, 1] (probability of remembering a card), got {self.memory}"
+            )
         if not 0 < self.max_minutes <= 24 * 60:
             raise BotError(f"--max-minutes must be in (0, 1440], got {self.max_minutes}")
         if not 1 <= self.outage_timeout_s <= 3600:
@@ -229,8 +247,13 @@ class BotReport:
         d["presses_acknowledged"] = self.presses_acknowledged
         if self.loop_s:
             a = np.asarray(self.loop_s)
-            d["loop_summary_s"] = {"n": int(a.size), "mean": float(a.mean()), "p50": float(np.median(a)),
-                                   "p95": float(np.percentile(a, 95)), "max": float(a.max())}
+            d["loop_summary_s"] = {
+                "n": int(a.size),
+                "mean": float(a.mean()),
+                "p50": float(np.median(a)),
+                "p95": float(np.percentile(a, 95)),
+                "max": float(a.max()),
+            }
         return d
 
     def write(self, path: Path) -> None:
@@ -273,8 +296,14 @@ class BrowserBot:
     """The bot's engine. ``run()`` does a whole session; tests drive :meth:`step` themselves
     (and may swap :attr:`page`, e.g. after closing the tab)."""
 
-    def __init__(self, cfg: BotConfig, *, page: Any = None, experimenter: Any = None,
-                 say: Callable[[str], None] | None = None) -> None:
+    def __init__(
+        self,
+        cfg: BotConfig,
+        *,
+        page: Any = None,
+        experimenter: Any = None,
+        say: Callable[[str], None] | None = None,
+    ) -> None:
         cfg.validate()
         self.cfg = cfg
         self.page = page
@@ -313,14 +342,16 @@ class BrowserBot:
         self._page_token: str | None = None
 
     # ------------------------------------------------------------------ lifecycle
-    def open(self) -> "BrowserBot":
+    def open(self) -> BrowserBot:
         """Start Chromium and open the page(s) (unless they were given)."""
         from playwright.sync_api import sync_playwright
 
         exe = self.cfg.chromium or shutil.which("chromium")
         if exe is None:
-            raise BotError("no chromium found: install Debian's chromium (apt-get install chromium) "
-                           "or pass --chromium PATH")
+            raise BotError(
+                "no chromium found: install Debian's chromium (apt-get install chromium) "
+                "or pass --chromium PATH"
+            )
         self._pw = sync_playwright().start()
         self._browser = self._pw.chromium.launch(executable_path=exe, args=CHROMIUM_ARGS)
         if self.page is None:
@@ -369,7 +400,9 @@ class BrowserBot:
             self.report.seconds = time.monotonic() - self._t0
         return self.report
 
-    def run_until(self, pred: Callable[[dict[str, Any]], bool], timeout: float, what: str = "") -> dict[str, Any]:
+    def run_until(
+        self, pred: Callable[[dict[str, Any]], bool], timeout: float, what: str = ""
+    ) -> dict[str, Any]:
         """Step until ``pred(debug_state)`` holds; returns that state."""
         end = time.monotonic() + timeout
         while time.monotonic() < end:
@@ -414,8 +447,12 @@ class BrowserBot:
     def armed(self) -> bool:
         try:
             # armed, and the page confirmed the served robot's view and its key lockout is over
-            return bool(self.page.evaluate("() => document.body && document.body.dataset.thriftyArmed === '1'"
-                                           " && document.body.dataset.thriftyKeys === '1'"))
+            return bool(
+                self.page.evaluate(
+                    "() => document.body && document.body.dataset.thriftyArmed === '1'"
+                    " && document.body.dataset.thriftyKeys === '1'"
+                )
+            )
         except Exception:  # noqa: BLE001
             return False
 
@@ -435,12 +472,18 @@ class BrowserBot:
             time.sleep(0.25)
             return "down"
         if self._down_since is not None:
-            self.report.outages.append({"start": self._down_since - self._t0, "seconds": t - self._down_since})
+            self.report.outages.append(
+                {"start": self._down_since - self._t0, "seconds": t - self._down_since}
+            )
             self.say(f"[bot] server back after {t - self._down_since:.1f} s")
             self._down_since = None
         self.state = st
-        if not self._sound_on and self._sound_tries < 3 and (self._link or {}).get("connected") \
-                and not ((st.get("condition") or {}).get("serving") is not None):
+        if (
+            not self._sound_on
+            and self._sound_tries < 3
+            and (self._link or {}).get("connected")
+            and not ((st.get("condition") or {}).get("serving") is not None)
+        ):
             self._sound_tries += 1
             self._enable_sound()
         self._sample(st, t)
@@ -482,8 +525,11 @@ class BrowserBot:
             btn = self.page.locator("#thrifty-sound-prompt")
             if btn.count() > 0:
                 click(self.page, btn, timeout=1.5)
-            self._sound_on = bool(self.page.evaluate(
-                "() => !!(window.__thriftyBridge && window.__thriftyBridge.state.audioUnlocked)"))
+            self._sound_on = bool(
+                self.page.evaluate(
+                    "() => !!(window.__thriftyBridge && window.__thriftyBridge.state.audioUnlocked)"
+                )
+            )
         except Exception:  # noqa: BLE001 - not there yet
             pass
 
@@ -501,13 +547,24 @@ class BrowserBot:
             return
         self._last_sample = t
         c = st.get("condition") or {}
-        self.report.samples.append({
-            "t": round(t - self._t0, 2), "t_mono": t, "server_pid": st.get("pid"), "rss_kb": st.get("rss_kb"),
-            "stats": st.get("stats"), "activity": (st.get("activity") or {}).get("kind"),
-            "fleet_step": c.get("fleet_step"), "queue": c.get("queue"), "serving": c.get("serving"),
-            "bridge": {k: v for k, v in (st.get("bridge") or {}).items()
-                       if k in ("key_events", "ui_events", "dropped_rate", "dropped_invalid", "refused")},
-        })
+        self.report.samples.append(
+            {
+                "t": round(t - self._t0, 2),
+                "t_mono": t,
+                "server_pid": st.get("pid"),
+                "rss_kb": st.get("rss_kb"),
+                "stats": st.get("stats"),
+                "activity": (st.get("activity") or {}).get("kind"),
+                "fleet_step": c.get("fleet_step"),
+                "queue": c.get("queue"),
+                "serving": c.get("serving"),
+                "bridge": {
+                    k: v
+                    for k, v in (st.get("bridge") or {}).items()
+                    if k in ("key_events", "ui_events", "dropped_rate", "dropped_invalid", "refused")
+                },
+            }
+        )
 
     def _track_part(self, st: dict[str, Any], a: dict[str, Any], t: float) -> None:
         key = (st.get("pid"), a["version"], a["kind"])
@@ -522,8 +579,16 @@ class BrowserBot:
         self._gates = {}
         self._last_t = {}
         self._hold_steps = 0
-        self.report.parts.append({"kind": a["kind"], "step_kind": a.get("step_kind"), "title": a.get("title"),
-                                  "t_start": round(t - self._t0, 3), "t_end": None, "server_pid": st.get("pid")})
+        self.report.parts.append(
+            {
+                "kind": a["kind"],
+                "step_kind": a.get("step_kind"),
+                "title": a.get("title"),
+                "t_start": round(t - self._t0, 3),
+                "t_end": None,
+                "server_pid": st.get("pid"),
+            }
+        )
         self.say(f"[bot {t - self._t0:6.1f}s] {a['kind']}: {a.get('title')} ({a.get('step_kind')})")
 
     # ------------------------------------------------------------------ the experimenter
@@ -562,8 +627,9 @@ class BrowserBot:
                 click(ex, ex.get_by_role("button", name="Add participant", exact=True))
                 time.sleep(1.0)
             click(ex, ex.get_by_role("button", name="Start / resume on the participant page", exact=True))
-            self.report.experimenter_clicks["start participant"] = \
+            self.report.experimenter_clicks["start participant"] = (
                 self.report.experimenter_clicks.get("start participant", 0) + 1
+            )
         except Exception as exc:  # noqa: BLE001
             self.report.errors.append(f"experimenter start {pid}: {_brief(exc)}")
 
@@ -621,7 +687,11 @@ class BrowserBot:
         r = c["robots"][robot]
         if self._await is not None or r["busy"] or r["pending"] or t < self._next_key_at:
             return
-        if t - self._req_seen < self.cfg.reaction_s or r["obs"] is None or not (self._link or {}).get("armed"):
+        if (
+            t - self._req_seen < self.cfg.reaction_s
+            or r["obs"] is None
+            or not (self._link or {}).get("armed")
+        ):
             return
         key = self._supervisor(st).act_key(np.asarray(r["obs"], dtype=float))
         if key is None:  # nothing to do at this state: a person would nudge it after a while
@@ -667,8 +737,9 @@ class BrowserBot:
         if g is None:
             from thrifty_core.learning.gating import SimulatedHuman, SimulatedHumanConfig
 
-            g = self._gates[robot] = SimulatedHuman(SimulatedHumanConfig(
-                takeover_patience=self.cfg.takeover_patience))
+            g = self._gates[robot] = SimulatedHuman(
+                SimulatedHumanConfig(takeover_patience=self.cfg.takeover_patience)
+            )
         return g
 
     def _human_gated(self, st: dict[str, Any], t: float) -> bool:
@@ -680,7 +751,12 @@ class BrowserBot:
             if t < self._hg_cooldown:
                 return False
             for r in c["robots"]:
-                if r["mode"] != "autonomous" or r["busy"] or r["obs"] is None or r.get("policy_action") is None:
+                if (
+                    r["mode"] != "autonomous"
+                    or r["busy"]
+                    or r["obs"] is None
+                    or r.get("policy_action") is None
+                ):
                     continue
                 if self._last_t.get(r["robot"]) == (r["episode"], r["t"]):
                     continue  # judged this state already
@@ -696,8 +772,14 @@ class BrowserBot:
         self._new_request((serving, r.get("served_at")), t, react=False)
         if r["mode"] != "human":
             return True
-        if self._await is None and not r["busy"] and not r["pending"] and r["obs"] is not None \
-                and self._first_key_done and self._last_t.get(serving) != (r["episode"], r["t"]):
+        if (
+            self._await is None
+            and not r["busy"]
+            and not r["pending"]
+            and r["obs"] is not None
+            and self._first_key_done
+            and self._last_t.get(serving) != (r["episode"], r["t"])
+        ):
             # a step of ours finished: does the watching supervisor want to hand back?
             self._last_t[serving] = (r["episode"], r["t"])
             self._hold_steps += 1
@@ -728,9 +810,11 @@ class BrowserBot:
         self.report.flips += 1
         end = time.monotonic() + 1.5
         while time.monotonic() < end:  # the page shows the flip once the server has it
-            state = self.page.evaluate(f"() => {{ const e = document.querySelector("
-                                       f"\"[data-testid=concentration] img[data-card='{card}']\"); "
-                                       f"return e ? [e.dataset.state, e.dataset.face] : null; }}")
+            state = self.page.evaluate(
+                f"() => {{ const e = document.querySelector("
+                f"\"[data-testid=concentration] img[data-card='{card}']\"); "
+                f"return e ? [e.dataset.state, e.dataset.face] : null; }}"
+            )
             if state and state[0] != "down":
                 self.report.flips_seen += 1
                 if state[1] and self.rng.random() < self.cfg.memory:
@@ -753,7 +837,8 @@ class BrowserBot:
             " [...e.querySelectorAll('input')].map(i => Number(i.value))]);"
             " const p = [...f.querySelectorAll('fieldset[data-pair]')].map(e => [e.dataset.pair,"
             " [...e.querySelectorAll('input')].map(i => i.value)]);"
-            " return [g, p]; }")
+            " return [g, p]; }"
+        )
         if not shape:
             return
         groups, pairs = shape
@@ -809,10 +894,12 @@ class Bot(BotConfig):
             bot.close()
         if self.report is not None:
             rep.write(self.report)
-        print(f"bot: {'finished' if rep.finished else 'stopped'} after {rep.seconds:.0f} s: "
-              f"{len(rep.parts)} parts, {len(rep.presses)} key presses ({rep.presses_acknowledged} stepped), "
-              f"{rep.requests_seen} requests, {rep.takeovers} take-overs, {rep.flips} card flips, "
-              f"{rep.tlx_submitted} TLX form(s), {len(rep.outages)} outage(s), {len(rep.errors)} page error(s)")
+        print(
+            f"bot: {'finished' if rep.finished else 'stopped'} after {rep.seconds:.0f} s: "
+            f"{len(rep.parts)} parts, {len(rep.presses)} key presses ({rep.presses_acknowledged} stepped), "
+            f"{rep.requests_seen} requests, {rep.takeovers} take-overs, {rep.flips} card flips, "
+            f"{rep.tlx_submitted} TLX form(s), {len(rep.outages)} outage(s), {len(rep.errors)} page error(s)"
+        )
         return 0 if rep.finished else 1
 
 
@@ -825,7 +912,7 @@ def proc_tree_rss_kb(pid: int) -> dict[int, int]:
             continue
         try:
             stat = (d / "stat").read_text()
-            ppid = int(stat[stat.rindex(")") + 2:].split()[1])
+            ppid = int(stat[stat.rindex(")") + 2 :].split()[1])
         except (OSError, ValueError, IndexError):
             continue
         children.setdefault(ppid, []).append(int(d.name))
@@ -897,16 +984,21 @@ class ServerProcess:
         assert self.proc is not None
         return self.proc.pid
 
-    def start(self) -> "ServerProcess":
+    def start(self) -> ServerProcess:
         root = Path(__file__).resolve().parents[1]
         env = dict(os.environ, PYTHONPATH=str(root) + os.pathsep + os.environ.get("PYTHONPATH", ""))
-        cmd = [sys.executable, "-c", "import sys; from app.bot import serve_child_main; "
-               "sys.exit(serve_child_main(sys.argv[1]))", _serve_config_to_json(self.cfg)]
+        cmd = [
+            sys.executable,
+            "-c",
+            "import sys; from app.bot import serve_child_main; sys.exit(serve_child_main(sys.argv[1]))",
+            _serve_config_to_json(self.cfg),
+        ]
         if self.nice:
             cmd = ["nice", "-n", str(int(self.nice))] + cmd
         self._log = open(self.log_path, "ab")
-        self.proc = subprocess.Popen(cmd, cwd=root, env=env, stdout=self._log, stderr=subprocess.STDOUT,
-                                     start_new_session=True)
+        self.proc = subprocess.Popen(
+            cmd, cwd=root, env=env, stdout=self._log, stderr=subprocess.STDOUT, start_new_session=True
+        )
         return self
 
     def wait_ready(self, timeout: float = 600.0) -> None:
@@ -941,7 +1033,9 @@ class ServerProcess:
             try:
                 self.proc.wait(timeout)
             except subprocess.TimeoutExpired:
-                log.warning("the server did not stop within %.0f s; its threads are in %s", timeout, self.log_path)
+                log.warning(
+                    "the server did not stop within %.0f s; its threads are in %s", timeout, self.log_path
+                )
                 try:
                     os.kill(self.proc.pid, signal.SIGUSR1)  # faulthandler: every thread's stack
                     time.sleep(2.0)
@@ -957,5 +1051,16 @@ class ServerProcess:
         return self.proc.returncode
 
 
-__all__ = ["Bot", "BotConfig", "BotError", "click", "BotReport", "BrowserBot", "CardPlayer", "KeyPress", "ServerProcess",
-           "proc_tree_rss_kb", "serve_child_main"]
+__all__ = [
+    "Bot",
+    "BotConfig",
+    "BotError",
+    "click",
+    "BotReport",
+    "BrowserBot",
+    "CardPlayer",
+    "KeyPress",
+    "ServerProcess",
+    "proc_tree_rss_kb",
+    "serve_child_main",
+]

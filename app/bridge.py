@@ -194,9 +194,7 @@ def _as_flag(value: Any) -> bool | None:
     return None
 
 
-def parse_key_message(
-    msg: Mapping[str, Any], client_id: int, received_time: float
-) -> KeyEvent | None:
+def parse_key_message(msg: Mapping[str, Any], client_id: int, received_time: float) -> KeyEvent | None:
     """Validate a page's ``{"t": "key", ...}`` message; None if any field is wrong."""
     key = msg.get("k")
     if not isinstance(key, str) or key not in BRIDGE_KEYS:
@@ -422,9 +420,7 @@ class KeyBridge:
         Called automatically on connect; call it again after ``client.gui.reset()``. Loading
         twice with the same token is harmless (the script keeps one instance per page).
         """
-        handle = (gui if gui is not None else client.gui).add_html(
-            self.loader_html(client.client_id)
-        )
+        handle = (gui if gui is not None else client.gui).add_html(self.loader_html(client.client_id))
         with self._lock:
             self._html_handles[client.client_id] = handle
         return handle
@@ -464,7 +460,9 @@ class KeyBridge:
         """Tell the page its teleop view now shows ``robot`` (None: no robot). Returns the new
         view number. Until the page confirms it (``view_ack``) and ``lockout_s`` has passed,
         :meth:`key_hold` holds its keys off. Kept and replayed when the page (re)connects."""
-        if robot is not None and (not isinstance(robot, int) or isinstance(robot, bool) or not 0 <= robot < 64):
+        if robot is not None and (
+            not isinstance(robot, int) or isinstance(robot, bool) or not 0 <= robot < 64
+        ):
             raise BridgeError(f"teleop view robot must be 0..63 or None, got {robot!r}")
         with self._lock:
             page = self._pages.setdefault(client_id, PageState(client_id))
@@ -737,8 +735,11 @@ class KeyBridge:
         import hmac
 
         tok = self.access_token
-        return tok is not None and len(values) == 1 and hmac.compare_digest(
-            values[0].encode("utf-8", "replace"), tok.encode("utf-8"))
+        return (
+            tok is not None
+            and len(values) == 1
+            and hmac.compare_digest(values[0].encode("utf-8", "replace"), tok.encode("utf-8"))
+        )
 
     def _debug_token_ok(self, values: list[str]) -> bool:
         """The access token when there is one (a page token is issued to every page, also to
@@ -771,13 +772,15 @@ class KeyBridge:
             return connection.respond(500, f"debug state failed: {type(exc).__name__}: {exc}\n")
         with self._lock:
             self.stats.debug_served += 1
-        headers = Headers([
-            ("Content-Type", "application/json"),
-            ("Content-Length", str(len(body))),
-            ("Cache-Control", "no-store"),
-            ("X-Content-Type-Options", "nosniff"),
-            ("Connection", "close"),
-        ])
+        headers = Headers(
+            [
+                ("Content-Type", "application/json"),
+                ("Content-Length", str(len(body))),
+                ("Cache-Control", "no-store"),
+                ("X-Content-Type-Options", "nosniff"),
+                ("Connection", "close"),
+            ]
+        )
         return Response(200, "OK", headers, body)
 
     # ---------------------------------------------------------------- internals: sockets
@@ -896,8 +899,11 @@ class KeyBridge:
             return True
         if kind == "ui":
             name, value = msg.get("n"), msg.get("v")
-            ok_value = value is None or (isinstance(value, int) and not isinstance(value, bool)
-                                         and abs(value) < 1_000_000) or (isinstance(value, str) and len(value) <= 64)
+            ok_value = (
+                value is None
+                or (isinstance(value, int) and not isinstance(value, bool) and abs(value) < 1_000_000)
+                or (isinstance(value, str) and len(value) <= 64)
+            )
             if not (isinstance(name, str) and 0 < len(name) <= 32 and ok_value):
                 with self._lock:
                     self.stats.dropped_invalid += 1
@@ -919,8 +925,12 @@ class KeyBridge:
             return True
         if kind == "view_ack":
             v, rb = msg.get("v"), msg.get("rb", -1)
-            if not (isinstance(v, int) and not isinstance(v, bool) and isinstance(rb, (int, type(None)))
-                    and not isinstance(rb, bool)):
+            if not (
+                isinstance(v, int)
+                and not isinstance(v, bool)
+                and isinstance(rb, (int, type(None)))
+                and not isinstance(rb, bool)
+            ):
                 with self._lock:
                     self.stats.dropped_invalid += 1
                 return False

@@ -25,7 +25,7 @@ import tomllib
 import traceback
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Annotated, Literal, Union
+from typing import Annotated, Literal
 
 import tyro
 
@@ -34,8 +34,11 @@ from thrifty_core.errors import ThriftyError
 
 PROG = "thrifty-study"
 TaskName = Literal["peg", "stack"]
-ALIASES = {"study": {"--db": "--study"}, "demos": {"--force": "--overwrite", "--no-force": "--no-overwrite"},
-           "convert-demos": {"--force": "--overwrite", "--no-force": "--no-overwrite"}}
+ALIASES = {
+    "study": {"--db": "--study"},
+    "demos": {"--force": "--overwrite", "--no-force": "--no-overwrite"},
+    "convert-demos": {"--force": "--overwrite", "--no-force": "--no-overwrite"},
+}
 """Older flag names, still accepted (kept out of --help): the subcommand -> old -> new."""
 
 
@@ -72,8 +75,15 @@ class Demos:
         from thrifty_core.demos import check_demo_args, write_demos
 
         opts = {"action_scale": self.action_scale, "noise_std": self.noise_std, "physics": self.physics}
-        check_demo_args(self.out, self.task, self.episodes, mode=self.mode, seed=self.seed,
-                        task_options=opts, overwrite=self.overwrite)
+        check_demo_args(
+            self.out,
+            self.task,
+            self.episodes,
+            mode=self.mode,
+            seed=self.seed,
+            task_options=opts,
+            overwrite=self.overwrite,
+        )
         bar = _progress_bar(self.episodes, f"demos ({self.task}, {self.mode})", "demo")
         attempts = [0]
 
@@ -119,8 +129,9 @@ class ConvertDemos:
 
         if not self.src.is_file():
             raise ThriftyError(f"--src {self.src}: no such file")
-        check_output_file(self.out, flag="--out", overwrite=self.overwrite,
-                          suffixes=(".hdf5", ".h5"), inputs=[self.src])
+        check_output_file(
+            self.out, flag="--out", overwrite=self.overwrite, suffixes=(".hdf5", ".h5"), inputs=[self.src]
+        )
         ds = convert_paper_demos(self.src, self.out)
         print(f"wrote {len(ds)} demos ({ds.num_transitions} transitions) to {self.out}")
         return 0
@@ -201,12 +212,10 @@ class StudyCmd:
     """Experimenter commands for a study database."""
 
     action: Annotated[
-        Union[
-            Annotated[StudyCreate, tyro.conf.subcommand("create")],
-            Annotated[StudyAdd, tyro.conf.subcommand("add")],
-            Annotated[StudyProgress, tyro.conf.subcommand("progress")],
-            Annotated[StudyAbort, tyro.conf.subcommand("abort")],
-        ],
+        Annotated[StudyCreate, tyro.conf.subcommand("create")]
+        | Annotated[StudyAdd, tyro.conf.subcommand("add")]
+        | Annotated[StudyProgress, tyro.conf.subcommand("progress")]
+        | Annotated[StudyAbort, tyro.conf.subcommand("abort")],
         tyro.conf.OmitSubcommandPrefixes,
         tyro.conf.OmitArgPrefixes,
     ]
@@ -297,11 +306,23 @@ class Serve:
         logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
         for noisy in ("websockets", "viser", "httpx"):
             logging.getLogger(noisy).setLevel(logging.WARNING)
-        cfg = ServeConfig(host=self.host, port=self.port, experimenter_port=self.experimenter_port,
-                          bridge_port=self.bridge_port, study=self.study, participant=self.participant,
-                          demo=self.demo, robots=self.robots, speed=self.speed, cache=self.cache,
-                          token=self.token, prepare_only=self.prepare_only, debug_endpoint=self.debug_endpoint,
-                          key_lockout_s=self.key_lockout_s, side_view=self.side_view)
+        cfg = ServeConfig(
+            host=self.host,
+            port=self.port,
+            experimenter_port=self.experimenter_port,
+            bridge_port=self.bridge_port,
+            study=self.study,
+            participant=self.participant,
+            demo=self.demo,
+            robots=self.robots,
+            speed=self.speed,
+            cache=self.cache,
+            token=self.token,
+            prepare_only=self.prepare_only,
+            debug_endpoint=self.debug_endpoint,
+            key_lockout_s=self.key_lockout_s,
+            side_view=self.side_view,
+        )
         return ThriftyApp(cfg).run()
 
 
@@ -323,17 +344,29 @@ class Simulate:
     def run(self) -> int:
         from app.simulate import simulate_study
 
-        res = simulate_study(self.study, self.participants, steps=self.steps, speed=self.speed,
-                             cache=self.cache, log=lambda m: print(m, flush=True))
-        print(f"simulated {len(res.participants)} participant(s) in {res.seconds:.0f} s: "
-              f"{', '.join(res.participants)}; data in {self.study}")
+        res = simulate_study(
+            self.study,
+            self.participants,
+            steps=self.steps,
+            speed=self.speed,
+            cache=self.cache,
+            log=lambda m: print(m, flush=True),
+        )
+        print(
+            f"simulated {len(res.participants)} participant(s) in {res.seconds:.0f} s: "
+            f"{', '.join(res.participants)}; data in {self.study}"
+        )
         if res.person_errors:
-            print(f"the simulated person hit {len(res.person_errors)} error(s), first: {res.person_errors[0]}")
+            print(
+                f"the simulated person hit {len(res.person_errors)} error(s), first: {res.person_errors[0]}"
+            )
             return 1
         return 0
 
 
-AlgoName = Literal["thrifty", "thrifty-no-novelty", "thrifty-no-risk", "safedagger", "lazydagger", "hgdagger", "bc"]
+AlgoName = Literal[
+    "thrifty", "thrifty-no-novelty", "thrifty-no-risk", "safedagger", "lazydagger", "hgdagger", "bc"
+]
 
 
 @dataclass
@@ -377,15 +410,26 @@ class Experiment:
     """Run the evaluation and Q rollouts in this many simulator processes with one batched policy call per step (1: in this process, one after another)."""
 
     def run(self) -> int:
-        from thrifty_core.experiment import Experiment as Run, ExperimentConfig
+        from thrifty_core.experiment import Experiment as Run
+        from thrifty_core.experiment import ExperimentConfig
 
         cfg = ExperimentConfig(
-            algo=self.algo, task=self.task, online_steps=self.online_steps,
-            iteration_steps=self.iteration_steps, seed=self.seed, demos=self.demos,
-            supervisor_mode=self.supervisor_mode, q_rollouts=self.q_rollouts,
-            eval_episodes=self.eval_episodes, alpha_h=self.alpha_h, policy_steps=self.policy_steps,
-            q_steps=self.q_steps, demos_file=str(self.demos_file) if self.demos_file else None,
-            horizon=self.horizon, physics=self.physics, rollout_workers=self.rollout_workers,
+            algo=self.algo,
+            task=self.task,
+            online_steps=self.online_steps,
+            iteration_steps=self.iteration_steps,
+            seed=self.seed,
+            demos=self.demos,
+            supervisor_mode=self.supervisor_mode,
+            q_rollouts=self.q_rollouts,
+            eval_episodes=self.eval_episodes,
+            alpha_h=self.alpha_h,
+            policy_steps=self.policy_steps,
+            q_steps=self.q_steps,
+            demos_file=str(self.demos_file) if self.demos_file else None,
+            horizon=self.horizon,
+            physics=self.physics,
+            rollout_workers=self.rollout_workers,
         )
         bars: dict[str, object] = {}
 
@@ -420,9 +464,8 @@ class Table:
     """Also write the table as CSV here."""
 
     def run(self) -> int:
-        from thrifty_core.tables import aggregate, csv_text, load_summaries, markdown
-
         from thrifty_core.outpaths import check_output_file, created_parents
+        from thrifty_core.tables import aggregate, csv_text, load_summaries, markdown
 
         if not self.dirs:
             raise ThriftyError("give at least one experiment folder")
@@ -469,35 +512,41 @@ class Sweep:
             print(res.table, end="")
             print(f"table in {cfg.out}/table.md and {cfg.out}/table.csv")
         n = len(cfg.cells())
-        print(f"sweep: {len(res.finished)} of {n} runs finished ({len(res.skipped)} before this sweep), "
-              f"{len(res.failed)} failed, in {res.seconds:.0f} s")
+        print(
+            f"sweep: {len(res.finished)} of {n} runs finished ({len(res.skipped)} before this sweep), "
+            f"{len(res.failed)} failed, in {res.seconds:.0f} s"
+        )
         if res.failed:
             first = res.failed[0]
-            print(f"{PROG}: {len(res.failed)} run(s) failed; first: {first[0]}: {first[1]} "
-                  "(re-run the sweep to retry them)", file=sys.stderr)
+            print(
+                f"{PROG}: {len(res.failed)} run(s) failed; first: {first[0]}: {first[1]} "
+                "(re-run the sweep to retry them)",
+                file=sys.stderr,
+            )
             return 1
         return 0
 
 
-Command = Union[
-    Annotated[Serve, tyro.conf.subcommand("serve")],
-    Annotated[Demos, tyro.conf.subcommand("demos")],
-    Annotated[ConvertDemos, tyro.conf.subcommand("convert-demos")],
-    Annotated[Experiment, tyro.conf.subcommand("experiment")],
-    Annotated[Table, tyro.conf.subcommand("table")],
-    Annotated[Sweep, tyro.conf.subcommand("sweep")],
-    Annotated[StudyCmd, tyro.conf.subcommand("study")],
-    Annotated[Export, tyro.conf.subcommand("export")],
-    Annotated[Report, tyro.conf.subcommand("report")],
-    Annotated[Simulate, tyro.conf.subcommand("simulate")],
-    Annotated[Bot, tyro.conf.subcommand("bot")],
-]
+Command = (
+    Annotated[Serve, tyro.conf.subcommand("serve")]
+    | Annotated[Demos, tyro.conf.subcommand("demos")]
+    | Annotated[ConvertDemos, tyro.conf.subcommand("convert-demos")]
+    | Annotated[Experiment, tyro.conf.subcommand("experiment")]
+    | Annotated[Table, tyro.conf.subcommand("table")]
+    | Annotated[Sweep, tyro.conf.subcommand("sweep")]
+    | Annotated[StudyCmd, tyro.conf.subcommand("study")]
+    | Annotated[Export, tyro.conf.subcommand("export")]
+    | Annotated[Report, tyro.conf.subcommand("report")]
+    | Annotated[Simulate, tyro.conf.subcommand("simulate")]
+    | Annotated[Bot, tyro.conf.subcommand("bot")]
+)
 
 
 DESCRIPTION = (
     "thrifty-study: run and demo ThriftyDAgger-style fleet supervision user studies, and their "
     "headless simulation experiments. Global flags (before the subcommand): --version; --debug "
-    "(show the full traceback of an internal error). Errors print one line and exit 2.")
+    "(show the full traceback of an internal error). Errors print one line and exit 2."
+)
 
 _BOX_EDGE = re.compile(r"^[\s\u2500-\u257f]*$")  # box-drawing characters only
 _ANSI = re.compile(r"\x1b\[[0-9;?]*[A-Za-z]")
@@ -597,15 +646,21 @@ def _internal(exc: BaseException, debug: bool) -> int:
         print(f"{PROG}: internal error: {type(exc).__name__}: {exc}", file=sys.stderr)
         return 1
     text = "".join(traceback.format_exception(exc))
-    where = Path(tempfile.gettempdir()) / f"thrifty-study-error-{time.strftime('%Y%m%d-%H%M%S')}-{os.getpid()}.txt"
+    where = (
+        Path(tempfile.gettempdir())
+        / f"thrifty-study-error-{time.strftime('%Y%m%d-%H%M%S')}-{os.getpid()}.txt"
+    )
     try:
         where.write_text(f"thrifty-study {version()} {sys.argv!r}\n{text}", encoding="utf-8")
         saved = f"the full traceback is in {where}"
     except OSError:
         saved = "rerun with --debug to see the traceback"
     brief = " ".join(f"{type(exc).__name__}: {exc}".split())[:300]
-    print(f"{PROG}: internal error ({brief}); {saved} (or rerun with --debug); please report it",
-          file=sys.stderr, flush=True)
+    print(
+        f"{PROG}: internal error ({brief}); {saved} (or rerun with --debug); please report it",
+        file=sys.stderr,
+        flush=True,
+    )
     return 1
 
 

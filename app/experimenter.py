@@ -32,9 +32,12 @@ class ExperimenterPage:
         import viser
 
         self.app = app
-        self.server = viser.ViserServer(host=host, port=port, label="thrifty-study experimenter", verbose=False)
-        self.server.gui.configure_theme(control_width="large", show_share_button=False, show_logo=False,
-                                        dark_mode=True)
+        self.server = viser.ViserServer(
+            host=host, port=port, label="thrifty-study experimenter", verbose=False
+        )
+        self.server.gui.configure_theme(
+            control_width="large", show_share_button=False, show_logo=False, dark_mode=True
+        )
         g = self.server.gui
         g.add_markdown(f"## Experimenter · {app.study.name}\n\nParticipant page: port {app.cfg.port}")
         self.progress_md = g.add_markdown("")
@@ -93,10 +96,13 @@ class ExperimenterPage:
             return
         name = self._part_name(st)
         self._confirm(
-            event, f"End {name} now?",
+            event,
+            f"End {name} now?",
             f"**End {name} now?** It has run {st['steps_run']} of {st['steps_planned']} fleet steps; "
             "it will be stored as **ended early** and left out of Table 7 and the statistics.",
-            "Confirm", lambda: c.complete(note=self.reason.value.strip() or "ended early by the experimenter"))
+            "Confirm",
+            lambda: c.complete(note=self.reason.value.strip() or "ended early by the experimenter"),
+        )
 
     def _on_abort(self, event: Any) -> None:
         c = self._session()
@@ -107,14 +113,20 @@ class ExperimenterPage:
         if st is None:
             raise ThriftyError("no part is running: nothing to abort")
         name = self._part_name(st)
-        ran = (f" It has run {st['steps_run']} of {st['steps_planned']} fleet steps."
-               if st["kind"] == "condition" and st["steps_run"] is not None else "")
+        ran = (
+            f" It has run {st['steps_run']} of {st['steps_planned']} fleet steps."
+            if st["kind"] == "condition" and st["steps_run"] is not None
+            else ""
+        )
         left = " and left out of Table 7 and the statistics" if st["kind"] == "condition" else ""
         self._confirm(
-            event, f"Abort {name}?",
+            event,
+            f"Abort {name}?",
             f"**Abort {name}?**{ran} It will be stored as **aborted** (reason: “{reason}”){left}. "
             "This cannot be undone.",
-            "Confirm", lambda: self._abort_now(c, reason))
+            "Confirm",
+            lambda: self._abort_now(c, reason),
+        )
 
     def _abort_now(self, c: SessionController, reason: str) -> None:
         c.abort(reason)
@@ -213,7 +225,9 @@ class ExperimenterPage:
             self._last_progress_at = now
             try:
                 lines = [p.format().splitlines()[0] for p in self.app.study.study_progress()]
-                self.progress_md.content = "\n\n".join(f"- {line}" for line in lines) or "No participants yet."
+                self.progress_md.content = (
+                    "\n\n".join(f"- {line}" for line in lines) or "No participants yet."
+                )
             except Exception:  # noqa: BLE001
                 log.debug("progress refresh failed", exc_info=True)
 
@@ -228,18 +242,25 @@ def pace_md(snap: Any) -> str:
     f = snap.realtime_factor if snap.finished else snap.recent_realtime_factor
     if f is None:
         return f"Pace: starting (nominal {snap.nominal_step_s:.2f} s per fleet step)"
-    overall = "" if snap.finished or snap.realtime_factor is None else \
-        f"; {snap.realtime_factor:.2f}x since the start"
+    overall = (
+        ""
+        if snap.finished or snap.realtime_factor is None
+        else f"; {snap.realtime_factor:.2f}x since the start"
+    )
     text = f"Pace: {f:.2f}x real time (nominal {snap.nominal_step_s:.2f} s per fleet step{overall})"
     if snap.slow:
-        text = (f"⚠️ **Running at {f:.2f}x real time** (below {SLOW_REALTIME_FACTOR}x): this machine is "
-                "too slow for the fleet clock; wall clock times will be inflated")
+        text = (
+            f"⚠️ **Running at {f:.2f}x real time** (below {SLOW_REALTIME_FACTOR}x): this machine is "
+            "too slow for the fleet clock; wall clock times will be inflated"
+        )
     return text
 
 
 def practice_md(prog: dict[str, Any]) -> str:
     """The robot-gated practice's progress against its rule."""
     state = "✅ done" if prog["met"] else "goes on until both are met (or Complete current part)"
-    return (f"**Practice progress:** {prog['interventions']}/{prog['min_interventions']} help requests "
-            f"served and handed back · {prog['human_actions']}/{prog['min_human_actions']} human actions "
-            f"· {state}")
+    return (
+        f"**Practice progress:** {prog['interventions']}/{prog['min_interventions']} help requests "
+        f"served and handed back · {prog['human_actions']}/{prog['min_human_actions']} human actions "
+        f"· {state}"
+    )

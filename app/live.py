@@ -13,10 +13,11 @@ import os
 import threading
 import time
 from collections import deque
+from collections.abc import Callable
 from concurrent.futures import Future, ProcessPoolExecutor
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from multiprocessing import get_context
-from typing import Any, Callable
+from typing import Any
 
 import numpy as np
 
@@ -74,8 +75,9 @@ class Snapshot:
         return f is not None and f < SLOW_REALTIME_FACTOR
 
 
-def _retrain(agent_bytes: bytes, obs: np.ndarray, act: np.ndarray, threads: int,
-             steps: int | None = None) -> bytes:
+def _retrain(
+    agent_bytes: bytes, obs: np.ndarray, act: np.ndarray, threads: int, steps: int | None = None
+) -> bytes:
     """Background process: refit the policy (and classifier) on D_h; return the new agent."""
     try:
         os.nice(5)
@@ -97,8 +99,13 @@ class OnlineLearner:
     """Retrain pi_r on D_h (offline demos + this condition's human labels) in a background
     process after episodes with new labels; the new agent is swapped in atomically."""
 
-    def __init__(self, base_obs: np.ndarray, base_act: np.ndarray, min_new_labels: int = 10,
-                 policy_steps: int | None = None) -> None:
+    def __init__(
+        self,
+        base_obs: np.ndarray,
+        base_act: np.ndarray,
+        min_new_labels: int = 10,
+        policy_steps: int | None = None,
+    ) -> None:
         self.obs = [np.asarray(base_obs)]
         self.act = [np.asarray(base_act)]
         self.new_labels = 0
@@ -195,9 +202,14 @@ class LiveCondition:
         self.robots = robots[:n]
         spec = agent.spec
         self.fleet = Fleet(
-            n, self.controller, emitter, steps=steps, human_gated=not spec.robot_gated,
+            n,
+            self.controller,
+            emitter,
+            steps=steps,
+            human_gated=not spec.robot_gated,
             seeds=lambda r, e: 500_000 + 10_000 * seed + 1000 * r + e,
-            human_noise_std=spec.supervisor_noise_std, rng=np.random.default_rng(seed),
+            human_noise_std=spec.supervisor_noise_std,
+            rng=np.random.default_rng(seed),
             on_label=online.add if online is not None else None,
         )
         self.driver = RealtimeDriver(self.fleet, self.robots, speed=speed, on_error=self._error)
@@ -213,14 +225,21 @@ class LiveCondition:
         emitter.add_listener(self._on_event)
 
     # ------------------------------------------------------------------ lifecycle
-    def start(self) -> "LiveCondition":
+    def start(self) -> LiveCondition:
         self.started_at = time.monotonic()
         # through the fleet's emitter: the counters' fold takes the planned steps and pace from it
-        self.fleet.emit("condition_start", algorithm=self.algorithm, name=self.name,
-                        planned_steps=self.fleet.steps, robots=len(self.robots),
-                        human_gated=self.fleet.human_gated, speed=self.speed,
-                        nominal_step_s=self.nominal_step_s, env_kwargs=self.robots[0].spec.env_kwargs,
-                        obs_layout=self.robots[0].spec.obs_layout)
+        self.fleet.emit(
+            "condition_start",
+            algorithm=self.algorithm,
+            name=self.name,
+            planned_steps=self.fleet.steps,
+            robots=len(self.robots),
+            human_gated=self.fleet.human_gated,
+            speed=self.speed,
+            nominal_step_s=self.nominal_step_s,
+            env_kwargs=self.robots[0].spec.env_kwargs,
+            obs_layout=self.robots[0].spec.obs_layout,
+        )
         self.driver.start()
         return self
 
@@ -258,15 +277,26 @@ class LiveCondition:
         def apply(fleet: Fleet):
             target = fleet.serving if robot is None else robot
             if target is None:
-                fleet.emit("key_press", fleet_step=fleet.fleet_step, key=str(key)[:16], accepted=False,
-                           why="no robot under human control")
+                fleet.emit(
+                    "key_press",
+                    fleet_step=fleet.fleet_step,
+                    key=str(key)[:16],
+                    accepted=False,
+                    why="no robot under human control",
+                )
                 return []
             return fleet.human_key(target, key)[0]
 
         self.driver.submit(apply)
 
-    def shown_key(self, key: str, shown: int | None, hold: str | None = None, view: int | None = None,
-                  on_dropped: Callable[[int | None, int | None], None] | None = None) -> None:
+    def shown_key(
+        self,
+        key: str,
+        shown: int | None,
+        hold: str | None = None,
+        view: int | None = None,
+        on_dropped: Callable[[int | None, int | None], None] | None = None,
+    ) -> None:
         """A teleop key from the participant's page, which showed robot ``shown`` when it was
         pressed. Applied only if ``shown`` is still the robot under human control (checked on
         the driver thread, atomically with the fleet) and ``hold`` is None; otherwise recorded
@@ -285,7 +315,9 @@ class LiveCondition:
         self.driver.submit(apply)
 
     def take_over(self, robot: int, source: str = "button") -> None:
-        self.driver.submit(lambda fleet: fleet.take_over(robot, source) if 0 <= robot < len(fleet.robots) else [])
+        self.driver.submit(
+            lambda fleet: fleet.take_over(robot, source) if 0 <= robot < len(fleet.robots) else []
+        )
 
     def hand_back(self) -> None:
         self.driver.submit(lambda fleet: fleet.hand_back(fleet.serving) if fleet.serving is not None else [])
@@ -304,10 +336,12 @@ class LiveCondition:
             return
         new = self.online.poll()
         if new is not None:
+
             def swap(fleet: Fleet):
                 # keep the tuned thresholds of the live agent; take the new networks
-                new.set_thresholds(**{k: v for k, v in self.controller.agent.thresholds.to_dict().items()
-                                      if v is not None})
+                new.set_thresholds(
+                    **{k: v for k, v in self.controller.agent.thresholds.to_dict().items() if v is not None}
+                )
                 self.controller.agent = new
                 self.online.swaps += 1
                 fleet.emit("policy_swap", version=int(new.version), swaps=self.online.swaps)
@@ -319,8 +353,10 @@ class LiveCondition:
     def snapshot(self) -> Snapshot:
         with self.driver.lock:
             f = self.fleet
-            robots = [RobotView(r.id, r.mode.value, f.queue.position(r.id), r.successes, r.episode, r.t)
-                      for r in f.robots]
+            robots = [
+                RobotView(r.id, r.mode.value, f.queue.position(r.id), r.successes, r.episode, r.t)
+                for r in f.robots
+            ]
             c = f.counters
             if f.finished and c.total_s is not None:  # the condition's own numbers, as exported
                 elapsed, rtf = c.total_s, c.realtime_factor()
@@ -330,19 +366,34 @@ class LiveCondition:
                 rtf = realtime_factor(f.fleet_step, self.nominal_step_s, elapsed)
             recent = self._recent_pace(f.fleet_step, self.driver.last_tick_at)
             snap = Snapshot(
-                name=self.name, algorithm=self.algorithm, human_gated=f.human_gated,
-                fleet_step=f.fleet_step, steps=f.steps, finished=f.finished, serving=f.serving,
-                queue=f.queue.robots(), robots=robots, counters=c.as_dict(),
+                name=self.name,
+                algorithm=self.algorithm,
+                human_gated=f.human_gated,
+                fleet_step=f.fleet_step,
+                steps=f.steps,
+                finished=f.finished,
+                serving=f.serving,
+                queue=f.queue.robots(),
+                robots=robots,
+                counters=c.as_dict(),
                 policy_version=int(getattr(self.controller.agent, "version", 0)),
-                retraining=bool(self.online and self.online.busy), error=self.error,
-                speed=self.speed, nominal_step_s=self.nominal_step_s, realtime_factor=rtf,
-                elapsed_s=elapsed, recent_realtime_factor=recent,
+                retraining=bool(self.online and self.online.busy),
+                error=self.error,
+                speed=self.speed,
+                nominal_step_s=self.nominal_step_s,
+                realtime_factor=rtf,
+                elapsed_s=elapsed,
+                recent_realtime_factor=recent,
             )
         if snap.slow and not snap.finished and not self._slow_logged:
             self._slow_logged = True
-            log.warning("condition %s runs at %.2fx real time (below %.1fx: this machine is too slow "
-                        "for the fleet clock; wall clock times will be inflated)", self.name,
-                        snap.recent_realtime_factor, SLOW_REALTIME_FACTOR)
+            log.warning(
+                "condition %s runs at %.2fx real time (below %.1fx: this machine is too slow "
+                "for the fleet clock; wall clock times will be inflated)",
+                self.name,
+                snap.recent_realtime_factor,
+                SLOW_REALTIME_FACTOR,
+            )
         return snap
 
     def _recent_pace(self, step: int, tick_at: float) -> float | None:

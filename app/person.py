@@ -12,8 +12,9 @@ from __future__ import annotations
 import logging
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any, Callable
+from typing import Any
 
 import numpy as np
 
@@ -63,8 +64,14 @@ class CardMemory:
 class SimulatedPerson:
     """Runs in its own thread; ``controller()`` returns the current session/demo controller."""
 
-    def __init__(self, controller: Callable[[], Any], *, play_cards: bool = True, answer_tlx: bool = True,
-                 config: PersonConfig | None = None) -> None:
+    def __init__(
+        self,
+        controller: Callable[[], Any],
+        *,
+        play_cards: bool = True,
+        answer_tlx: bool = True,
+        config: PersonConfig | None = None,
+    ) -> None:
         self.controller = controller
         self.play_cards = play_cards
         self.answer_tlx = answer_tlx
@@ -81,7 +88,7 @@ class SimulatedPerson:
         self.takeovers = 0
         self.errors: list[str] = []
 
-    def start(self) -> "SimulatedPerson":
+    def start(self) -> SimulatedPerson:
         self._thread = threading.Thread(target=self._run, name="simulated-person", daemon=True)
         self._thread.start()
         return self
@@ -191,8 +198,7 @@ class SimulatedPerson:
         for k in range(len(q.parts)):
             for s in q.scales:
                 v = self.config.tlx_value
-                v = (min(values, key=lambda x: abs(x - v)) if v is not None
-                     else int(self.rng.choice(values)))
+                v = min(values, key=lambda x: abs(x - v)) if v is not None else int(self.rng.choice(values))
                 ctrl.tlx_answer(f"r:{k}:{s}:{v}")
         for i, pair in enumerate(q.pairs):
             ctrl.tlx_answer(f"p:{i}:{pair[int(self.rng.integers(2))]}")

@@ -20,14 +20,15 @@ from __future__ import annotations
 import hashlib
 import json
 import os
-import shutil
 import queue
+import shutil
 import time
+from collections.abc import Callable
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from dataclasses import asdict, dataclass, field
 from multiprocessing import get_context
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 from thrifty_core.errors import ThriftyError
 
@@ -173,8 +174,9 @@ def _collect_chunk(task: str, n: int, seed: int, mode: str, options: dict[str, A
         if q is not None:
             q.put((chunk, kept[0], t, kept[1]))
 
-    eps, stats, t = collect_demos(task, n, mode=mode, seed=seed, task_options=options,
-                                  progress=attempt, on_step=step)
+    eps, stats, t = collect_demos(
+        task, n, mode=mode, seed=seed, task_options=options, progress=attempt, on_step=step
+    )
     t.close()
     return eps, stats
 
@@ -234,8 +236,14 @@ def _rollout_chunk(task: str, options: dict[str, Any], agent_bytes: bytes, seeds
         env.close()
 
 
-def _wait_reporting(futs: list, reports, on_report: Callable[..., None], show: Callable[[], None],
-                    on_done: Callable[[int], None] | None = None, every: float = 0.5) -> None:
+def _wait_reporting(
+    futs: list,
+    reports,
+    on_report: Callable[..., None],
+    show: Callable[[], None],
+    on_done: Callable[[int], None] | None = None,
+    every: float = 0.5,
+) -> None:
     """Wait for the pool's futures: pass each worker report to ``on_report`` as it comes, and
     call ``show`` (the progress bar) at most every ``every`` seconds and when a future ends."""
     pending = set(futs)
@@ -268,7 +276,9 @@ def is_prepared(config: PrepareConfig, cache_dir: Path | None = None) -> Prepare
     return Prepared(folder, config, agents, folder / "demos.hdf5")
 
 
-def prepare(config: PrepareConfig, cache_dir: Path | None = None, progress: Progress | None = None) -> Prepared:
+def prepare(
+    config: PrepareConfig, cache_dir: Path | None = None, progress: Progress | None = None
+) -> Prepared:
     """Build (or reuse) the demos and one checkpoint per algorithm."""
     import numpy as np
 
@@ -297,8 +307,10 @@ def prepare(config: PrepareConfig, cache_dir: Path | None = None, progress: Prog
         target = folder / "agents" / algo
         return (target / "meta.json").exists() or (target.exists() and any(target.iterdir()))
 
-    plan = ProgressPlan(say, plan_parts(config, not demos_path.exists(),
-                                        [a for a in config.algorithms if not _agent_ready(a)]))
+    plan = ProgressPlan(
+        say,
+        plan_parts(config, not demos_path.exists(), [a for a in config.algorithms if not _agent_ready(a)]),
+    )
     if demos_path.exists():
         demo_eps = load_dataset(demos_path).episodes
     else:
@@ -309,10 +321,21 @@ def prepare(config: PrepareConfig, cache_dir: Path | None = None, progress: Prog
         tally = _DemoProgress(sizes)
         plan("demos", 0.0, "demos", f"collecting {config.demos} demonstrations with the scripted supervisor")
         reports = ctx.Queue()
-        with ProcessPoolExecutor(max_workers=config.workers, mp_context=ctx, initializer=_init_progress,
-                                 initargs=(reports,)) as pool:
-            futs = [pool.submit(_collect_chunk, config.task, n, SEED_DEMOS + 1000 * config.seed + 100 * i,
-                                config.demo_mode, config.task_options(), i) for i, n in enumerate(sizes)]
+        with ProcessPoolExecutor(
+            max_workers=config.workers, mp_context=ctx, initializer=_init_progress, initargs=(reports,)
+        ) as pool:
+            futs = [
+                pool.submit(
+                    _collect_chunk,
+                    config.task,
+                    n,
+                    SEED_DEMOS + 1000 * config.seed + 100 * i,
+                    config.demo_mode,
+                    config.task_options(),
+                    i,
+                )
+                for i, n in enumerate(sizes)
+            ]
 
             def show() -> None:
                 plan("demos", tally.fraction, "demos", f"{tally.demos}/{config.demos} demonstrations")
@@ -343,29 +366,45 @@ def prepare(config: PrepareConfig, cache_dir: Path | None = None, progress: Prog
         agent = Agent(AgentConfig(algorithm=algo, obs_dim=obs.shape[1], act_dim=5, seed=config.seed))
         agent.fit_initial(obs, act, fit_progress, steps=config.policy_steps)
         if agent.spec.uses_risk:
-            plan(f"{algo}:rollouts", 0.0, "policies", f"{algo}: {config.q_rollouts} autonomous rollouts for Q-risk")
+            plan(
+                f"{algo}:rollouts",
+                0.0,
+                "policies",
+                f"{algo}: {config.q_rollouts} autonomous rollouts for Q-risk",
+            )
             seeds = [400_000 + i for i in range(config.q_rollouts)]
             halves = [seeds[i :: config.workers] for i in range(config.workers)]
             blob = agent.to_bytes()
             halves = [h for h in halves if h]
             counts: dict[int, tuple[int, int]] = {}  # chunk -> (env steps so far, at most)
 
-            def rollout_report(chunk: int, steps: int, most: int) -> None:
-                counts[chunk] = (steps, most)
+            def rollout_report(
+                chunk: int, steps: int, most: int, _counts: dict[int, tuple[int, int]] = counts
+            ) -> None:
+                _counts[chunk] = (steps, most)
 
-            def show(_algo=algo, _counts=counts, _n=len(halves)) -> None:
+            n_halves = len(halves)
+
+            def show(_algo=algo, _counts=counts, _n=n_halves) -> None:
                 if not _counts:
                     return
                 done_steps = sum(c[0] for c in _counts.values())
                 most_steps = sum(c[1] for c in _counts.values()) * _n / len(_counts)
-                plan(f"{_algo}:rollouts", min(0.95, done_steps / max(most_steps, 1)), "policies",
-                     f"{_algo}: Q-risk rollouts, {done_steps} env steps")
+                plan(
+                    f"{_algo}:rollouts",
+                    min(0.95, done_steps / max(most_steps, 1)),
+                    "policies",
+                    f"{_algo}: Q-risk rollouts, {done_steps} env steps",
+                )
 
             reports = ctx.Queue()
-            with ProcessPoolExecutor(max_workers=config.workers, mp_context=ctx, initializer=_init_progress,
-                                     initargs=(reports,)) as pool:
-                futs = [pool.submit(_rollout_chunk, config.task, config.task_options(), blob, h, i)
-                        for i, h in enumerate(halves)]
+            with ProcessPoolExecutor(
+                max_workers=config.workers, mp_context=ctx, initializer=_init_progress, initargs=(reports,)
+            ) as pool:
+                futs = [
+                    pool.submit(_rollout_chunk, config.task, config.task_options(), blob, h, i)
+                    for i, h in enumerate(halves)
+                ]
                 _wait_reporting(futs, reports, rollout_report, show)
                 parts = [f.result() for f in futs]
             reports.close()
@@ -381,9 +420,13 @@ def prepare(config: PrepareConfig, cache_dir: Path | None = None, progress: Prog
         os.replace(tmp, target)
         agents[algo] = target
         plan.through(f"{algo}:", "policies", f"{algo} ready")
-    manifest = {"agents": {a: str(p.relative_to(folder)) for a, p in agents.items()},
-                "demos": "demos.hdf5", "transitions": int(len(obs)), "seconds": time.time() - t_start,
-                "created": time.time()}
+    manifest = {
+        "agents": {a: str(p.relative_to(folder)) for a, p in agents.items()},
+        "demos": "demos.hdf5",
+        "transitions": int(len(obs)),
+        "seconds": time.time() - t_start,
+        "created": time.time(),
+    }
     tmp = folder / "manifest.json.tmp"
     tmp.write_text(json.dumps(manifest, indent=2))
     os.replace(tmp, folder / "manifest.json")

@@ -180,9 +180,7 @@ def _compact(v: np.ndarray, f: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return v[used], remap[f]
 
 
-def merge_duplicate_vertices(
-    vertices: Any, faces: Any, tol: float = 1e-6
-) -> tuple[np.ndarray, np.ndarray]:
+def merge_duplicate_vertices(vertices: Any, faces: Any, tol: float = 1e-6) -> tuple[np.ndarray, np.ndarray]:
     """Weld vertices closer than ``tol`` (grid-rounded), drop degenerate faces and unused vertices.
 
     MuJoCo keeps one vertex per face corner for meshes with normals; welding them shares corners
@@ -334,9 +332,7 @@ def sphere_mesh(radius: float, subdivisions: int = 2) -> tuple[np.ndarray, np.nd
     return v * float(radius), orient_outward(v, f)
 
 
-def capsule_mesh(
-    radius: float, half_length: float, subdivisions: int = 2
-) -> tuple[np.ndarray, np.ndarray]:
+def capsule_mesh(radius: float, half_length: float, subdivisions: int = 2) -> tuple[np.ndarray, np.ndarray]:
     """A z-axis capsule: an icosphere split at its equator and stretched by ``half_length``."""
     v, f = sphere_mesh(radius, subdivisions)
     v = v.copy()
@@ -441,9 +437,7 @@ def _model_mesh(model: Any, mesh_id: int, options: SceneOptions) -> tuple[np.nda
     return out
 
 
-def _primitive(
-    gtype: int, size: np.ndarray, options: SceneOptions
-) -> tuple[np.ndarray, np.ndarray] | None:
+def _primitive(gtype: int, size: np.ndarray, options: SceneOptions) -> tuple[np.ndarray, np.ndarray] | None:
     if gtype == GEOM_BOX:
         return box_mesh(size)
     if gtype == GEOM_CYLINDER:
@@ -458,7 +452,9 @@ def _primitive(
     return None
 
 
-def collect_body_meshes(model: Any, options: SceneOptions | None = None) -> tuple[list[BodyMeshes], SceneStats]:
+def collect_body_meshes(
+    model: Any, options: SceneOptions | None = None
+) -> tuple[list[BodyMeshes], SceneStats]:
     """Visual geometry of ``model`` grouped by body, merged by colour, in body frames."""
     options = options or SceneOptions()
     excludes = [_compile(p, "exclude pattern") for p in options.exclude_patterns]
@@ -556,8 +552,9 @@ class CameraPose:
             raise SceneError("camera position and look-at point must differ")
 
 
-def _fit_distance(target: np.ndarray, back: np.ndarray, fov: float, aspect: float, corners: np.ndarray,
-                  margin: float = 0.95) -> float:
+def _fit_distance(
+    target: np.ndarray, back: np.ndarray, fov: float, aspect: float, corners: np.ndarray, margin: float = 0.95
+) -> float:
     """The smallest distance along ``back`` (unit vector, target -> camera) at which every
     corner projects inside ``margin`` of a pinhole picture (vertical ``fov``, ``aspect``)."""
     fwd = -back
@@ -652,8 +649,13 @@ class RobotScene:
         scene = server.scene
         self._scene = scene
         self.bodies, self.stats = collect_body_meshes(model, self.options)
-        self.root_frame = scene.add_frame(root, show_axes=False, position=tuple(off),
-                                          wxyz=tuple(float(v) for v in wxyz), visible=bool(visible))
+        self.root_frame = scene.add_frame(
+            root,
+            show_axes=False,
+            position=tuple(off),
+            wxyz=tuple(float(v) for v in wxyz),
+            visible=bool(visible),
+        )
         self._body_ids = np.array([b.body_id for b in self.bodies], dtype=np.int64)
         self._frames = []
         self._meshes = []
@@ -736,9 +738,7 @@ class RobotScene:
         xpos = np.asarray(data.xpos)
         xquat = np.asarray(data.xquat)
         if xpos.shape[0] != int(self.model.nbody):
-            raise SceneError(
-                f"data has {xpos.shape[0]} bodies but the scene's model has {self.model.nbody}"
-            )
+            raise SceneError(f"data has {xpos.shape[0]} bodies but the scene's model has {self.model.nbody}")
         idx = np.arange(len(self.bodies)) if not self._sent_static else self._moving_idx
         self._sent_static = True
         if len(idx) == 0:
@@ -862,14 +862,21 @@ class FleetScene:
             opts = options or SceneOptions()
             # the arm, gripper, table top, pegs and nut; not the pedestal nor the table legs
             opts = replace(opts, exclude_patterns=opts.exclude_patterns + self.SIDE_EXCLUDE)
-            self.side = RobotScene(server, models[0], root=f"{root}_side", label="Side view",
-                                   options=opts, visible=False)
+            self.side = RobotScene(
+                server, models[0], root=f"{root}_side", label="Side view", options=opts, visible=False
+            )
             # a pale backdrop behind it (its -y side) frames it like a picture-in-picture
             cx, cz = self.SIDE_ANCHOR[0], self.SIDE_ANCHOR[2]
             bv, bf = box_mesh((0.66, 0.01, 0.56))
             self.side_backdrop = server.scene.add_mesh_simple(
-                f"{root}_side/backdrop", bv.astype(np.float32), bf.astype(np.uint32), color=(206, 216, 228),
-                position=(cx, -0.55, cz), cast_shadow=False, receive_shadow=False)
+                f"{root}_side/backdrop",
+                bv.astype(np.float32),
+                bf.astype(np.uint32),
+                color=(206, 216, 228),
+                position=(cx, -0.55, cz),
+                cast_shadow=False,
+                receive_shadow=False,
+            )
 
     # Where the side view sits in the teleop camera's picture: its table centre at these
     # fractions of the half width / half height right of / above the centre, this many times
@@ -939,10 +946,15 @@ class FleetScene:
         target = np.array([-0.15, 0.0, 1.05])
         el = 0.38  # radians above the horizon
         back = np.array([np.cos(el), 0.0, np.sin(el)])
-        corners = np.array([[x, y, z] for x in (-0.75, 0.45) for y in (-half_y, half_y) for z in (0.55, 1.75)])
+        corners = np.array(
+            [[x, y, z] for x in (-0.75, 0.45) for y in (-half_y, half_y) for z in (0.55, 1.75)]
+        )
         dist = _fit_distance(target, back, fov, aspect, corners, margin=0.94)
-        return CameraPose(position=tuple(float(v) for v in target + dist * back),
-                          look_at=tuple(float(v) for v in target), fov=fov)
+        return CameraPose(
+            position=tuple(float(v) for v in target + dist * back),
+            look_at=tuple(float(v) for v in target),
+            fov=fov,
+        )
 
     def robot_pose(self, i: int, fov: float = 0.8, aspect: float = 16.0 / 9.0) -> CameraPose:
         """Close behind-the-table view of robot ``i`` (for the teleoperated robot); farther
@@ -958,8 +970,9 @@ class FleetScene:
             position=(target[0] + dist, target[1], target[2] + 0.6 * dist / 1.45), look_at=target, fov=fov
         )
 
-    def side_pose(self, i: int, aspect: float = 16.0 / 9.0) -> tuple[tuple[float, float, float],
-                                                                   tuple[float, float, float, float]]:
+    def side_pose(
+        self, i: int, aspect: float = 16.0 / 9.0
+    ) -> tuple[tuple[float, float, float], tuple[float, float, float, float]]:
         """Position and orientation (wxyz) of the side view's root when robot ``i`` is in the
         teleop view: up and to the right of it in the teleop camera's picture
         (:attr:`SIDE_SCREEN`), farther away, its +y side facing the camera."""

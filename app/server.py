@@ -28,13 +28,11 @@ from __future__ import annotations
 
 import logging
 import os
-import secrets
 import threading
 import time
 import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
-from types import SimpleNamespace
 from typing import Any
 
 import numpy as np
@@ -87,11 +85,14 @@ class ServeConfig:
         if not 0 <= self.key_lockout_s <= 5:
             raise ThriftyError(f"the key lockout must be 0..5 s, got {self.key_lockout_s}")
         if self.host not in LOOPBACK and not self.token:
-            raise ThriftyError(f"binding to {self.host} exposes the study on the network: "
-                               "pass --token SECRET (clients then open the page with ?token=SECRET)")
+            raise ThriftyError(
+                f"binding to {self.host} exposes the study on the network: "
+                "pass --token SECRET (clients then open the page with ?token=SECRET)"
+            )
         if not self.demo and self.study is None and not self.prepare_only:
-            raise ThriftyError("give --study FILE.db (created with the paper's design if it does not "
-                               "exist) or --demo")
+            raise ThriftyError(
+                "give --study FILE.db (created with the paper's design if it does not exist) or --demo"
+            )
         self._validate_inputs()
 
     def _validate_inputs(self) -> None:
@@ -143,8 +144,9 @@ class ServeConfig:
                 try:
                     sock.bind(addr)
                 except OSError as e:
-                    raise ThriftyError(f"port {port} on {host} is not free ({e.strerror}); "
-                                       f"choose another with {flag} PORT") from None
+                    raise ThriftyError(
+                        f"port {port} on {host} is not free ({e.strerror}); choose another with {flag} PORT"
+                    ) from None
 
 
 def _rss_kb() -> int | None:
@@ -189,7 +191,7 @@ class _Poses:
 class ClientUI:
     """The GUI of one page (participant or observer); rebuilt when the activity changes."""
 
-    def __init__(self, app: "ThriftyApp", client: Any, role: str) -> None:
+    def __init__(self, app: ThriftyApp, client: Any, role: str) -> None:
         self.app = app
         self.client = client
         self.role = role
@@ -240,23 +242,38 @@ class ClientUI:
         cond = activity.condition
         if self.app.demo and participant:
             names = list(DEMO_ALGORITHMS)
-            current = next((k for k, v in DEMO_ALGORITHMS.items() if v == self.app.controller.algorithm), names[0])
+            current = next(
+                (k for k, v in DEMO_ALGORITHMS.items() if v == self.app.controller.algorithm), names[0]
+            )
             dd = self._add(gui.add_dropdown("Algorithm", names, initial_value=current, order=1))
-            dd.on_update(lambda ev: ev.target.value in DEMO_ALGORITHMS
-                         and self.app.switch_algorithm(DEMO_ALGORITHMS[ev.target.value]))
+            dd.on_update(
+                lambda ev: (
+                    ev.target.value in DEMO_ALGORITHMS
+                    and self.app.switch_algorithm(DEMO_ALGORITHMS[ev.target.value])
+                )
+            )
             self.demo_dropdown = dd
-            auto = self._add(gui.add_checkbox("Auto-answer help requests", self.app.auto_answer, order=2,
-                                              hint="A scripted supervisor answers for you"))
+            auto = self._add(
+                gui.add_checkbox(
+                    "Auto-answer help requests",
+                    self.app.auto_answer,
+                    order=2,
+                    hint="A scripted supervisor answers for you",
+                )
+            )
             auto.on_update(lambda ev: self.app.set_auto_answer(bool(ev.target.value)))
         if cond is not None:
-            self.banner = self._add(gui.add_html(teleop_banner_html(None, [], cond.fleet.human_gated), order=3))
+            self.banner = self._add(
+                gui.add_html(teleop_banner_html(None, [], cond.fleet.human_gated), order=3)
+            )
             if cond.fleet.human_gated and participant:
                 for i in range(len(cond.robots)):
                     b = self._add(gui.add_button(f"Take over Robot {i + 1}  [{i + 1}]", order=4 + i * 0.01))
                     b.on_click(lambda _ev, i=i: self.app.take_over(self.client.client_id, i, "button"))
                     self.hg_buttons.append(b)
-                self.hand_back_btn = self._add(gui.add_button("Hand back", order=4.5, color="green",
-                                                              disabled=True))
+                self.hand_back_btn = self._add(
+                    gui.add_button("Hand back", order=4.5, color="green", disabled=True)
+                )
                 self.hand_back_btn.on_click(lambda _ev: self.app.hand_back(self.client.client_id))
             self.counters = self._add(gui.add_markdown("", order=5))
             if participant:
@@ -281,12 +298,14 @@ class ClientUI:
             with modal:
                 self.status = gui.add_markdown(
                     "**Access denied.** This study page needs its access link (the address ends "
-                    "in `?token=...`). Please ask the experimenter.")
+                    "in `?token=...`). Please ask the experimenter."
+                )
         else:
             modal = self._add(gui.add_modal("Checking access…"))
             with modal:
                 self.status = gui.add_markdown(
-                    "Connecting… If this stays, open the study link that ends in `?token=...`.")
+                    "Connecting… If this stays, open the study link that ends in `?token=...`."
+                )
 
     def _build_tlx(self, activity: Activity) -> None:
         from app import tlx_form  # the NASA-TLX form (radio marks, nothing pre-set)
@@ -298,17 +317,31 @@ class ClientUI:
         if self.version != activity.version:
             self.rebuild(activity)
         if snap is not None and self.banner is not None:
-            self._set("banner", self.banner, "content",
-                      teleop_banner_html(snap.serving, snap.queue, snap.human_gated, snap.finished))
+            self._set(
+                "banner",
+                self.banner,
+                "content",
+                teleop_banner_html(snap.serving, snap.queue, snap.human_gated, snap.finished),
+            )
             extra = " · retraining…" if snap.retraining else ""
-            self._set("counters", self.counters, "content",
-                      counters_md(snap.counters, snap.fleet_step, snap.steps) + extra)
+            self._set(
+                "counters",
+                self.counters,
+                "content",
+                counters_md(snap.counters, snap.fleet_step, snap.steps) + extra,
+            )
             if self.hand_back_btn is not None:
                 self._set("hb", self.hand_back_btn, "disabled", snap.serving is None)
-                self._set("hbl", self.hand_back_btn, "label",
-                          "Hand back" if snap.serving is None else f"Hand back Robot {snap.serving + 1}")
+                self._set(
+                    "hbl",
+                    self.hand_back_btn,
+                    "label",
+                    "Hand back" if snap.serving is None else f"Hand back Robot {snap.serving + 1}",
+                )
         if activity.game is not None and self.cards is not None:
-            self._set("cards", self.cards, "content", cards_html(activity.game, enabled=self.role == "participant"))
+            self._set(
+                "cards", self.cards, "content", cards_html(activity.game, enabled=self.role == "participant")
+            )
 
     def _set(self, key: str, handle: Any, attr: str, value: Any) -> None:
         if self._last.get(key) != value:
@@ -331,8 +364,10 @@ class ThriftyApp:
             from study.protocol import Study
             from thrifty_core.outpaths import created_parents
 
-            self._created_study = (Path(cfg.study),
-                                   [p for p in Path(cfg.study).absolute().parents if not p.exists()])
+            self._created_study = (
+                Path(cfg.study),
+                [p for p in Path(cfg.study).absolute().parents if not p.exists()],
+            )
             with created_parents(cfg.study):
                 Study.create(cfg.study).close()  # the paper's design; see study/default_study.toml
             log.info("created study %s with the default design", cfg.study)
@@ -342,10 +377,13 @@ class ThriftyApp:
         if cfg.port and self.server.get_port() != cfg.port:  # taken since check_ports
             got = self.server.get_port()
             self.server.stop()
-            raise ThriftyError(f"port {cfg.port} on {cfg.host} is not free (another program took it; "
-                               f"viser moved to {got}); choose another with --port PORT")
-        self.server.gui.configure_theme(control_width="large", show_share_button=False, show_logo=False,
-                                        brand_color=(28, 126, 214))
+            raise ThriftyError(
+                f"port {cfg.port} on {cfg.host} is not free (another program took it; "
+                f"viser moved to {got}); choose another with --port PORT"
+            )
+        self.server.gui.configure_theme(
+            control_width="large", show_share_button=False, show_logo=False, brand_color=(28, 126, 214)
+        )
         self.server.gui.main_panel.dock_right()
         self.server.gui.main_panel.set_width(360)
         self.lock = threading.RLock()
@@ -398,7 +436,7 @@ class ThriftyApp:
         self._prep_bar.value = max(self._prep_bar.value, min(100.0, 100.0 * frac))
         log.info("prepare %s %.0f%% %s", stage, 100 * frac, detail)
 
-    def start(self) -> "ThriftyApp":
+    def start(self) -> ThriftyApp:
         threading.Thread(target=self._startup, name="thrifty-startup", daemon=True).start()
         return self
 
@@ -438,22 +476,37 @@ class ThriftyApp:
                 return
             self._progress("scene", 0.95, "building the 3D scene")
             model = self.robots[0].model
-            self.scene = FleetScene(self.server, [model] * len(self.robots),
-                                    options=SceneOptions(color_overrides=PEG_TASK_COLORS),
-                                    side_view=self.cfg.side_view)
+            self.scene = FleetScene(
+                self.server,
+                [model] * len(self.robots),
+                options=SceneOptions(color_overrides=PEG_TASK_COLORS),
+                side_view=self.cfg.side_view,
+            )
             self.scene.set_initial_camera()
             self._poses = [_Poses(r) for r in self.robots]
-            self.bridge = KeyBridge(self.server, host=self.cfg.host, port=self.cfg.bridge_port,
-                                    on_key=self._on_key, on_ui=self._on_ui, on_page=self._on_page,
-                                    access_token=self.access_token, on_denied=self._on_denied,
-                                    debug_state=self.debug_state if self.cfg.debug_endpoint else None,
-                                    lockout_s=self.cfg.key_lockout_s, lock_camera_keys=True)
+            self.bridge = KeyBridge(
+                self.server,
+                host=self.cfg.host,
+                port=self.cfg.bridge_port,
+                on_key=self._on_key,
+                on_ui=self._on_ui,
+                on_page=self._on_page,
+                access_token=self.access_token,
+                on_denied=self._on_denied,
+                debug_state=self.debug_state if self.cfg.debug_endpoint else None,
+                lockout_s=self.cfg.key_lockout_s,
+                lock_camera_keys=True,
+            )
             for client in list(self.server.get_clients().values()):
                 self.bridge.inject(client)
             if self.demo:
-                self.controller = DemoController(self.prepared, self.robots, speed=self.cfg.speed,
-                                                 threshold_overrides=self.cfg.threshold_overrides,
-                                                 event_hooks=[self._on_fleet_event])
+                self.controller = DemoController(
+                    self.prepared,
+                    self.robots,
+                    speed=self.cfg.speed,
+                    threshold_overrides=self.cfg.threshold_overrides,
+                    event_hooks=[self._on_fleet_event],
+                )
             elif self.cfg.study is not None:
                 from study.protocol import Study
 
@@ -465,9 +518,11 @@ class ThriftyApp:
                 self.experimenter = ExperimenterPage(self, self.experimenter_host, self.cfg.experimenter_port)
                 got = self.experimenter.server.get_port()
                 if self.cfg.experimenter_port and got != self.cfg.experimenter_port:
-                    raise ThriftyError(f"port {self.cfg.experimenter_port} on {self.experimenter_host} "
-                                       "is not free (another program took it during start-up); "
-                                       "choose another with --experimenter-port PORT")
+                    raise ThriftyError(
+                        f"port {self.cfg.experimenter_port} on {self.experimenter_host} "
+                        "is not free (another program took it during start-up); "
+                        "choose another with --experimenter-port PORT"
+                    )
             self._prep_md.remove()
             self._prep_bar.remove()
             self.ready.set()
@@ -497,8 +552,12 @@ class ThriftyApp:
         st = Study.open(self.cfg.study, readonly=True)
         try:
             t = st.config.task
-            return {"task": t.name, "action_scale": float(t.action_scale), "noise_std": float(t.noise_std),
-                    "horizon": t.horizon}
+            return {
+                "task": t.name,
+                "action_scale": float(t.action_scale),
+                "noise_std": float(t.noise_std),
+                "horizon": t.horizon,
+            }
         finally:
             st.close()
 
@@ -510,10 +569,16 @@ class ThriftyApp:
                 if self.controller.pid != pid and a.kind not in ("waiting", "done"):
                     raise ThriftyError(f"participant {self.controller.pid} is in the middle of a part")
                 self.controller.close()
-            self.controller = SessionController(self.study, pid, self.prepared, self.robots,
-                                                speed=self.cfg.speed, resume=resume,
-                                                threshold_overrides=self.cfg.threshold_overrides,
-                                                event_hooks=[self._on_fleet_event])
+            self.controller = SessionController(
+                self.study,
+                pid,
+                self.prepared,
+                self.robots,
+                speed=self.cfg.speed,
+                resume=resume,
+                threshold_overrides=self.cfg.threshold_overrides,
+                event_hooks=[self._on_fleet_event],
+            )
 
     def _on_fleet_event(self, ev: Any) -> None:
         """Every event of the live condition (fleet thread): the chime calls the participant."""
@@ -537,8 +602,13 @@ class ThriftyApp:
         if cond is None or cond.finished:
             return
         hold = self.bridge.key_hold(client_id, ev) if self.bridge is not None else None
-        cond.shown_key(ev.key, ev.shown_robot, hold=hold, view=ev.view,
-                       on_dropped=lambda served, shown: self.bridge.tell_dropped(client_id, served, shown))
+        cond.shown_key(
+            ev.key,
+            ev.shown_robot,
+            hold=hold,
+            view=ev.view,
+            on_dropped=lambda served, shown: self.bridge.tell_dropped(client_id, served, shown),
+        )
 
     def _on_ui(self, client_id: int, name: str, value: Any) -> None:
         if name == "flip" and self._is_participant(client_id) and self.controller is not None:
@@ -556,8 +626,9 @@ class ThriftyApp:
         if self._is_participant(client_id) and self.controller is not None:
             self.controller.hand_back()
 
-    def submit_tlx(self, client_id: int, answers: dict[str, dict[str, int]] | None = None,
-                   pairwise: Any = None) -> None:
+    def submit_tlx(
+        self, client_id: int, answers: dict[str, dict[str, int]] | None = None, pairwise: Any = None
+    ) -> None:
         if not self._is_participant(client_id):
             raise ThriftyError("only the participant's page can answer")
         if not isinstance(self.controller, SessionController):
@@ -651,8 +722,11 @@ class ThriftyApp:
     def _tick(self) -> None:
         self.stats["ui_ticks"] += 1
         ctrl = self.controller
-        activity = ctrl.activity if ctrl is not None else Activity("waiting", "Welcome",
-                                                                   "The experimenter will start the session.")
+        activity = (
+            ctrl.activity
+            if ctrl is not None
+            else Activity("waiting", "Welcome", "The experimenter will start the session.")
+        )
         if ctrl is not None:
             ctrl.tick()
             activity = ctrl.activity
@@ -812,8 +886,13 @@ class ThriftyApp:
             self._idle_label.remove()
             self._idle_label = None
         if self._idle_text:
-            self._idle_label = srv.add_label("/idle_message", "No robot currently needs help",
-                                             position=(0.0, 0.0, 1.0), anchor="center", font_screen_scale=2.0)
+            self._idle_label = srv.add_label(
+                "/idle_message",
+                "No robot currently needs help",
+                position=(0.0, 0.0, 1.0),
+                anchor="center",
+                font_screen_scale=2.0,
+            )
 
     # ------------------------------------------------------------ debug endpoint
     def debug_state(self) -> dict[str, Any]:
@@ -829,37 +908,70 @@ class ThriftyApp:
             roles = {str(cid): ui.role for cid, ui in self.clients.items()}
         pcfg = self.prepared.config if self.prepared is not None else self.cfg.prepare
         out: dict[str, Any] = {
-            "version": 1, "pid": os.getpid(), "t_mono": time.monotonic(), "t_wall": time.time(),
-            "ready": self.ready.is_set(), "message": self.message,
+            "version": 1,
+            "pid": os.getpid(),
+            "t_mono": time.monotonic(),
+            "t_wall": time.time(),
+            "ready": self.ready.is_set(),
+            "message": self.message,
             "controller_message": getattr(ctrl, "message", "") or "",
             "participant_id": getattr(ctrl, "pid", None),
-            "participant_client": self.participant, "clients": roles,
+            "participant_client": self.participant,
+            "clients": roles,
             "task": {"name": pcfg.task, "action_scale": float(pcfg.action_scale)},
-            "stats": dict(self.stats), "rss_kb": _rss_kb(),
+            "stats": dict(self.stats),
+            "rss_kb": _rss_kb(),
             "bridge": dict(vars(self.bridge.stats)) if self.bridge is not None else None,
-            "activity": None, "condition": None,
+            "activity": None,
+            "condition": None,
         }
         if a is not None:
-            out["activity"] = {"kind": a.kind, "title": a.title, "instructions": a.instructions,
-                               "version": a.version, "step_index": a.step_index,
-                               "has_game": a.game is not None, "step_kind": self._step_kind(ctrl, a)}
+            out["activity"] = {
+                "kind": a.kind,
+                "title": a.title,
+                "instructions": a.instructions,
+                "version": a.version,
+                "step_index": a.step_index,
+                "has_game": a.game is not None,
+                "step_kind": self._step_kind(ctrl, a),
+            }
         cond = a.condition if a is not None else None
         if cond is not None:
             fleet = cond.fleet
             with cond.driver.lock:
-                robots = [{"robot": r.id, "mode": r.mode.value, "busy": bool(r.busy),
-                           "pending": len(r.pending), "queue_position": fleet.queue.position(r.id),
-                           "t": int(r.t), "episode": int(r.episode), "successes": int(r.successes),
-                           "human_actions": int(r.human_actions),
-                           "served_at": r.request.served_at if r.request is not None else None,
-                           "obs": None if r.obs is None else np.asarray(r.obs, dtype=float).tolist()}
-                          for r in fleet.robots]
-                c = {"name": cond.name, "algorithm": cond.algorithm, "human_gated": fleet.human_gated,
-                     "fleet_step": fleet.fleet_step, "steps": fleet.steps, "finished": cond.finished,
-                     "serving": fleet.serving, "queue": fleet.queue.robots(),
-                     "counters": fleet.counters.as_dict(), "error": cond.error, "robots": robots,
-                     "driver": {"ticks": cond.driver.stats.ticks,
-                                "control_steps": cond.driver.stats.control_steps}}
+                robots = [
+                    {
+                        "robot": r.id,
+                        "mode": r.mode.value,
+                        "busy": bool(r.busy),
+                        "pending": len(r.pending),
+                        "queue_position": fleet.queue.position(r.id),
+                        "t": int(r.t),
+                        "episode": int(r.episode),
+                        "successes": int(r.successes),
+                        "human_actions": int(r.human_actions),
+                        "served_at": r.request.served_at if r.request is not None else None,
+                        "obs": None if r.obs is None else np.asarray(r.obs, dtype=float).tolist(),
+                    }
+                    for r in fleet.robots
+                ]
+                c = {
+                    "name": cond.name,
+                    "algorithm": cond.algorithm,
+                    "human_gated": fleet.human_gated,
+                    "fleet_step": fleet.fleet_step,
+                    "steps": fleet.steps,
+                    "finished": cond.finished,
+                    "serving": fleet.serving,
+                    "queue": fleet.queue.robots(),
+                    "counters": fleet.counters.as_dict(),
+                    "error": cond.error,
+                    "robots": robots,
+                    "driver": {
+                        "ticks": cond.driver.stats.ticks,
+                        "control_steps": cond.driver.stats.control_steps,
+                    },
+                }
                 lat = cond.driver.stats.human_latency[-20:]
             c["human_step_latency_ms"] = [round(1000 * (x.t_done - x.t_submit), 2) for x in lat]
             if fleet.human_gated:
@@ -867,8 +979,9 @@ class ThriftyApp:
                 agent = cond.controller.agent
                 for rv in robots:
                     if rv["obs"] is not None and rv["mode"] in ("autonomous", "human"):
-                        rv["policy_action"] = np.asarray(agent.evaluate(np.asarray(rv["obs"])).action,
-                                                         dtype=float).tolist()
+                        rv["policy_action"] = np.asarray(
+                            agent.evaluate(np.asarray(rv["obs"])).action, dtype=float
+                        ).tolist()
             out["condition"] = c
         return _finite(out)
 
@@ -907,8 +1020,10 @@ class ThriftyApp:
             url += f"/?token={self.access_token}"
         print(f"thrifty-study: participant page {url}", flush=True)
         if (self.study is not None or self.cfg.study is not None) and not self.cfg.prepare_only:
-            print(f"thrifty-study: experimenter page http://{self.experimenter_host}:{self.cfg.experimenter_port}",
-                  flush=True)
+            print(
+                f"thrifty-study: experimenter page http://{self.experimenter_host}:{self.cfg.experimenter_port}",
+                flush=True,
+            )
         try:
             while not self.stopping.is_set():
                 if self.ready.is_set() and (self.cfg.prepare_only or self.startup_error is not None):

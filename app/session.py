@@ -13,8 +13,9 @@ from __future__ import annotations
 import logging
 import threading
 import time
-from dataclasses import dataclass, field
-from typing import Any, Callable
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -64,8 +65,13 @@ class GameRecorder:
             return r
         self.emit("game_flip", card=r.card, face=r.face, game=self.game.game)
         if r.kind == "match":
-            self.emit("game_match", face=r.face, pairs=self.game.pairs,
-                      total_pairs=self.game.stats.total_pairs, game=self.game.game)
+            self.emit(
+                "game_match",
+                face=r.face,
+                pairs=self.game.pairs,
+                total_pairs=self.game.stats.total_pairs,
+                game=self.game.game,
+            )
         elif r.kind == "miss":
             self.emit("game_miss", cards=[r.other, r.card], game=self.game.game)
         return r
@@ -80,9 +86,16 @@ class GameRecorder:
 class _Base:
     """Shared plumbing: workers, prepared agents, the current activity."""
 
-    def __init__(self, prepared: Prepared, robots: list, *, speed: float, seed: int = 0,
-                 threshold_overrides: dict[str, dict[str, float]] | None = None,
-                 event_hooks: list[Callable[[Any], None]] | None = None) -> None:
+    def __init__(
+        self,
+        prepared: Prepared,
+        robots: list,
+        *,
+        speed: float,
+        seed: int = 0,
+        threshold_overrides: dict[str, dict[str, float]] | None = None,
+        event_hooks: list[Callable[[Any], None]] | None = None,
+    ) -> None:
         self.prepared = prepared
         self.threshold_overrides = dict(threshold_overrides or {})
         # called (on the fleet thread) with every event of every live condition, after it is
@@ -146,19 +159,22 @@ class _Base:
                 cond.poll_learning()
 
     def _new_game(self, cards: int, emit) -> Concentration:
-        game = Concentration(int(cards), rng=np.random.default_rng(self._rng.integers(2**31)),
-                             clock=time.monotonic)
+        game = Concentration(
+            int(cards), rng=np.random.default_rng(self._rng.integers(2**31)), clock=time.monotonic
+        )
         self.recorder = GameRecorder(game, emit)
         return game
 
-    def _condition(self, *, name: str, algorithm: str, emitter: Emitter, steps: int, robots: int,
-                   online: bool, seed: int) -> LiveCondition:
+    def _condition(
+        self, *, name: str, algorithm: str, emitter: Emitter, steps: int, robots: int, online: bool, seed: int
+    ) -> LiveCondition:
         agent = self.prepared.load_agent(algorithm)
         if algorithm in self.threshold_overrides:
             agent.set_thresholds(**self.threshold_overrides[algorithm])
         learner = None
         if online:
             import h5py  # noqa: F401  (datasets need it; fail early)
+
             from thrifty_core.datasets import load_dataset
 
             ds = load_dataset(self.prepared.demos)
@@ -168,9 +184,18 @@ class _Base:
             raise ThriftyError(f"the condition needs {robots} robots; the server runs {len(self.workers)}")
         for hook in self.event_hooks:
             emitter.add_listener(hook)
-        return LiveCondition(name=name, algorithm=algorithm, agent=agent, robots=self.workers,
-                             emitter=emitter, steps=steps, speed=self.speed, online=learner,
-                             seed=seed, n_robots=robots).start()
+        return LiveCondition(
+            name=name,
+            algorithm=algorithm,
+            agent=agent,
+            robots=self.workers,
+            emitter=emitter,
+            steps=steps,
+            speed=self.speed,
+            online=learner,
+            seed=seed,
+            n_robots=robots,
+        ).start()
 
     def close(self) -> None:
         cond = self.activity.condition
@@ -187,29 +212,51 @@ def practice_progress(cond: LiveCondition, params: dict[str, Any]) -> dict[str, 
     need_i = int(params.get("min_interventions", 1))
     need_h = int(params.get("min_human_actions", 1))
     done_i, done_h = c.handed_back, c.human_actions
-    return {"interventions": done_i, "min_interventions": need_i, "human_actions": done_h,
-            "min_human_actions": need_h, "met": done_i >= need_i and done_h >= need_h}
+    return {
+        "interventions": done_i,
+        "min_interventions": need_i,
+        "human_actions": done_h,
+        "min_human_actions": need_h,
+        "met": done_i >= need_i and done_h >= need_h,
+    }
 
 
 def _log_pace(cond: LiveCondition) -> None:
     snap = cond.snapshot()
     if snap.realtime_factor is not None and snap.realtime_factor < SLOW_REALTIME_FACTOR:
-        log.warning("condition %s ran at %.2fx real time (below %.1fx: %d fleet steps in %.1f s, nominal "
-                    "%.3f s each); its wall clock times are inflated", cond.name, snap.realtime_factor,
-                    SLOW_REALTIME_FACTOR, snap.fleet_step, snap.elapsed_s, snap.nominal_step_s or 0.0)
+        log.warning(
+            "condition %s ran at %.2fx real time (below %.1fx: %d fleet steps in %.1f s, nominal "
+            "%.3f s each); its wall clock times are inflated",
+            cond.name,
+            snap.realtime_factor,
+            SLOW_REALTIME_FACTOR,
+            snap.fleet_step,
+            snap.elapsed_s,
+            snap.nominal_step_s or 0.0,
+        )
 
 
 class SessionController(_Base):
     """One participant's session of a study (see ``study.protocol``)."""
 
-    def __init__(self, study, participant_id: str, prepared: Prepared, robots: list, *,
-                 speed: float = 1.0, resume: bool = False,
-                 threshold_overrides: dict[str, dict[str, float]] | None = None,
-                 steps_override: int | None = None, exploration_steps: int | None = None,
-                 event_hooks: list[Callable[[Any], None]] | None = None,
-                 practice_max_steps: int | None = None) -> None:
-        super().__init__(prepared, robots, speed=speed, threshold_overrides=threshold_overrides,
-                         event_hooks=event_hooks)
+    def __init__(
+        self,
+        study,
+        participant_id: str,
+        prepared: Prepared,
+        robots: list,
+        *,
+        speed: float = 1.0,
+        resume: bool = False,
+        threshold_overrides: dict[str, dict[str, float]] | None = None,
+        steps_override: int | None = None,
+        exploration_steps: int | None = None,
+        event_hooks: list[Callable[[Any], None]] | None = None,
+        practice_max_steps: int | None = None,
+    ) -> None:
+        super().__init__(
+            prepared, robots, speed=speed, threshold_overrides=threshold_overrides, event_hooks=event_hooks
+        )
         # dry runs: the robot-gated practice also ends after this many fleet steps (flagged
         # practice_rule_not_met if its rule was not met); None: only its rule or the experimenter
         self.practice_max_steps = practice_max_steps
@@ -225,8 +272,10 @@ class SessionController(_Base):
             return
         if prog.current is not None:
             if not resume:
-                raise ThriftyError(f"participant {participant_id!r} has an active step "
-                                   f"({prog.current.title}); resume the session")
+                raise ThriftyError(
+                    f"participant {participant_id!r} has an active step "
+                    f"({prog.current.title}); resume the session"
+                )
             study.resume(participant_id)
         elif prog.state == "not_started":
             study.start(participant_id)
@@ -251,10 +300,21 @@ class SessionController(_Base):
             seed = 1000 * step.index + step.attempt + 17 * self._seed_counter
             if step.kind == "practice_concentration":
                 game = self._new_game(p.get("cards", 12), emitter)
-                self._set(Activity("concentration", "Practice: Concentration",
-                                   "Find the matching pairs: click two cards. A match stays face up.",
-                                   game=game, step_index=step.index))
-            elif step.kind in ("practice_operator_demo", "practice_robot_gated", "practice_human_gated", "condition"):
+                self._set(
+                    Activity(
+                        "concentration",
+                        "Practice: Concentration",
+                        "Find the matching pairs: click two cards. A match stays face up.",
+                        game=game,
+                        step_index=step.index,
+                    )
+                )
+            elif step.kind in (
+                "practice_operator_demo",
+                "practice_robot_gated",
+                "practice_human_gated",
+                "condition",
+            ):
                 human = step.gating == "human"
                 if step.kind == "condition":
                     steps = int(self.steps_override or p["fleet_steps"])
@@ -267,20 +327,33 @@ class SessionController(_Base):
                     title = "Practice: help the robots"
                 else:
                     steps = 10**9  # practice: ends by its rule (see tick) or when the experimenter says
-                    title = {"practice_operator_demo": "Practice: watch the experimenter",
-                             "practice_robot_gated": "Practice: help the robots",
-                             "practice_human_gated": "Practice: the human-gated interface"}[step.kind]
-                cond = self._condition(name=step.condition or step.kind, algorithm=step.algorithm,
-                                       emitter=emitter, steps=steps, robots=int(p.get("robots", 3)),
-                                       online=bool(p.get("online_learning", False)), seed=seed)
+                    title = {
+                        "practice_operator_demo": "Practice: watch the experimenter",
+                        "practice_robot_gated": "Practice: help the robots",
+                        "practice_human_gated": "Practice: the human-gated interface",
+                    }[step.kind]
+                cond = self._condition(
+                    name=step.condition or step.kind,
+                    algorithm=step.algorithm,
+                    emitter=emitter,
+                    steps=steps,
+                    robots=int(p.get("robots", 3)),
+                    online=bool(p.get("online_learning", False)),
+                    seed=seed,
+                )
                 game = None
                 if not human and p.get("cards"):
                     # through the fleet's emitter: its counters (the export's) count the pairs too
                     game = self._new_game(p["cards"], cond.fleet.emit)
-                instr = ("Watch all robots; take over a robot (its button or number key) when you think it "
-                         "needs help, and hand it back when it can continue." if human else
-                         "Play Concentration. When you hear the chime, help the robot shown with the keys.")
-                self._set(Activity("condition", title, instr, game=game, condition=cond, step_index=step.index))
+                instr = (
+                    "Watch all robots; take over a robot (its button or number key) when you think it "
+                    "needs help, and hand it back when it can continue."
+                    if human
+                    else "Play Concentration. When you hear the chime, help the robot shown with the keys."
+                )
+                self._set(
+                    Activity("condition", title, instr, game=game, condition=cond, step_index=step.index)
+                )
             elif step.kind == "tlx":
                 # participants know the conditions as "Part 2 of 4" with a neutral reminder,
                 # never by the algorithm's name; parts that did not complete are not asked
@@ -290,13 +363,23 @@ class SessionController(_Base):
                     self._complete("not asked: the part it rates did not complete")
                     return
                 if q.weights_step:
-                    title, instr = ("Questionnaire: what made the work demanding",
-                                    "Answer each of the 15 comparisons, then Submit.")
+                    title, instr = (
+                        "Questionnaire: what made the work demanding",
+                        "Answer each of the 15 comparisons, then Submit.",
+                    )
                 else:
                     title, instr = "Questionnaire", "Mark every scale for each part, then Submit."
                 labels = {x.condition: x.label for x in q.parts}
-                self._set(Activity("tlx", title, instr, tlx=dict(p, labels=labels),
-                                   questionnaire=q, step_index=step.index))
+                self._set(
+                    Activity(
+                        "tlx",
+                        title,
+                        instr,
+                        tlx=dict(p, labels=labels),
+                        questionnaire=q,
+                        step_index=step.index,
+                    )
+                )
             else:  # pragma: no cover - the protocol has no other kinds
                 raise ThriftyError(f"unknown step kind {step.kind!r}")
         self._changed()
@@ -324,7 +407,9 @@ class SessionController(_Base):
                         flags: tuple[str, ...] = ()
                         if kind == "condition":
                             _log_pace(cond)
-                        elif kind == "practice_robot_gated" and not practice_progress(cond, step.params)["met"]:
+                        elif (
+                            kind == "practice_robot_gated" and not practice_progress(cond, step.params)["met"]
+                        ):
                             flags = ("practice_rule_not_met",)
                         self._complete("condition finished", flags=flags)
 
@@ -357,15 +442,26 @@ class SessionController(_Base):
     def _after_step(self, problem: str | None = None) -> None:
         if problem is not None:
             # the part stopped because something failed (the study store, a simulator): say so
-            what = problem.split(": ", 1)[1] if problem.startswith(("StoreError: ", "WorkerError: ")) else problem
-            self._set(Activity("waiting", "This part was stopped",
-                               f"⚠️ A problem stopped this part: {what}\n\nPlease tell the experimenter."))
+            what = (
+                problem.split(": ", 1)[1]
+                if problem.startswith(("StoreError: ", "WorkerError: "))
+                else problem
+            )
+            self._set(
+                Activity(
+                    "waiting",
+                    "This part was stopped",
+                    f"⚠️ A problem stopped this part: {what}\n\nPlease tell the experimenter.",
+                )
+            )
             self._changed()
             return
         if self.study.progress(self.pid).state == "finished":
             self._set(Activity("done", "Thank you!", "The session is complete. Thank you for taking part."))
         else:
-            self._set(Activity("waiting", "Well done", "Please wait: the experimenter will start the next part."))
+            self._set(
+                Activity("waiting", "Well done", "Please wait: the experimenter will start the next part.")
+            )
         self._changed()
 
     # ------------------------------------------------------------ experimenter
@@ -407,13 +503,21 @@ class SessionController(_Base):
         step = self.study.current_step(self.pid)
         if step is None:
             return None
-        out: dict[str, Any] = {"kind": step.kind, "title": a.title, "position": step.position,
-                               "ended_early": False, "steps_run": None, "steps_planned": None}
+        out: dict[str, Any] = {
+            "kind": step.kind,
+            "title": a.title,
+            "position": step.position,
+            "ended_early": False,
+            "steps_run": None,
+            "steps_planned": None,
+        }
         cond = a.condition
         if cond is not None:
             snap = cond.snapshot()
             out.update(steps_run=snap.fleet_step, steps_planned=snap.steps)
-            out["ended_early"] = step.kind == "condition" and not cond.finished and snap.fleet_step < snap.steps
+            out["ended_early"] = (
+                step.kind == "condition" and not cond.finished and snap.fleet_step < snap.steps
+            )
         return out
 
     def abort(self, reason: str) -> None:
@@ -464,12 +568,20 @@ class SessionController(_Base):
 class DemoController(_Base):
     """``serve --demo``: one endless condition; the algorithm can be switched live."""
 
-    def __init__(self, prepared: Prepared, robots: list, *, speed: float = 1.0,
-                 algorithm: str = "thrifty", cards: int = 24,
-                 threshold_overrides: dict[str, dict[str, float]] | None = None,
-                 event_hooks: list[Callable[[Any], None]] | None = None) -> None:
-        super().__init__(prepared, robots, speed=speed, threshold_overrides=threshold_overrides,
-                         event_hooks=event_hooks)
+    def __init__(
+        self,
+        prepared: Prepared,
+        robots: list,
+        *,
+        speed: float = 1.0,
+        algorithm: str = "thrifty",
+        cards: int = 24,
+        threshold_overrides: dict[str, dict[str, float]] | None = None,
+        event_hooks: list[Callable[[Any], None]] | None = None,
+    ) -> None:
+        super().__init__(
+            prepared, robots, speed=speed, threshold_overrides=threshold_overrides, event_hooks=event_hooks
+        )
         self.sink = ListSink()
         self.cards = cards
         self.algorithm = algorithm
@@ -484,9 +596,15 @@ class DemoController(_Base):
             self.algorithm = algorithm
             self.sink = ListSink()
             emitter = Emitter(self.sink)
-            cond = self._condition(name=f"demo:{algorithm}", algorithm=algorithm, emitter=emitter,
-                                   steps=10**9, robots=len(self.workers), online=False,
-                                   seed=int(self._rng.integers(1000)))
+            cond = self._condition(
+                name=f"demo:{algorithm}",
+                algorithm=algorithm,
+                emitter=emitter,
+                steps=10**9,
+                robots=len(self.workers),
+                online=False,
+                seed=int(self._rng.integers(1000)),
+            )
             game = None
             if cond.fleet.human_gated:
                 self.recorder = None

@@ -10,9 +10,9 @@ from __future__ import annotations
 
 import sys
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable
 
 from app.person import PersonConfig, SimulatedPerson
 from app.prepare import PrepareConfig, default_cache_dir, prepare
@@ -39,10 +39,9 @@ def simulate_study(
     robots: int = 3,
     log: Callable[[str], None] = print,
 ) -> SimulateResult:
+    from study.api import check_new_study_file, check_study_file, remove_new_study
     from study.protocol import Study
     from thrifty_core.fleet.workers import start_robots
-
-    from study.api import check_new_study_file, check_study_file, remove_new_study
     from thrifty_core.outpaths import check_number, check_output_dir, created_parents
 
     # everything is checked first: a refused run creates no study file, folder or cache
@@ -73,9 +72,16 @@ def simulate_study(
         algos = {c.algorithm for c in study.config.conditions}
         algos |= {study.config.practice.robot_gated_algorithm, study.config.practice.human_gated_algorithm}
         base = prepare_config or PrepareConfig()
-        pcfg = PrepareConfig(**{**base.__dict__, "task": t.name, "action_scale": float(t.action_scale),
-                                "noise_std": float(t.noise_std), "horizon": t.horizon,
-                                "algorithms": tuple(sorted(algos))})
+        pcfg = PrepareConfig(
+            **{
+                **base.__dict__,
+                "task": t.name,
+                "action_scale": float(t.action_scale),
+                "noise_std": float(t.noise_std),
+                "horizon": t.horizon,
+                "algorithms": tuple(sorted(algos)),
+            }
+        )
         last = [0.0]
 
         def progress(stage: str, frac: float, detail: str) -> None:
@@ -90,12 +96,26 @@ def simulate_study(
             for k in range(participants):
                 pid = study.add_participant()
                 log(f"participant {pid} ({k + 1}/{participants})")
-                ctrl = SessionController(study, pid, prepared, workers, speed=speed, steps_override=steps,
-                                         exploration_steps=min(steps or 30, 30),
-                                         practice_max_steps=max(100, 4 * (steps or 30)))
-                bot = SimulatedPerson(lambda c=ctrl: c, config=person or PersonConfig(
-                    reaction_s=0.0 if speed == 0 else 0.8, key_interval_s=0.0 if speed == 0 else 0.15,
-                    flip_interval_s=0.05 if speed == 0 else 0.6, seed=k)).start()
+                ctrl = SessionController(
+                    study,
+                    pid,
+                    prepared,
+                    workers,
+                    speed=speed,
+                    steps_override=steps,
+                    exploration_steps=min(steps or 30, 30),
+                    practice_max_steps=max(100, 4 * (steps or 30)),
+                )
+                bot = SimulatedPerson(
+                    lambda c=ctrl: c,
+                    config=person
+                    or PersonConfig(
+                        reaction_s=0.0 if speed == 0 else 0.8,
+                        key_interval_s=0.0 if speed == 0 else 0.15,
+                        flip_interval_s=0.05 if speed == 0 else 0.6,
+                        seed=k,
+                    ),
+                ).start()
                 try:
                     shown = None
                     while ctrl.activity.kind != "done":

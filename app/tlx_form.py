@@ -33,20 +33,26 @@ PANEL_WIDTH = 700
 _BRIDGE = "var b=window.__thriftyBridge;b&&b.ui('tlx','{code}');"
 # one handler per fieldset (change events bubble from its radios): send the mark, then show it
 # on the page at once (the server's state is drawn again only after a refused Submit)
-_ON_MARK = ("var t=event.target,f=this,b=window.__thriftyBridge;"
-            "b&&b.ui('tlx','r:'+f.dataset.part+':'+f.dataset.scale+':'+t.value);"
-            "f.querySelector('[data-mark]').textContent='your mark: '+t.value;"
-            "f.style.border='1px solid #dee2e6';var m=f.querySelector('[data-missing-note]');m&&m.remove();")
-_ON_CHOICE = ("var t=event.target,g=this,b=window.__thriftyBridge;"
-              "b&&b.ui('tlx','p:'+g.dataset.pair+':'+t.value);"
-              "var f=g.closest('[data-tlx-form]'),a=f.querySelectorAll('fieldset[data-pair]');"
-              "f.querySelector('[data-testid=tlx-progress]').textContent="
-              "f.querySelectorAll('[data-pair] input:checked').length+' of '+a.length;"
-              "g.style.border='1px solid #dee2e6';var m=g.querySelector('[data-missing-note]');m&&m.remove();")
-_STYLE = ("<style>[data-tlx-form] .tlx-mark{flex:1;display:flex;flex-direction:column;align-items:center;"
-          "cursor:pointer;border-left:1px solid #adb5bd;padding-top:2px;min-width:0}"
-          "[data-tlx-form] .tlx-mark input{margin:2px 0;cursor:pointer}"
-          "[data-tlx-form] .tlx-mark span{font-size:11px;color:#868e96}</style>")
+_ON_MARK = (
+    "var t=event.target,f=this,b=window.__thriftyBridge;"
+    "b&&b.ui('tlx','r:'+f.dataset.part+':'+f.dataset.scale+':'+t.value);"
+    "f.querySelector('[data-mark]').textContent='your mark: '+t.value;"
+    "f.style.border='1px solid #dee2e6';var m=f.querySelector('[data-missing-note]');m&&m.remove();"
+)
+_ON_CHOICE = (
+    "var t=event.target,g=this,b=window.__thriftyBridge;"
+    "b&&b.ui('tlx','p:'+g.dataset.pair+':'+t.value);"
+    "var f=g.closest('[data-tlx-form]'),a=f.querySelectorAll('fieldset[data-pair]');"
+    "f.querySelector('[data-testid=tlx-progress]').textContent="
+    "f.querySelectorAll('[data-pair] input:checked').length+' of '+a.length;"
+    "g.style.border='1px solid #dee2e6';var m=g.querySelector('[data-missing-note]');m&&m.remove();"
+)
+_STYLE = (
+    "<style>[data-tlx-form] .tlx-mark{flex:1;display:flex;flex-direction:column;align-items:center;"
+    "cursor:pointer;border-left:1px solid #adb5bd;padding-top:2px;min-width:0}"
+    "[data-tlx-form] .tlx-mark input{margin:2px 0;cursor:pointer}"
+    "[data-tlx-form] .tlx-mark span{font-size:11px;color:#868e96}</style>"
+)
 _FONT = "font-family:system-ui,-apple-system,Segoe UI,Roboto,sans-serif"  # no quotes: it goes in style='...'
 
 
@@ -67,13 +73,17 @@ def _scale_html(q: Questionnaire, k: int, scale: str) -> str:
             tick = f"<span>{v}</span>"
         marks.append(
             f"<label class='tlx-mark'><input type='radio' name='tlx-{k}-{scale}' value='{v}' "
-            f"aria-label='{_esc(sc.label)} {v}'{' checked' if got == v else ''}>{tick}</label>")
-    note = ("<div data-missing-note style='color:#e03131;font-size:12px;font-weight:600'>Not answered yet</div>"
-            if missing else "")
+            f"aria-label='{_esc(sc.label)} {v}'{' checked' if got == v else ''}>{tick}</label>"
+        )
+    note = (
+        "<div data-missing-note style='color:#e03131;font-size:12px;font-weight:600'>Not answered yet</div>"
+        if missing
+        else ""
+    )
     mark = f"your mark: {got}" if got is not None else ""
     return (
         f"<fieldset data-part='{k}' data-scale='{scale}' data-answered='{int(got is not None)}' "
-        f"onchange=\"{_ON_MARK}\" "
+        f'onchange="{_ON_MARK}" '
         f"style='border:{border};border-radius:8px;margin:0 0 8px;padding:4px 10px 6px;min-width:0'>"
         f"<legend style='font-weight:600;font-size:14px;padding:0 4px'>{_esc(sc.label)} "
         f"<span data-mark style='font-weight:400;font-size:12px;color:#1c7ed6'>{mark}</span></legend>"
@@ -82,7 +92,8 @@ def _scale_html(q: Questionnaire, k: int, scale: str) -> str:
         f"style='display:flex;border-right:1px solid #adb5bd'>{''.join(marks)}</div>"
         f"<div style='display:flex;justify-content:space-between;font-size:12px;font-weight:600;color:#495057'>"
         f"<span data-anchor='low'>{_esc(sc.low)}</span><span data-anchor='high'>{_esc(sc.high)}</span></div>"
-        f"{note}</fieldset>")
+        f"{note}</fieldset>"
+    )
 
 
 def _pair_html(q: Questionnaire, i: int) -> str:
@@ -99,49 +110,68 @@ def _pair_html(q: Questionnaire, i: int) -> str:
             f"<input type='radio' name='tlx-pair-{i}' value='{s}' aria-label='{_esc(sc.label)}'"
             f"{' checked' if got == s else ''} style='margin-top:3px'>"
             f"<span><b>{_esc(sc.label)}</b><br><span style='font-size:12px;color:#495057'>{_esc(sc.question)}"
-            f"</span></span></label>")
-    note = ("<div data-missing-note style='color:#e03131;font-size:12px;font-weight:600'>Not answered yet</div>"
-            if missing else "")
-    return (f"<fieldset data-pair='{i}' data-answered='{int(got is not None)}' onchange=\"{_ON_CHOICE}\" "
-            f"style='border:{border};border-radius:8px;margin:0 0 6px;padding:2px 8px 4px;min-width:0'>"
-            f"<legend style='font-size:12px;color:#495057;padding:0 4px'>Comparison {i + 1} of {n}</legend>"
-            f"<div role='radiogroup' aria-label='Comparison {i + 1} of {n}' style='display:flex;gap:8px'>"
-            f"{''.join(opts)}</div>{note}</fieldset>")
+            f"</span></span></label>"
+        )
+    note = (
+        "<div data-missing-note style='color:#e03131;font-size:12px;font-weight:600'>Not answered yet</div>"
+        if missing
+        else ""
+    )
+    return (
+        f"<fieldset data-pair='{i}' data-answered='{int(got is not None)}' onchange=\"{_ON_CHOICE}\" "
+        f"style='border:{border};border-radius:8px;margin:0 0 6px;padding:2px 8px 4px;min-width:0'>"
+        f"<legend style='font-size:12px;color:#495057;padding:0 4px'>Comparison {i + 1} of {n}</legend>"
+        f"<div role='radiogroup' aria-label='Comparison {i + 1} of {n}' style='display:flex;gap:8px'>"
+        f"{''.join(opts)}</div>{note}</fieldset>"
+    )
 
 
 def form_html(q: Questionnaire) -> str:
     """The whole form (a pure function of the questionnaire's state)."""
-    out = [f"<div data-tlx-form data-testid='tlx-form' style='{_FONT};color:#212529;"
-           "padding:2px 14px 2px 4px;box-sizing:border-box'>", _STYLE]
+    out = [
+        f"<div data-tlx-form data-testid='tlx-form' style='{_FONT};color:#212529;"
+        "padding:2px 14px 2px 4px;box-sizing:border-box'>",
+        _STYLE,
+    ]
     if q.parts:
         if q.range.high == 100:
-            out.append("<p style='font-size:13px;margin:0 0 8px'>For each scale, click the mark that best shows "
-                       "your experience of the part named below. Marks go from one end of the scale to the other "
-                       "in 21 steps; read the two ends of each scale (they differ for <b>Performance</b>).</p>")
+            out.append(
+                "<p style='font-size:13px;margin:0 0 8px'>For each scale, click the mark that best shows "
+                "your experience of the part named below. Marks go from one end of the scale to the other "
+                "in 21 steps; read the two ends of each scale (they differ for <b>Performance</b>).</p>"
+            )
         else:
-            out.append(f"<p style='font-size:13px;margin:0 0 8px'>For each part, mark each scale from "
-                       f"{q.range.low} to {q.range.high}; read its two ends.</p>")
+            out.append(
+                f"<p style='font-size:13px;margin:0 0 8px'>For each part, mark each scale from "
+                f"{q.range.low} to {q.range.high}; read its two ends.</p>"
+            )
     for k, part in enumerate(q.parts):
-        out.append(f"<section data-part-section='{k}' style='margin-bottom:10px'>"
-                   f"<h3 style='font-size:16px;margin:4px 0 0'>{_esc(part.label)}</h3>"
-                   f"<div style='font-size:12px;color:#495057;margin-bottom:6px'>{_esc(part.reminder)}</div>")
+        out.append(
+            f"<section data-part-section='{k}' style='margin-bottom:10px'>"
+            f"<h3 style='font-size:16px;margin:4px 0 0'>{_esc(part.label)}</h3>"
+            f"<div style='font-size:12px;color:#495057;margin-bottom:6px'>{_esc(part.reminder)}</div>"
+        )
         out += [_scale_html(q, k, s) for s in q.scales]
         out.append("</section>")
     if q.pairs:
         n = len(q.pairs)
         done = len(q.choices)
-        scope = ("the parts you did today" if q.weights_step else "this part")
-        out.append(f"<section data-pairs style='margin-bottom:8px'>"
-                   f"<h3 style='font-size:16px;margin:4px 0 2px'>Which of the two contributed more to your "
-                   f"workload?</h3><div style='font-size:13px;color:#343a40;margin-bottom:6px'>For each pair, "
-                   f"choose the one that was the more important source of workload in {scope}. "
-                   f"Answered: <b data-testid='tlx-progress'>{done} of {n}</b></div>")
+        scope = "the parts you did today" if q.weights_step else "this part"
+        out.append(
+            f"<section data-pairs style='margin-bottom:8px'>"
+            f"<h3 style='font-size:16px;margin:4px 0 2px'>Which of the two contributed more to your "
+            f"workload?</h3><div style='font-size:13px;color:#343a40;margin-bottom:6px'>For each pair, "
+            f"choose the one that was the more important source of workload in {scope}. "
+            f"Answered: <b data-testid='tlx-progress'>{done} of {n}</b></div>"
+        )
         out += [_pair_html(q, i) for i in range(n)]
         out.append("</section>")
-    out.append("<button type='button' data-testid='tlx-submit' "
-               f"onclick=\"{_BRIDGE.format(code='submit')}\" style='{_FONT};font-size:15px;font-weight:600;"
-               "color:#fff;background:#1c7ed6;border:none;border-radius:6px;padding:8px 22px;cursor:pointer;"
-               "margin:4px 0 8px'>Submit answers</button></div>")
+    out.append(
+        "<button type='button' data-testid='tlx-submit' "
+        f'onclick="{_BRIDGE.format(code="submit")}" style=\'{_FONT};font-size:15px;font-weight:600;'
+        "color:#fff;background:#1c7ed6;border:none;border-radius:6px;padding:8px 22px;cursor:pointer;"
+        "margin:4px 0 8px'>Submit answers</button></div>"
+    )
     return "".join(out)
 
 
@@ -157,13 +187,19 @@ def status_html(q: Questionnaire) -> str:
     missing = q.missing()
     alert = ""
     if q.show_missing and missing:
-        alert = ("Please answer every question before you submit. Not answered yet: "
-                 + ", ".join(missing[:10]) + (f" and {len(missing) - 10} more" if len(missing) > 10 else "") + ".")
+        alert = (
+            "Please answer every question before you submit. Not answered yet: "
+            + ", ".join(missing[:10])
+            + (f" and {len(missing) - 10} more" if len(missing) > 10 else "")
+            + "."
+        )
     elif q.refused and not missing:
         alert = q.refused
     if alert:
-        text += (f"<div data-testid='tlx-refused' role='alert' style='color:#c92a2a;font-size:13px;"
-                 f"font-weight:600;margin-top:4px'>⚠️ {_esc(alert)}</div>")
+        text += (
+            f"<div data-testid='tlx-refused' role='alert' style='color:#c92a2a;font-size:13px;"
+            f"font-weight:600;margin-top:4px'>⚠️ {_esc(alert)}</div>"
+        )
     return f"<div data-testid='tlx-status' style='{_FONT};padding:0 4px'>{text}</div>"
 
 

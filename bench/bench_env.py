@@ -47,9 +47,14 @@ def main() -> None:
             task.step(a)
         t_task += time.perf_counter() - t0
     n = args.rounds * args.steps
-    res = {"task": args.task, "env_steps": n, "bare_env_steps_per_s": n / t_bare,
-           "task_env_steps_per_s": n / t_task, "ratio_task_over_bare": t_bare / t_task,
-           "bare_control_steps_per_s": 11 * n / t_bare}
+    res = {
+        "task": args.task,
+        "env_steps": n,
+        "bare_env_steps_per_s": n / t_bare,
+        "task_env_steps_per_s": n / t_task,
+        "ratio_task_over_bare": t_bare / t_task,
+        "bare_control_steps_per_s": 11 * n / t_bare,
+    }
     print(json.dumps(res, indent=2))
     if args.json:
         with open(args.json, "w") as f:

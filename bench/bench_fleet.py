@@ -16,7 +16,6 @@ from __future__ import annotations
 import argparse
 import json
 import statistics
-import threading
 import time
 
 import numpy as np
@@ -84,8 +83,10 @@ def fleet_run(robots, seconds: float, speed: float, stream=None):
     d.stop()
     d.wait(20)
     spec = robots[0].spec
-    out.update(control_steps_per_s=ctrl / el,
-               realtime_factor_per_robot=(env / len(robots)) * spec.env_step_seconds / el)
+    out.update(
+        control_steps_per_s=ctrl / el,
+        realtime_factor_per_robot=(env / len(robots)) * spec.env_step_seconds / el,
+    )
     return out
 
 
@@ -97,7 +98,9 @@ def streamer(robots):
     from app.server import _Poses
 
     server = viser.ViserServer(host="127.0.0.1", port=8099, verbose=False)
-    scene = FleetScene(server, [robots[0].model] * len(robots), options=SceneOptions(color_overrides=PEG_TASK_COLORS))
+    scene = FleetScene(
+        server, [robots[0].model] * len(robots), options=SceneOptions(color_overrides=PEG_TASK_COLORS)
+    )
     poses = [_Poses(r) for r in robots]
 
     def run(seconds: float) -> dict:
@@ -115,7 +118,10 @@ def streamer(robots):
             if delay > 0:
                 time.sleep(delay)
         el = time.perf_counter() - t0
-        return {"pose_updates_per_s": n_updates / el, "update_ms_median": statistics.median(ms) if ms else None}
+        return {
+            "pose_updates_per_s": n_updates / el,
+            "update_ms_median": statistics.median(ms) if ms else None,
+        }
 
     return server, run
 
@@ -140,9 +146,12 @@ def latency(robots, presses: int = 40) -> dict:
     full = [1000 * (x.t_done - x.t_submit) for x in d.stats.human_latency]
     d.stop()
     d.wait(20)
-    return {"key_to_first_control_ms_median": statistics.median(lat),
-            "key_to_first_control_ms_p95": float(np.percentile(lat, 95)),
-            "key_to_step_done_ms_median": statistics.median(full), "presses": len(lat)}
+    return {
+        "key_to_first_control_ms_median": statistics.median(lat),
+        "key_to_first_control_ms_p95": float(np.percentile(lat, 95)),
+        "key_to_step_done_ms_median": statistics.median(full),
+        "presses": len(lat),
+    }
 
 
 def retrain_load(seconds: float):

@@ -39,7 +39,9 @@ def bench_decisions(calls: int) -> dict[str, float]:
     rng = np.random.default_rng(0)
     obs = rng.standard_normal((600, 51))
     act = np.tanh(obs[:, :5])
-    agent = Agent(algorithm="thrifty", ensemble=EnsembleConfig(epochs=1, steps_per_epoch=50), q=QConfig(steps=50))
+    agent = Agent(
+        algorithm="thrifty", ensemble=EnsembleConfig(epochs=1, steps_per_epoch=50), q=QConfig(steps=50)
+    )
     agent.fit_initial(obs, act)
     agent.fit_q(Transitions.from_trajectory(obs[:201], act[:200], success=True))
     probes = rng.standard_normal((calls, 51))
@@ -79,13 +81,15 @@ def bench_training(steps: int, reps: int) -> dict[str, float]:
     batched = EnsemblePolicy(51, 5, cfg, rng)
     loop_fused = LoopEnsemble(51, 5, cfg, seed=0, fused_adam=True)
     loop_default = LoopEnsemble(51, 5, cfg, seed=0, fused_adam=False)
-    batched.fit(obs, act, rng, steps=20)      # warm-up (allocations, kernels)
+    batched.fit(obs, act, rng, steps=20)  # warm-up (allocations, kernels)
     loop_fused.fit(obs, act, rng, steps=5)
     times: dict[str, list[float]] = {"batched": [], "loop_fused": [], "loop_default": []}
     for _ in range(reps):
-        for name, fit in (("batched", lambda: batched.fit(obs, act, rng, steps=steps)),
-                          ("loop_fused", lambda: loop_fused.fit(obs, act, rng, steps=steps)),
-                          ("loop_default", lambda: loop_default.fit(obs, act, rng, steps=steps))):
+        for name, fit in (
+            ("batched", lambda: batched.fit(obs, act, rng, steps=steps)),
+            ("loop_fused", lambda: loop_fused.fit(obs, act, rng, steps=steps)),
+            ("loop_default", lambda: loop_default.fit(obs, act, rng, steps=steps)),
+        ):
             t = time.perf_counter()
             fit()
             times[name].append((time.perf_counter() - t) / steps * 1e3)
@@ -93,7 +97,8 @@ def bench_training(steps: int, reps: int) -> dict[str, float]:
     ratios_fused = [lf / b for lf, b in zip(times["loop_fused"], times["batched"])]
     ratios_default = [ld / b for ld, b in zip(times["loop_default"], times["batched"])]
     return {
-        "batched_ms_per_step": med["batched"], "loop_fused_ms_per_step": med["loop_fused"],
+        "batched_ms_per_step": med["batched"],
+        "loop_fused_ms_per_step": med["loop_fused"],
         "loop_default_ms_per_step": med["loop_default"],
         "ratio_vs_loop_fused_median": float(np.median(ratios_fused)),
         "ratio_vs_loop_default_median": float(np.median(ratios_default)),
@@ -112,8 +117,13 @@ def main() -> None:
     ap.add_argument("--json", help="also write the results to this file")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
-    res: dict[str, object] = {"torch": torch.__version__, "numpy": np.__version__, "threads": torch.get_num_threads(),
-                              "python": platform.python_version(), "cpu": platform.processor() or platform.machine()}
+    res: dict[str, object] = {
+        "torch": torch.__version__,
+        "numpy": np.__version__,
+        "threads": torch.get_num_threads(),
+        "python": platform.python_version(),
+        "cpu": platform.processor() or platform.machine(),
+    }
     res["decisions"] = bench_decisions(args.calls)
     res["training"] = bench_training(args.steps, args.reps)
     print(json.dumps(res, indent=2))

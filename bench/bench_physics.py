@@ -66,7 +66,10 @@ def speed(task_name: str, rounds: int, steps: int) -> dict:
     n = rounds * steps
     rate = {m: n / t[m] for m in t}  # control steps/s; mj_step's: substeps/s / substeps
     return {
-        "task": task_name, "rounds": rounds, "control_steps_per_round": steps, "substeps": substeps,
+        "task": task_name,
+        "rounds": rounds,
+        "control_steps_per_round": steps,
+        "substeps": substeps,
         "control_steps_per_s": {m: round(v, 1) for m, v in rate.items()},
         "mj_step_substeps_per_s": round(rate["mj_step"] * substeps),
         "ratio_lite_over_classic": round(rate["lite"] / rate["classic"], 3),
@@ -80,44 +83,74 @@ def supervisors(task_name: str, mode: str, episodes: int, seed_start: int) -> di
     res = {}
     for physics in MODES:
         r = run_config(task_name, mode, episodes, seed_start, 1.0, 0.0, None, False, physics=physics)
-        res[physics] = {k: r[k] for k in ("success_rate", "mean_steps", "mean_steps_success",
-                                          "failed_seeds", "wall_seconds", "env_steps_per_second")}
+        res[physics] = {
+            k: r[k]
+            for k in (
+                "success_rate",
+                "mean_steps",
+                "mean_steps_success",
+                "failed_seeds",
+                "wall_seconds",
+                "env_steps_per_second",
+            )
+        }
         res[physics]["outcomes"] = [(e["success"], e["steps"]) for e in r["per_episode"]]
     same = res["lite"]["outcomes"] == res["classic"]["outcomes"]
     for physics in MODES:
         res[physics].pop("outcomes")
-    return {"task": task_name, "mode": mode, "episodes": episodes, "seed_start": seed_start,
-            "identical_outcomes": same, **res,
-            "wall_ratio_lite_over_classic": round(res["lite"]["wall_seconds"] / res["classic"]["wall_seconds"], 3)}
+    return {
+        "task": task_name,
+        "mode": mode,
+        "episodes": episodes,
+        "seed_start": seed_start,
+        "identical_outcomes": same,
+        **res,
+        "wall_ratio_lite_over_classic": round(
+            res["lite"]["wall_seconds"] / res["classic"]["wall_seconds"], 3
+        ),
+    }
 
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     ap.add_argument("--rounds", type=int, default=4)
     ap.add_argument("--steps", type=int, default=60, help="control steps per round and mode")
-    ap.add_argument("--episodes", type=int, default=20, help="supervisor episodes per config and mode (0: skip)")
+    ap.add_argument(
+        "--episodes", type=int, default=20, help="supervisor episodes per config and mode (0: skip)"
+    )
     ap.add_argument("--seed-start", type=int, default=0)
     ap.add_argument("--json", type=Path, default=None)
     args = ap.parse_args(argv)
-    out = {"command": " ".join(sys.argv), "cpu_count": os.cpu_count(),
-           "load_average_at_start": os.getloadavg(), "speed": [], "supervisors": []}
+    out = {
+        "command": " ".join(sys.argv),
+        "cpu_count": os.cpu_count(),
+        "load_average_at_start": os.getloadavg(),
+        "speed": [],
+        "supervisors": [],
+    }
     for task in ("peg", "stack"):
         s = speed(task, args.rounds, args.steps)
         out["speed"].append(s)
-        print(f"{task}: control steps/s lite {s['control_steps_per_s']['lite']}, classic "
-              f"{s['control_steps_per_s']['classic']} (lite/classic {s['ratio_lite_over_classic']}x); "
-              f"raw mj_step {s['mj_step_substeps_per_s']} substeps/s = {s['control_steps_per_s']['mj_step']} "
-              f"control steps/s; fraction of that limit: lite {s['fraction_of_mj_step_limit']['lite']}, "
-              f"classic {s['fraction_of_mj_step_limit']['classic']}", flush=True)
+        print(
+            f"{task}: control steps/s lite {s['control_steps_per_s']['lite']}, classic "
+            f"{s['control_steps_per_s']['classic']} (lite/classic {s['ratio_lite_over_classic']}x); "
+            f"raw mj_step {s['mj_step_substeps_per_s']} substeps/s = {s['control_steps_per_s']['mj_step']} "
+            f"control steps/s; fraction of that limit: lite {s['fraction_of_mj_step_limit']['lite']}, "
+            f"classic {s['fraction_of_mj_step_limit']['classic']}",
+            flush=True,
+        )
     if args.episodes > 0:
         for task in ("peg", "stack"):
             for mode in ("continuous", "keys"):
                 r = supervisors(task, mode, args.episodes, args.seed_start)
                 out["supervisors"].append(r)
-                print(f"{task}/{mode}, {args.episodes} episodes: success lite {r['lite']['success_rate']:.2f} "
-                      f"classic {r['classic']['success_rate']:.2f}; mean steps lite {r['lite']['mean_steps']:.1f} "
-                      f"classic {r['classic']['mean_steps']:.1f}; identical outcomes: {r['identical_outcomes']}; "
-                      f"wall lite/classic {r['wall_ratio_lite_over_classic']}", flush=True)
+                print(
+                    f"{task}/{mode}, {args.episodes} episodes: success lite {r['lite']['success_rate']:.2f} "
+                    f"classic {r['classic']['success_rate']:.2f}; mean steps lite {r['lite']['mean_steps']:.1f} "
+                    f"classic {r['classic']['mean_steps']:.1f}; identical outcomes: {r['identical_outcomes']}; "
+                    f"wall lite/classic {r['wall_ratio_lite_over_classic']}",
+                    flush=True,
+                )
     out["load_average_at_end"] = os.getloadavg()
     if args.json is not None:
         args.json.parent.mkdir(parents=True, exist_ok=True)

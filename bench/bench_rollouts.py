@@ -30,19 +30,32 @@ def main(argv: list[str] | None = None) -> int:
     from thrifty_core.demos import write_demos
     from thrifty_core.experiment import Experiment, ExperimentConfig
 
-    res = {"command": " ".join(sys.argv), "cpu_count": os.cpu_count(), "episodes": args.episodes,
-           "load_average_at_start": os.getloadavg(), "runs": {}}
+    res = {
+        "command": " ".join(sys.argv),
+        "cpu_count": os.cpu_count(),
+        "episodes": args.episodes,
+        "load_average_at_start": os.getloadavg(),
+        "runs": {},
+    }
     with tempfile.TemporaryDirectory(prefix="bench-rollouts-") as tmp:
         demos = Path(tmp) / "demos.hdf5"
         write_demos(demos, "peg", 15, mode="keys")
         for workers in (1, args.workers):
-            cfg = ExperimentConfig(algo="bc", demos=10, eval_episodes=args.episodes, policy_steps=args.policy_steps,
-                                   demos_file=str(demos), rollout_workers=workers)
+            cfg = ExperimentConfig(
+                algo="bc",
+                demos=10,
+                eval_episodes=args.episodes,
+                policy_steps=args.policy_steps,
+                demos_file=str(demos),
+                rollout_workers=workers,
+            )
             t0 = time.perf_counter()
             s = Experiment(cfg, Path(tmp) / f"w{workers}", log=lambda m: None).run()
-            res["runs"][workers] = {"run_s": round(time.perf_counter() - t0, 1),
-                                    "eval_s": round(s["timings"]["eval_s"], 1),
-                                    "auto_success": s["auto_success"]}
+            res["runs"][workers] = {
+                "run_s": round(time.perf_counter() - t0, 1),
+                "eval_s": round(s["timings"]["eval_s"], 1),
+                "auto_success": s["auto_success"],
+            }
             print(workers, res["runs"][workers], flush=True)
     one, many = res["runs"][1], res["runs"][args.workers]
     res["ratio_eval_workers_over_serial"] = round(many["eval_s"] / one["eval_s"], 3)

@@ -84,8 +84,13 @@ def main() -> None:
         t.reset(seed=i)
     port = _free_port()
     server = viser.ViserServer(host="127.0.0.1", port=port, verbose=False)
-    fleet = FleetScene(server, [t.model for t in tasks], options=SceneOptions(color_overrides=PEG_TASK_COLORS),
-                       datas=[t.data for t in tasks], side_view=True)
+    fleet = FleetScene(
+        server,
+        [t.model for t in tasks],
+        options=SceneOptions(color_overrides=PEG_TASK_COLORS),
+        datas=[t.data for t in tasks],
+        side_view=True,
+    )
     rng = np.random.default_rng(0)
     k = 40
     variants = []
@@ -104,8 +109,10 @@ def main() -> None:
         fleet.robots[i].root_frame.visible = False
 
     pw = sync_playwright().start()
-    browser = pw.chromium.launch(executable_path=shutil.which("chromium"),
-                                 args=["--headless", "--no-sandbox", "--disable-gpu", "--no-first-run"])
+    browser = pw.chromium.launch(
+        executable_path=shutil.which("chromium"),
+        args=["--headless", "--no-sandbox", "--disable-gpu", "--no-first-run"],
+    )
     page = browser.new_page(viewport={"width": 1400, "height": 850})
     page.goto(f"http://127.0.0.1:{port}/")
     page.wait_for_selector("text=Connected", timeout=60000)
@@ -130,9 +137,11 @@ def main() -> None:
         wall = time.perf_counter() - wall0
         cpu = time.process_time() - cpu0
         frames = page.evaluate("window.__frames") - f0
-        return {"update_ms_median": round(1000 * statistics.median(times), 2),
-                "server_cpu_percent_of_one_core": round(100 * cpu / wall, 1),
-                "page_fps": round(frames / wall, 1)}
+        return {
+            "update_ms_median": round(1000 * statistics.median(times), 2),
+            "server_cpu_percent_of_one_core": round(100 * cpu / wall, 1),
+            "page_fps": round(frames / wall, 1),
+        }
 
     results: dict[str, list[dict]] = {"off": [], "on": []}
     for _ in range(args.rounds):
@@ -146,11 +155,19 @@ def main() -> None:
     def mean(side: str, key: str) -> float:
         return round(statistics.mean(r[key] for r in results[side]), 2)
 
-    out = {"phases": results, "load_avg_1min": os.getloadavg()[0],
-           "summary": {side: {key: mean(side, key) for key in results[side][0]} for side in results}}
+    out = {
+        "phases": results,
+        "load_avg_1min": os.getloadavg()[0],
+        "summary": {side: {key: mean(side, key) for key in results[side][0]} for side in results},
+    }
     if args.offscreen:
-        proc = subprocess.run([sys.executable, "-c", OFFSCREEN], capture_output=True, text=True, timeout=300,
-                              cwd=str(Path(__file__).resolve().parent.parent))
+        proc = subprocess.run(
+            [sys.executable, "-c", OFFSCREEN],
+            capture_output=True,
+            text=True,
+            timeout=300,
+            cwd=str(Path(__file__).resolve().parent.parent),
+        )
         line = [x for x in proc.stdout.splitlines() if x.startswith("{")]
         out["offscreen_egl_320x240"] = json.loads(line[-1]) if line else {"error": proc.stderr[-500:]}
     print(json.dumps(out, indent=2))

@@ -26,8 +26,8 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from thrifty_core.supervisors import SUPERVISOR_MODES, make_supervisor, tilt_degrees  # noqa: E402
 from thrifty_core.errors import ThriftyError  # noqa: E402
+from thrifty_core.supervisors import SUPERVISOR_MODES, make_supervisor, tilt_degrees  # noqa: E402
 from thrifty_core.tasks import TASK_NAMES, make_task  # noqa: E402
 
 
@@ -42,8 +42,9 @@ def run_config(
     verbose: bool,
     physics: str = "lite",
 ) -> dict:
-    task = make_task(task_name, action_scale=action_scale, noise_std=noise_std, horizon=horizon,
-                     physics=physics)
+    task = make_task(
+        task_name, action_scale=action_scale, noise_std=noise_std, horizon=horizon, physics=physics
+    )
     sup = make_supervisor(task.spec, mode=mode)
     rows = []
     t_start = time.perf_counter()

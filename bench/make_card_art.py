@@ -33,17 +33,29 @@ def poly(n: int, r: float, rot: float = -90) -> str:
 
 
 FACES = {
-    "sun": ("#f59e0b", f'<circle cx="{CX}" cy="{CY}" r="18"/><polygon points="{star(12, 34, 20)}" opacity="0.55"/>'),
+    "sun": (
+        "#f59e0b",
+        f'<circle cx="{CX}" cy="{CY}" r="18"/><polygon points="{star(12, 34, 20)}" opacity="0.55"/>',
+    ),
     "star": ("#eab308", f'<polygon points="{star(5, 34, 14)}"/>'),
-    "heart": ("#e11d48", '<path d="M50 100 C15 75 18 45 36 42 C45 41 50 48 50 54 C50 48 55 41 64 42 C82 45 85 75 50 100Z"/>'),
+    "heart": (
+        "#e11d48",
+        '<path d="M50 100 C15 75 18 45 36 42 C45 41 50 48 50 54 C50 48 55 41 64 42 C82 45 85 75 50 100Z"/>',
+    ),
     "drop": ("#0284c7", '<path d="M50 34 C62 54 74 66 74 80 A24 24 0 0 1 26 80 C26 66 38 54 50 34Z"/>'),
-    "leaf": ("#16a34a", '<path d="M28 98 C26 62 48 40 78 38 C80 70 60 96 28 98Z"/><path d="M30 96 L70 48" stroke="#fff" stroke-width="3" fill="none"/>'),
+    "leaf": (
+        "#16a34a",
+        '<path d="M28 98 C26 62 48 40 78 38 C80 70 60 96 28 98Z"/><path d="M30 96 L70 48" stroke="#fff" stroke-width="3" fill="none"/>',
+    ),
     "moon": ("#6366f1", '<path d="M62 38 A34 34 0 1 0 62 102 A26 26 0 1 1 62 38Z"/>'),
     "bolt": ("#f97316", '<polygon points="56,32 30,76 48,76 42,108 70,62 52,62"/>'),
     "hexagon": ("#0d9488", f'<polygon points="{poly(6, 32, 0)}"/>'),
     "diamond": ("#db2777", '<polygon points="50,32 76,70 50,108 24,70"/>'),
     "cross": ("#dc2626", '<path d="M40 38 H60 V60 H82 V80 H60 V102 H40 V80 H18 V60 H40Z"/>'),
-    "ring": ("#7c3aed", f'<circle cx="{CX}" cy="{CY}" r="30" fill="none" stroke-width="12" stroke="#7c3aed"/><circle cx="{CX}" cy="{CY}" r="8"/>'),
+    "ring": (
+        "#7c3aed",
+        f'<circle cx="{CX}" cy="{CY}" r="30" fill="none" stroke-width="12" stroke="#7c3aed"/><circle cx="{CX}" cy="{CY}" r="8"/>',
+    ),
     "triangle": ("#65a30d", '<polygon points="50,34 82,98 18,98"/>'),
 }
 

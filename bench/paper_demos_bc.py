@@ -29,10 +29,14 @@ def qmul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """Hamilton product of xyzw quaternions."""
     ax, ay, az, aw = a
     bx, by, bz, bw = b
-    return np.array([aw * bx + ax * bw + ay * bz - az * by,
-                     aw * by - ax * bz + ay * bw + az * bx,
-                     aw * bz + ax * by - ay * bx + az * bw,
-                     aw * bw - ax * bx - ay * by - az * bz])
+    return np.array(
+        [
+            aw * bx + ax * bw + ay * bz - az * by,
+            aw * by - ax * bz + ay * bw + az * bx,
+            aw * bz + ax * by - ay * bx + az * bw,
+            aw * bw - ax * bx - ay * by - az * bz,
+        ]
+    )
 
 
 def qz(theta: float) -> np.ndarray:
@@ -102,8 +106,10 @@ def main() -> None:
     for key, s in sl.items():
         if key.startswith("RoundNut_pos") or key.startswith("RoundNut_quat") or "vel" in key:
             continue  # random per episode / zero at rest
-        gap[key] = (float(np.abs(resets[:, s].mean(0) - demo_first[:, s].mean(0)).max()),
-                    float(np.abs(mapped[:, s].mean(0) - demo_first[:, s].mean(0)).max()))
+        gap[key] = (
+            float(np.abs(resets[:, s].mean(0) - demo_first[:, s].mean(0)).max()),
+            float(np.abs(mapped[:, s].mean(0) - demo_first[:, s].mean(0)).max()),
+        )
     res: dict = {"episodes": args.episodes, "reset_gap_before_after": gap}
     for k, v in gap.items():
         print(f"{k:32s} max |mean diff| at reset: raw {v[0]:.3f} -> mapped {v[1]:.3f}", flush=True)

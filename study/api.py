@@ -73,13 +73,14 @@ def create_study(db_path: str | Path, config_path: str | Path | None = None) -> 
     config = load_config(config_path)
     with created_parents(db_path), Study.create(db_path, config) as study:
         names = ", ".join(f"{c.name} ({c.algorithm})" for c in study.config.conditions)
-        return (f"created study {study.name!r} at {db_path}: {len(study.config.conditions)} "
-                f"conditions ({names}), ordering {study.config.ordering}, "
-                f"TLX {study.config.tlx.mode}")
+        return (
+            f"created study {study.name!r} at {db_path}: {len(study.config.conditions)} "
+            f"conditions ({names}), ordering {study.config.ordering}, "
+            f"TLX {study.config.tlx.mode}"
+        )
 
 
-def add_participant(db_path: str | Path, participant_id: str | None = None,
-                    note: str = "") -> str:
+def add_participant(db_path: str | Path, participant_id: str | None = None, note: str = "") -> str:
     """Add a participant (random ID when None); return the ID."""
     check_study_file(db_path)
     with Study.open(db_path) as study:
@@ -93,9 +94,11 @@ def show_progress(db_path: str | Path, participant_id: str | None = None) -> str
         if participant_id is not None:
             return study.progress(participant_id).format()
         parts = study.study_progress()
-        head = (f"study {study.name!r}: {len(parts)} participant(s), "
-                f"{sum(p.state == 'finished' for p in parts)} finished "
-                f"(target {study.config.target_participants})")
+        head = (
+            f"study {study.name!r}: {len(parts)} participant(s), "
+            f"{sum(p.state == 'finished' for p in parts)} finished "
+            f"(target {study.config.target_participants})"
+        )
         return "\n".join([head] + [p.format() for p in parts])
 
 
@@ -118,12 +121,12 @@ def export(db_path: str | Path, out_dir: str | Path, overwrite: bool = False) ->
     return export_study(db_path, out_dir, overwrite=overwrite)
 
 
-def report(db_path: str | Path, out_dir: str | Path, overwrite: bool = False,
-           include_ended_early: bool = False) -> Path:
+def report(
+    db_path: str | Path, out_dir: str | Path, overwrite: bool = False, include_ended_early: bool = False
+) -> Path:
     """Write the report into ``out_dir`` (same rules as :func:`export`)."""
     from study.outdir import check_output_folder
 
     check_study_file(db_path)
     check_output_folder(out_dir, overwrite=overwrite, kind="report", protect=[db_path])
-    return write_report(db_path, out_dir, overwrite=overwrite,
-                        include_ended_early=include_ended_early)
+    return write_report(db_path, out_dir, overwrite=overwrite, include_ended_early=include_ended_early)

@@ -26,9 +26,15 @@ def _case(db: Path, n: int, arrays: bool, threads: int, sync: str) -> float:
         s.store._conn.execute(f"PRAGMA synchronous={sync}")
         em = Emitter(s.store)
         rng = np.random.default_rng(0)
-        arr = {"obs": rng.normal(size=51).astype(np.float32),
-               "action": rng.uniform(-1, 1, 5).astype(np.float32),
-               "state": rng.normal(size=71)} if arrays else None
+        arr = (
+            {
+                "obs": rng.normal(size=51).astype(np.float32),
+                "action": rng.uniform(-1, 1, 5).astype(np.float32),
+                "state": rng.normal(size=71),
+            }
+            if arrays
+            else None
+        )
         per = n // threads
 
         def work(r: int) -> None:
@@ -57,8 +63,7 @@ def main() -> None:
                 for threads in (1, 3):
                     rate = _case(db, a.events, arrays, threads, sync)
                     what = "obs51+act5+state71" if arrays else "none"
-                    print(f"synchronous={sync:<6} arrays={what:<18} threads={threads}: "
-                          f"{rate:8.0f} events/s")
+                    print(f"synchronous={sync:<6} arrays={what:<18} threads={threads}: {rate:8.0f} events/s")
 
 
 if __name__ == "__main__":

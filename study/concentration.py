@@ -12,14 +12,24 @@ participant and the tests share it. Rules:
 from __future__ import annotations
 
 import enum
+from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Callable
 
 import numpy as np
 
 FACE_NAMES = (
-    "sun", "star", "heart", "drop", "leaf", "moon",
-    "bolt", "hexagon", "diamond", "cross", "ring", "triangle",
+    "sun",
+    "star",
+    "heart",
+    "drop",
+    "leaf",
+    "moon",
+    "bolt",
+    "hexagon",
+    "diamond",
+    "cross",
+    "ring",
+    "triangle",
 )  # fmt: skip  (the SVGs in web_assets/cards/)
 
 
@@ -59,8 +69,9 @@ class Concentration:
 
     def __post_init__(self) -> None:
         if self.n_cards % 2 or not 4 <= self.n_cards <= 2 * len(FACE_NAMES):
-            raise ValueError(f"a game needs an even number of cards in 4..{2 * len(FACE_NAMES)}, "
-                             f"got {self.n_cards}")
+            raise ValueError(
+                f"a game needs an even number of cards in 4..{2 * len(FACE_NAMES)}, got {self.n_cards}"
+            )
         self.stats = GameStats()
         self.game = 0
         self._new_game()
@@ -105,8 +116,9 @@ class Concentration:
     def flip(self, card: int) -> FlipResult:
         """Flip ``card`` (0-based). Invalid flips are ignored with a reason, never raised."""
         if not isinstance(card, (int, np.integer)) or isinstance(card, bool) or not 0 <= card < self.n_cards:
-            return FlipResult("ignored", int(card) if isinstance(card, (int, np.integer)) else -1,
-                              why="no such card")
+            return FlipResult(
+                "ignored", int(card) if isinstance(card, (int, np.integer)) else -1, why="no such card"
+            )
         card = int(card)
         self.tick()
         if self.miss is not None:  # flipping during the miss delay: turn the miss back now
@@ -142,8 +154,9 @@ class Concentration:
         return False
 
 
-def memory_pick(known: dict[int, str], down: list[int], first_face: str | None,
-                rng: np.random.Generator) -> int:
+def memory_pick(
+    known: dict[int, str], down: list[int], first_face: str | None, rng: np.random.Generator
+) -> int:
     """The card a player with a memory flips next (the simulated participants and the bot).
 
     ``known``: card index -> face the player remembers; ``down``: face-down cards (not empty);

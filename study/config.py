@@ -164,9 +164,7 @@ class _Reader:
     def check_keys(self, d: dict[str, Any], allowed: set[str], prefix: str) -> None:
         for k in d:
             if k not in allowed:
-                raise self.fail(
-                    prefix + k, f"unknown key (allowed: {', '.join(sorted(allowed))})"
-                )
+                raise self.fail(prefix + k, f"unknown key (allowed: {', '.join(sorted(allowed))})")
 
     def get(self, d: dict[str, Any], key: str, kind: type, default: Any, prefix: str) -> Any:
         field = prefix + key
@@ -217,8 +215,9 @@ def config_from_dict(raw: dict[str, Any], source: str = "<dict>") -> StudyConfig
     r = _Reader(source)
     if not isinstance(raw, dict):
         raise ConfigError(f"{source}: the top level must be a table/object")
-    r.check_keys(raw, {"format", "study", "task", "defaults", "practice", "concentration",
-                       "tlx", "conditions"}, "")
+    r.check_keys(
+        raw, {"format", "study", "task", "defaults", "practice", "concentration", "tlx", "conditions"}, ""
+    )
     fmt = r.get(raw, "format", int, CONFIG_FORMAT, "")
     if fmt != CONFIG_FORMAT:
         raise r.fail("format", f"this version reads config format {CONFIG_FORMAT}, got {fmt}")
@@ -257,10 +256,20 @@ def config_from_dict(raw: dict[str, Any], source: str = "<dict>") -> StudyConfig
     d_online = r.get(df, "online_learning", bool, False, "defaults.")
 
     pr = r.table(raw, "practice", "")
-    r.check_keys(pr, {"concentration", "operator_demo", "robot_gated_episode",
-                      "robot_gated_algorithm", "human_gated_exploration",
-                      "human_gated_algorithm", "robots", "robot_gated_min_human_actions"},
-                   "practice.")
+    r.check_keys(
+        pr,
+        {
+            "concentration",
+            "operator_demo",
+            "robot_gated_episode",
+            "robot_gated_algorithm",
+            "human_gated_exploration",
+            "human_gated_algorithm",
+            "robots",
+            "robot_gated_min_human_actions",
+        },
+        "practice.",
+    )
     p_rg_alg = r.choice(pr, "robot_gated_algorithm", ALGORITHMS, "thrifty", "practice.")
     if p_rg_alg not in ROBOT_GATED_ALGORITHMS:
         raise r.fail("practice.robot_gated_algorithm", f"{p_rg_alg!r} is not robot-gated")
@@ -276,8 +285,12 @@ def config_from_dict(raw: dict[str, Any], source: str = "<dict>") -> StudyConfig
         human_gated_algorithm=p_hg_alg,
         robots=r.positive(pr, "robots", d_robots, "practice."),
         robot_gated_min_human_actions=r.positive(
-            pr, "robot_gated_min_human_actions", PracticeConfig.robot_gated_min_human_actions,
-            "practice.", minimum=0),
+            pr,
+            "robot_gated_min_human_actions",
+            PracticeConfig.robot_gated_min_human_actions,
+            "practice.",
+            minimum=0,
+        ),
     )
 
     tl = r.table(raw, "tlx", "")
@@ -285,7 +298,7 @@ def config_from_dict(raw: dict[str, Any], source: str = "<dict>") -> StudyConfig
     tlx_mode = r.choice(tl, "mode", TLX_MODES, "paper", "tlx.")
     weights = r.get(tl, "pairwise_weights", bool, False, "tlx.")
     if weights and tlx_mode != "full":
-        raise r.fail("tlx.pairwise_weights", "pairwise weights need tlx.mode = \"full\"")
+        raise r.fail("tlx.pairwise_weights", 'pairwise weights need tlx.mode = "full"')
     when = r.choice(tl, "pairwise_when", TLX_PAIRWISE_WHEN, "session", "tlx.")
     tlx = TLXConfig(tlx_mode, weights, when, r.get(tl, "ask_incomplete", bool, False, "tlx."))
 
@@ -300,8 +313,9 @@ def config_from_dict(raw: dict[str, Any], source: str = "<dict>") -> StudyConfig
         pre = f"conditions[{i}]."
         if not isinstance(c, dict):
             raise r.fail(f"conditions[{i}]", "must be a table")
-        r.check_keys(c, {"name", "algorithm", "gating", "fleet_steps", "robots",
-                         "online_learning", "cards"}, pre)
+        r.check_keys(
+            c, {"name", "algorithm", "gating", "fleet_steps", "robots", "online_learning", "cards"}, pre
+        )
         alg = r.choice(c, "algorithm", ALGORITHMS, _REQUIRED, pre)
         cname = r.get(c, "name", str, alg, pre)
         if not cname.strip() or len(cname) > 64:

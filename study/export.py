@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import csv
 import json
-import os
 import shutil  # noqa: F401
 import tempfile  # noqa: F401
 import time
@@ -35,29 +34,99 @@ from study.store import SOFTWARE, StoredEvent
 from thrifty_core.errors import DatasetError
 
 PARTICIPANTS_COLUMNS = [
-    "participant_id", "participant_index", "id_source", "condition_order", "state",
-    "steps_done", "steps_total", "aborted_steps", "created_wall", "note",
+    "participant_id",
+    "participant_index",
+    "id_source",
+    "condition_order",
+    "state",
+    "steps_done",
+    "steps_total",
+    "aborted_steps",
+    "created_wall",
+    "note",
 ]
 STEPS_COLUMNS = [
-    "participant_id", "step_index", "attempt", "kind", "condition", "position", "algorithm",
-    "gating", "status", "flags", "reason", "started_wall", "ended_wall", "duration_s",
-    "events", "run_id",
+    "participant_id",
+    "step_index",
+    "attempt",
+    "kind",
+    "condition",
+    "position",
+    "algorithm",
+    "gating",
+    "status",
+    "flags",
+    "reason",
+    "started_wall",
+    "ended_wall",
+    "duration_s",
+    "events",
+    "run_id",
 ]
 CONDITIONS_COLUMNS = [
-    "participant_id", "participant_index", "position", "condition", "algorithm", "gating",
-    "status", "flags", "attempts", "run_id", "fleet_steps", "robots", "robot_successes",
-    "pairs_found", "episodes", "help_requests", "interventions", "human_actions",
-    "robot_actions", "human_teleop_s", "total_s", "queue_wait_mean_s", "queue_wait_max_s",
-    "context_switches", "started_wall", "ended_wall", "steps_planned", "steps_run", "ended_by",
-    "end_reason", "speed", "nominal_step_s", "realtime_factor", "pace",
+    "participant_id",
+    "participant_index",
+    "position",
+    "condition",
+    "algorithm",
+    "gating",
+    "status",
+    "flags",
+    "attempts",
+    "run_id",
+    "fleet_steps",
+    "robots",
+    "robot_successes",
+    "pairs_found",
+    "episodes",
+    "help_requests",
+    "interventions",
+    "human_actions",
+    "robot_actions",
+    "human_teleop_s",
+    "total_s",
+    "queue_wait_mean_s",
+    "queue_wait_max_s",
+    "context_switches",
+    "started_wall",
+    "ended_wall",
+    "steps_planned",
+    "steps_run",
+    "ended_by",
+    "end_reason",
+    "speed",
+    "nominal_step_s",
+    "realtime_factor",
+    "pace",
 ]
 EVENTS_COLUMNS = [
-    "event_id", "participant_id", "run_id", "step_kind", "condition", "attempt", "robot",
-    "type", "fleet_step", "t_mono", "t_wall", "data",
+    "event_id",
+    "participant_id",
+    "run_id",
+    "step_kind",
+    "condition",
+    "attempt",
+    "robot",
+    "type",
+    "fleet_step",
+    "t_mono",
+    "t_wall",
+    "data",
 ]
 TLX_COLUMNS = [
-    "participant_id", "condition", "algorithm", "position", "part_status", "flagged", "mode",
-    "row_type", "scale", "value", "weight", "run_id", "t_wall",
+    "participant_id",
+    "condition",
+    "algorithm",
+    "position",
+    "part_status",
+    "flagged",
+    "mode",
+    "row_type",
+    "scale",
+    "value",
+    "weight",
+    "run_id",
+    "t_wall",
 ]
 CSV_COLUMNS = {
     "participants.csv": PARTICIPANTS_COLUMNS,
@@ -126,10 +195,26 @@ class ConditionRow:
         return self.status == "ended_early"
 
     def as_csv(self) -> dict[str, Any]:
-        d: dict[str, Any] = {k: getattr(self, k) for k in (
-            "participant_id", "participant_index", "position", "condition", "algorithm",
-            "gating", "status", "flags", "attempts", "run_id", "robots", "started_wall",
-            "ended_wall", "ended_by", "end_reason")}
+        d: dict[str, Any] = {
+            k: getattr(self, k)
+            for k in (
+                "participant_id",
+                "participant_index",
+                "position",
+                "condition",
+                "algorithm",
+                "gating",
+                "status",
+                "flags",
+                "attempts",
+                "run_id",
+                "robots",
+                "started_wall",
+                "ended_wall",
+                "ended_by",
+                "end_reason",
+            )
+        }
         if self.metrics is not None:
             m = self.metrics.as_dict()
             for k in ("human_teleop_s", "total_s", "queue_wait_mean_s", "queue_wait_max_s"):
@@ -149,7 +234,8 @@ class ConditionRow:
 def _all_runs(study: Study) -> list[dict[str, Any]]:
     return study.store.query(
         "SELECT r.*, p.participant_id AS pid, p.idx AS pidx FROM condition_run r "
-        "JOIN participant p ON p.id = r.participant ORDER BY p.idx, r.step_index, r.attempt")
+        "JOIN participant p ON p.id = r.participant ORDER BY p.idx, r.step_index, r.attempt"
+    )
 
 
 def collect_condition_rows(study: Study) -> list[ConditionRow]:
@@ -168,14 +254,28 @@ def collect_condition_rows(study: Study) -> list[ConditionRow]:
         metrics = None
         if r["started_wall"] is not None:
             metrics = condition_metrics(list(study.store.iter_events(r["id"])))
-        out.append(ConditionRow(
-            participant_id=r["pid"], participant_index=r["pidx"], position=r["position"],
-            condition=r["condition"], algorithm=r["algorithm"], gating=r["gating"],
-            status=r["status"], flags=r["flags"], attempts=attempts[key], run_id=r["id"],
-            robots=params.get("robots"), started_wall=r["started_wall"],
-            ended_wall=r["ended_wall"], metrics=metrics, steps_planned=r.get("steps_planned"),
-            steps_run=r.get("steps_run"), ended_by=r.get("ended_by"),
-            end_reason=r["reason"] if r["status"] in ("ended_early", "aborted") else ""))
+        out.append(
+            ConditionRow(
+                participant_id=r["pid"],
+                participant_index=r["pidx"],
+                position=r["position"],
+                condition=r["condition"],
+                algorithm=r["algorithm"],
+                gating=r["gating"],
+                status=r["status"],
+                flags=r["flags"],
+                attempts=attempts[key],
+                run_id=r["id"],
+                robots=params.get("robots"),
+                started_wall=r["started_wall"],
+                ended_wall=r["ended_wall"],
+                metrics=metrics,
+                steps_planned=r.get("steps_planned"),
+                steps_run=r.get("steps_run"),
+                ended_by=r.get("ended_by"),
+                end_reason=r["reason"] if r["status"] in ("ended_early", "aborted") else "",
+            )
+        )
     out.sort(key=lambda c: (c.participant_index, c.position))
     return out
 
@@ -200,16 +300,23 @@ def _episodes(events: list[StoredEvent]) -> tuple[list[dict[str, Any]], int]:
     episodes: list[dict[str, Any]] = []
     skipped = 0
 
-    def close(robot: int, how: str, success: bool | None = None,
-              final_obs: np.ndarray | None = None) -> None:
+    def close(robot: int, how: str, success: bool | None = None, final_obs: np.ndarray | None = None) -> None:
         trs = cur.pop(robot, [])
         m = meta.pop(robot, {})
         if not trs:
             return
         succ = bool(success) if success is not None else bool(m.get("success"))
-        episodes.append({"robot": robot, "episode": count.get(robot, 0), "transitions": trs,
-                         "success": succ or bool(m.get("success")), "ended": how,
-                         "seed": m.get("seed"), "final_obs": final_obs})
+        episodes.append(
+            {
+                "robot": robot,
+                "episode": count.get(robot, 0),
+                "transitions": trs,
+                "success": succ or bool(m.get("success")),
+                "ended": how,
+                "seed": m.get("seed"),
+                "final_obs": final_obs,
+            }
+        )
         count[robot] = count.get(robot, 0) + 1
 
     for e in events:
@@ -222,9 +329,17 @@ def _episodes(events: list[StoredEvent]) -> tuple[list[dict[str, Any]], int]:
             mode = e.data.get("mode", ACTION_MODES[e.type])
             if mode not in (-1, 0, 1):
                 mode = ACTION_MODES[e.type]
-            cur.setdefault(r, []).append(_Transition(
-                e.id, e.fleet_step, np.asarray(arr["obs"]), np.asarray(arr["action"]),
-                arr.get("state"), arr.get("executed"), int(mode)))
+            cur.setdefault(r, []).append(
+                _Transition(
+                    e.id,
+                    e.fleet_step,
+                    np.asarray(arr["obs"]),
+                    np.asarray(arr["action"]),
+                    arr.get("state"),
+                    arr.get("executed"),
+                    int(mode),
+                )
+            )
         elif e.type == "success":
             meta.setdefault(r, {})["success"] = True
         elif e.type == "episode_end":
@@ -240,8 +355,12 @@ def _episodes(events: list[StoredEvent]) -> tuple[list[dict[str, Any]], int]:
 def _task_defaults(study: Study) -> tuple[dict[str, Any], list[tuple[str, int]]]:
     """env_args and obs layout from the study config (when the runs did not record them)."""
     t = study.config.task
-    env_args: dict[str, Any] = {"env_name": TASK_ENV_NAMES.get(t.name, t.name), "task": t.name,
-                                "action_scale": t.action_scale, "noise_std": t.noise_std}
+    env_args: dict[str, Any] = {
+        "env_name": TASK_ENV_NAMES.get(t.name, t.name),
+        "task": t.name,
+        "action_scale": t.action_scale,
+        "noise_std": t.noise_std,
+    }
     if t.horizon is not None:
         env_args["horizon"] = t.horizon
     layout: list[tuple[str, int]] = []
@@ -258,8 +377,9 @@ def _task_defaults(study: Study) -> tuple[dict[str, Any], list[tuple[str, int]]]
     return env_args, layout
 
 
-def _env_args(study: Study, run_events: dict[int, list[StoredEvent]]
-              ) -> tuple[dict[str, Any], list[tuple[str, int]], str]:
+def _env_args(
+    study: Study, run_events: dict[int, list[StoredEvent]]
+) -> tuple[dict[str, Any], list[tuple[str, int]], str]:
     """(env_args, obs_layout, where from): the first condition_start that names them."""
     env_args, layout = _task_defaults(study)
     source = "study config"
@@ -289,9 +409,16 @@ def write_transitions(study: Study, path: Path) -> dict[str, int]:
     from thrifty_core.datasets import Episode, write_dataset
 
     runs = [r for r in _all_runs(study) if r["kind"] == "condition" and r["started_wall"]]
-    run_events = {r["id"]: list(study.store.iter_events(
-        r["id"], types=("condition_start", "robot_action", "human_action", "success",
-                        "episode_end", "reset"), arrays=True)) for r in runs}
+    run_events = {
+        r["id"]: list(
+            study.store.iter_events(
+                r["id"],
+                types=("condition_start", "robot_action", "human_action", "success", "episode_end", "reset"),
+                arrays=True,
+            )
+        )
+        for r in runs
+    }
     episodes: list[Episode] = []
     extras: list[dict[str, np.ndarray]] = []
     masks: dict[str, list[str]] = {}
@@ -306,37 +433,51 @@ def write_transitions(study: Study, path: Path) -> dict[str, int]:
                 nxt = np.empty_like(obs)
                 nxt[:-1] = obs[1:]
                 nxt[-1] = ep["final_obs"] if ep["final_obs"] is not None else obs[-1]
-                states = (np.stack([t.state for t in trs])
-                          if all(t.state is not None for t in trs) else None)
-                executed = (np.stack([t.executed for t in trs])
-                            if all(t.executed is not None for t in trs) else None)
+                states = np.stack([t.state for t in trs]) if all(t.state is not None for t in trs) else None
+                executed = (
+                    np.stack([t.executed for t in trs]) if all(t.executed is not None for t in trs) else None
+                )
                 episode = Episode(
-                    obs=obs, actions=np.stack([t.action for t in trs]), next_obs=nxt,
+                    obs=obs,
+                    actions=np.stack([t.action for t in trs]),
+                    next_obs=nxt,
                     action_mode=np.array([t.mode for t in trs], np.int8),
-                    success=bool(ep["success"]), states=states,
+                    success=bool(ep["success"]),
+                    states=states,
                     seed=int(ep["seed"]) if isinstance(ep["seed"], int) else -1,
                     robot=int(ep["robot"]),
-                    attrs={"participant_id": r["pid"], "condition": r["condition"],
-                           "algorithm": r["algorithm"], "gating": r["gating"],
-                           "run_id": r["id"], "attempt": r["attempt"],
-                           "run_status": r["status"], "episode": ep["episode"],
-                           "ended": ep["ended"]})
+                    attrs={
+                        "participant_id": r["pid"],
+                        "condition": r["condition"],
+                        "algorithm": r["algorithm"],
+                        "gating": r["gating"],
+                        "run_id": r["id"],
+                        "attempt": r["attempt"],
+                        "run_status": r["status"],
+                        "episode": ep["episode"],
+                        "ended": ep["ended"],
+                    },
+                )
             except (ValueError, DatasetError) as e:
                 raise ExportError(
                     f"run {r['id']} robot {ep['robot']}: the transitions' arrays do not stack "
-                    f"(shapes differ within one episode, from event {trs[0].event_id}): {e}") \
-                    from None
+                    f"(shapes differ within one episode, from event {trs[0].event_id}): {e}"
+                ) from None
             masks.setdefault(r["condition"], []).append(f"demo_{len(episodes)}")
             episodes.append(episode)
-            extra = {"event_ids": np.array([t.event_id for t in trs], np.int64),
-                     "fleet_steps": np.array([-1 if t.fleet_step is None else t.fleet_step
-                                              for t in trs], np.int64)}
+            extra = {
+                "event_ids": np.array([t.event_id for t in trs], np.int64),
+                "fleet_steps": np.array(
+                    [-1 if t.fleet_step is None else t.fleet_step for t in trs], np.int64
+                ),
+            }
             if executed is not None:
                 extra["executed_actions"] = executed
             extras.append(extra)
     env_args, layout, source = _env_args(study, run_events)
-    write_dataset(path, episodes, env_args=env_args, obs_layout=layout,
-                  source=f"thrifty-study export of {study.name!r}")
+    write_dataset(
+        path, episodes, env_args=env_args, obs_layout=layout, source=f"thrifty-study export of {study.name!r}"
+    )
     with h5py.File(path, "a") as f:
         data = f["data"]
         data.attrs["study"] = study.name
@@ -348,8 +489,7 @@ def write_transitions(study: Study, path: Path) -> dict[str, int]:
         mg = f.create_group("mask")
         for cond, names in masks.items():
             mg.create_dataset(cond.replace("/", "_"), data=np.array(names, dtype="S"))
-    return {"demos": len(episodes), "samples": sum(len(e) for e in episodes),
-            "skipped_transitions": skipped}
+    return {"demos": len(episodes), "samples": sum(len(e) for e in episodes), "skipped_transitions": skipped}
 
 
 # ------------------------------------------------------------------------------ export
@@ -368,17 +508,27 @@ def tlx_rows(study: Study, run_by_id: dict[int, dict[str, Any]] | None = None) -
     out: list[dict[str, Any]] = []
     groups: dict[tuple[str, str], list[dict[str, Any]]] = {}
     for r in study.store.query(
-            "SELECT t.*, p.participant_id AS pid, p.idx AS pidx FROM tlx t JOIN participant p "
-            "ON p.id = t.participant ORDER BY p.idx, t.id"):
+        "SELECT t.*, p.participant_id AS pid, p.idx AS pidx FROM tlx t JOIN participant p "
+        "ON p.id = t.participant ORDER BY p.idx, t.id"
+    ):
         crun = run_by_id.get(r["condition_run"]) if r["condition_run"] else None
         cond = names.get(r["condition"])
         status = crun["status"] if crun else None
-        row = {"participant_id": r["pid"], "condition": r["condition"],
-               "algorithm": cond.algorithm if cond else None,
-               "position": crun["position"] if crun else None, "part_status": status,
-               "flagged": int(status != "completed"), "mode": r["mode"], "row_type": "rating",
-               "scale": r["scale"], "value": r["value"], "weight": r["weight"],
-               "run_id": r["condition_run"], "t_wall": r["t_wall"]}
+        row = {
+            "participant_id": r["pid"],
+            "condition": r["condition"],
+            "algorithm": cond.algorithm if cond else None,
+            "position": crun["position"] if crun else None,
+            "part_status": status,
+            "flagged": int(status != "completed"),
+            "mode": r["mode"],
+            "row_type": "rating",
+            "scale": r["scale"],
+            "value": r["value"],
+            "weight": r["weight"],
+            "run_id": r["condition_run"],
+            "t_wall": r["t_wall"],
+        }
         groups.setdefault((r["pid"], r["condition"]), []).append(row)
     for rows in groups.values():  # each part's ratings, then its scores
         out += rows
@@ -390,16 +540,14 @@ def tlx_rows(study: Study, run_by_id: dict[int, dict[str, Any]] | None = None) -
         sc = tlxmod.scores(ratings, weights if has_w else None)
         for key in ("raw_tlx", "weighted_tlx"):
             if sc[key] is not None:
-                out.append({**rows[-1], "row_type": "score", "scale": key, "value": sc[key],
-                            "weight": None})
+                out.append({**rows[-1], "row_type": "score", "scale": key, "value": sc[key], "weight": None})
     return out
 
 
 def export_study(db_path: str | Path, out_dir: str | Path, *, overwrite: bool = False) -> Path:
     """Export the study at ``db_path`` into ``out_dir`` (absent or empty); return ``out_dir``."""
     out = Path(out_dir)
-    with Study.open(db_path) as study, \
-            atomic_folder(out, overwrite, kind="export", protect=[db_path]) as tmp:
+    with Study.open(db_path) as study, atomic_folder(out, overwrite, kind="export", protect=[db_path]) as tmp:
         counts: dict[str, Any] = {}
         participants = study.participants()
         by_pk = {p.row_id: p for p in participants}
@@ -407,27 +555,44 @@ def export_study(db_path: str | Path, out_dir: str | Path, *, overwrite: bool = 
         prow = []
         for p in participants:
             pr = progress[p.participant_id]
-            prow.append({
-                "participant_id": p.participant_id, "participant_index": p.index,
-                "id_source": p.id_source, "condition_order": ";".join(p.order),
-                "state": pr.state, "steps_done": pr.done, "steps_total": pr.total,
-                "aborted_steps": sum(s.status == "aborted" for s in pr.steps),
-                "created_wall": p.created_wall, "note": p.note})
-        counts["participants.csv"] = _write_csv(tmp / "participants.csv",
-                                                PARTICIPANTS_COLUMNS, prow)
+            prow.append(
+                {
+                    "participant_id": p.participant_id,
+                    "participant_index": p.index,
+                    "id_source": p.id_source,
+                    "condition_order": ";".join(p.order),
+                    "state": pr.state,
+                    "steps_done": pr.done,
+                    "steps_total": pr.total,
+                    "aborted_steps": sum(s.status == "aborted" for s in pr.steps),
+                    "created_wall": p.created_wall,
+                    "note": p.note,
+                }
+            )
+        counts["participants.csv"] = _write_csv(tmp / "participants.csv", PARTICIPANTS_COLUMNS, prow)
 
         runs = _all_runs(study)
         run_by_id = {r["id"]: r for r in runs}
-        nev = {r["run"]: r["n"] for r in study.store.query(
-            "SELECT condition_run AS run, COUNT(*) AS n FROM events GROUP BY condition_run")}
+        nev = {
+            r["run"]: r["n"]
+            for r in study.store.query(
+                "SELECT condition_run AS run, COUNT(*) AS n FROM events GROUP BY condition_run"
+            )
+        }
         srows = []
         for r in runs:
             dur = None
-            if r["started_mono"] is not None and r["ended_mono"] is not None \
-                    and r["status"] != "interrupted":
+            if r["started_mono"] is not None and r["ended_mono"] is not None and r["status"] != "interrupted":
                 dur = _seconds(r["ended_mono"] - r["started_mono"])
-            srows.append({**r, "participant_id": r["pid"], "duration_s": dur,
-                          "events": nev.get(r["id"], 0), "run_id": r["id"]})
+            srows.append(
+                {
+                    **r,
+                    "participant_id": r["pid"],
+                    "duration_s": dur,
+                    "events": nev.get(r["id"], 0),
+                    "run_id": r["id"],
+                }
+            )
         counts["steps.csv"] = _write_csv(tmp / "steps.csv", STEPS_COLUMNS, srows)
 
         crow = [c.as_csv() for c in collect_condition_rows(study)]
@@ -437,23 +602,36 @@ def export_study(db_path: str | Path, out_dir: str | Path, *, overwrite: bool = 
             for e in study.store.iter_events():
                 run = run_by_id.get(e.run) if e.run is not None else None
                 p = by_pk.get(e.participant) if e.participant is not None else None
-                yield {"event_id": e.id, "participant_id": p.participant_id if p else None,
-                       "run_id": e.run, "step_kind": run["kind"] if run else None,
-                       "condition": run["condition"] if run else None,
-                       "attempt": run["attempt"] if run else None, "robot": e.robot,
-                       "type": e.type, "fleet_step": e.fleet_step, "t_mono": e.t_mono,
-                       "t_wall": e.t_wall,
-                       "data": json.dumps(e.data, separators=(",", ":"), sort_keys=True)}
+                yield {
+                    "event_id": e.id,
+                    "participant_id": p.participant_id if p else None,
+                    "run_id": e.run,
+                    "step_kind": run["kind"] if run else None,
+                    "condition": run["condition"] if run else None,
+                    "attempt": run["attempt"] if run else None,
+                    "robot": e.robot,
+                    "type": e.type,
+                    "fleet_step": e.fleet_step,
+                    "t_mono": e.t_mono,
+                    "t_wall": e.t_wall,
+                    "data": json.dumps(e.data, separators=(",", ":"), sort_keys=True),
+                }
+
         counts["events.csv"] = _write_csv(tmp / "events.csv", EVENTS_COLUMNS, event_rows())
 
         counts["tlx.csv"] = _write_csv(tmp / "tlx.csv", TLX_COLUMNS, tlx_rows(study, run_by_id))
 
         counts[TRANSITIONS_FILE] = write_transitions(study, tmp / TRANSITIONS_FILE)
         (tmp / "study_config.json").write_text(
-            json.dumps(study.config.to_dict(), indent=2) + "\n", encoding="utf-8")
-        manifest = {"study": study.name, "database": str(Path(db_path).resolve()),
-                    "schema_version": study.store.schema_version(), "software": SOFTWARE,
-                    "exported_wall": time.time(), "rows": counts}
-        (tmp / "manifest.json").write_text(json.dumps(manifest, indent=2) + "\n",
-                                           encoding="utf-8")
+            json.dumps(study.config.to_dict(), indent=2) + "\n", encoding="utf-8"
+        )
+        manifest = {
+            "study": study.name,
+            "database": str(Path(db_path).resolve()),
+            "schema_version": study.store.schema_version(),
+            "software": SOFTWARE,
+            "exported_wall": time.time(),
+            "rows": counts,
+        }
+        (tmp / "manifest.json").write_text(json.dumps(manifest, indent=2) + "\n", encoding="utf-8")
     return out

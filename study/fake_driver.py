@@ -31,11 +31,14 @@ class _Arrays:
 
     def __call__(self, action: np.ndarray | None = None) -> dict[str, np.ndarray]:
         a = action if action is not None else self.np_rng.uniform(-1, 1, ACT_DIM)
-        return {"obs": self.np_rng.normal(size=OBS_DIM).astype(np.float32),
-                "action": np.asarray(a, dtype=np.float32),
-                "executed": np.clip(np.asarray(a, dtype=np.float64)
-                                    + self.np_rng.normal(0, 0.02, ACT_DIM), -1, 1),
-                "state": self.np_rng.normal(size=STATE_DIM)}
+        return {
+            "obs": self.np_rng.normal(size=OBS_DIM).astype(np.float32),
+            "action": np.asarray(a, dtype=np.float32),
+            "executed": np.clip(
+                np.asarray(a, dtype=np.float64) + self.np_rng.normal(0, 0.02, ACT_DIM), -1, 1
+            ),
+            "state": self.np_rng.normal(size=STATE_DIM),
+        }
 
 
 class _Concentration:
@@ -62,9 +65,20 @@ class _Concentration:
             self.emit("game_miss", cards=[a, b], game=self.game)
 
 
-def run_fleet(emit: Emitter, clock: FakeClock, rng: random.Random, *, steps: int, robots: int,
-              gating: str, cards: int | None, episode_len: int = 12, p_help: float = 0.08,
-              help_len: int = 4, max_episodes: int | None = None) -> None:
+def run_fleet(
+    emit: Emitter,
+    clock: FakeClock,
+    rng: random.Random,
+    *,
+    steps: int,
+    robots: int,
+    gating: str,
+    cards: int | None,
+    episode_len: int = 12,
+    p_help: float = 0.08,
+    help_len: int = 4,
+    max_episodes: int | None = None,
+) -> None:
     """Emit ``steps`` fleet steps of ``robots`` robots (no condition_start/end)."""
     arrays = _Arrays(rng)
     game = _Concentration(emit, cards, rng) if cards and gating == "robot" else None
@@ -85,14 +99,26 @@ def run_fleet(emit: Emitter, clock: FakeClock, rng: random.Random, *, steps: int
                 human_left -= 1
                 if human_left <= 0:
                     how = "hand_back" if gating == "human" else "cede"
-                    emit("help_ended" if gating == "robot" else "handback", robot=r,
-                         fleet_step=t, how=how, human_actions=help_len)
+                    emit(
+                        "help_ended" if gating == "robot" else "handback",
+                        robot=r,
+                        fleet_step=t,
+                        how=how,
+                        human_actions=help_len,
+                    )
                     human_on = None
             else:
                 emit("robot_action", robot=r, fleet_step=t, mode=0, arrays=arrays())
                 if gating == "robot" and rng.random() < p_help:
-                    emit("help_request", robot=r, fleet_step=t, reason="novelty",
-                         queue_position=len(waiting), novelty=rng.random(), risk=rng.random())
+                    emit(
+                        "help_request",
+                        robot=r,
+                        fleet_step=t,
+                        reason="novelty",
+                        queue_position=len(waiting),
+                        novelty=rng.random(),
+                        risk=rng.random(),
+                    )
                     waiting.append((r, clock.monotonic()))
                     queued.add(r)
             ep_step[r] += 1
@@ -101,11 +127,23 @@ def run_fleet(emit: Emitter, clock: FakeClock, rng: random.Random, *, steps: int
                 if success:
                     emit("success", robot=r, fleet_step=t)
                 if human_on == r:
-                    emit("help_ended" if gating == "robot" else "handback", robot=r,
-                         fleet_step=t, how="episode_end", human_actions=help_len - human_left)
+                    emit(
+                        "help_ended" if gating == "robot" else "handback",
+                        robot=r,
+                        fleet_step=t,
+                        how="episode_end",
+                        human_actions=help_len - human_left,
+                    )
                     human_on = None
-                emit("episode_end", robot=r, fleet_step=t, success=success, steps=ep_step[r],
-                     human_actions=0, robot_actions=ep_step[r])
+                emit(
+                    "episode_end",
+                    robot=r,
+                    fleet_step=t,
+                    success=success,
+                    steps=ep_step[r],
+                    human_actions=0,
+                    robot_actions=ep_step[r],
+                )
                 episodes += 1
                 if max_episodes is not None and episodes >= max_episodes:
                     return
@@ -127,8 +165,7 @@ def run_fleet(emit: Emitter, clock: FakeClock, rng: random.Random, *, steps: int
         clock.advance(FLEET_STEP_S)
 
 
-def run_step(study: Study, participant_id: str, step: Step, clock: FakeClock,
-             rng: random.Random) -> None:
+def run_step(study: Study, participant_id: str, step: Step, clock: FakeClock, rng: random.Random) -> None:
     """Emit the events of one step (does not complete it)."""
     emit = study.emitter(participant_id)
     p = step.params
@@ -138,22 +175,39 @@ def run_step(study: Study, participant_id: str, step: Step, clock: FakeClock,
             game.play_turn()
             clock.advance(1.0)
     elif step.kind in ("practice_operator_demo", "practice_robot_gated"):
-        run_fleet(emit, clock, rng, steps=40, robots=1, gating="robot", cards=None,
-                  max_episodes=1)
+        run_fleet(emit, clock, rng, steps=40, robots=1, gating="robot", cards=None, max_episodes=1)
     elif step.kind == "practice_human_gated":
         run_fleet(emit, clock, rng, steps=10, robots=p["robots"], gating="human", cards=None)
     elif step.kind == "condition":
-        emit("condition_start", algorithm=step.algorithm, condition=step.condition,
-             condition_index=step.position, fleet_steps=p["fleet_steps"], robots=p["robots"],
-             env_kwargs={"env_name": "NutAssemblyRound", "action_scale": 2.0,
-                         "noise_std": 0.02, "horizon": 175})
-        run_fleet(emit, clock, rng, steps=p["fleet_steps"], robots=p["robots"],
-                  gating=step.gating or "robot", cards=p.get("cards"))
+        emit(
+            "condition_start",
+            algorithm=step.algorithm,
+            condition=step.condition,
+            condition_index=step.position,
+            fleet_steps=p["fleet_steps"],
+            robots=p["robots"],
+            env_kwargs={
+                "env_name": "NutAssemblyRound",
+                "action_scale": 2.0,
+                "noise_std": 0.02,
+                "horizon": 175,
+            },
+        )
+        run_fleet(
+            emit,
+            clock,
+            rng,
+            steps=p["fleet_steps"],
+            robots=p["robots"],
+            gating=step.gating or "robot",
+            cards=p.get("cards"),
+        )
         emit("condition_end", reason="done", fleet_steps=p["fleet_steps"])
 
 
-def fake_tlx_answers(step: Step, rng: random.Random,
-                     asked: list[str] | None = None) -> tuple[dict[str, Any], Any]:
+def fake_tlx_answers(
+    step: Step, rng: random.Random, asked: list[str] | None = None
+) -> tuple[dict[str, Any], Any]:
     """Random answers for a TLX step; ``asked``: the parts it asks about (default: all it rates)."""
     p = step.params
     lo, hi, st = p["low"], p["high"], p["step"]
@@ -168,8 +222,9 @@ def fake_tlx_answers(step: Step, rng: random.Random,
     return ratings, pairwise
 
 
-def drive_session(study: Study, participant_id: str, clock: FakeClock, *, seed: int = 0,
-                  max_steps: int | None = None) -> int:
+def drive_session(
+    study: Study, participant_id: str, clock: FakeClock, *, seed: int = 0, max_steps: int | None = None
+) -> int:
     """Run the participant's session from wherever it is; return the number of steps run."""
     rng = random.Random(seed)
     step = study.current_step(participant_id)
@@ -195,17 +250,28 @@ def drive_session(study: Study, participant_id: str, clock: FakeClock, *, seed: 
     return n
 
 
-def small_config(fleet_steps: int = 20, *, tlx_mode: str = "paper", pairwise: bool = False,
-                 ordering: str = "latin", pairwise_when: str = "session",
-                 ask_incomplete: bool = False, **practice: bool):
+def small_config(
+    fleet_steps: int = 20,
+    *,
+    tlx_mode: str = "paper",
+    pairwise: bool = False,
+    ordering: str = "latin",
+    pairwise_when: str = "session",
+    ask_incomplete: bool = False,
+    **practice: bool,
+):
     """The paper's design with short conditions (tests, demos)."""
     from study.config import config_from_dict, load_config
 
     d = load_config().to_dict()
     for c in d["conditions"]:
         c["fleet_steps"] = fleet_steps
-    d["tlx"] = {"mode": tlx_mode, "pairwise_weights": pairwise, "pairwise_when": pairwise_when,
-                "ask_incomplete": ask_incomplete}
+    d["tlx"] = {
+        "mode": tlx_mode,
+        "pairwise_weights": pairwise,
+        "pairwise_when": pairwise_when,
+        "ask_incomplete": ask_incomplete,
+    }
     d["study"]["ordering"] = ordering
     d["practice"].update(practice)
     return config_from_dict(d, source="small_config")

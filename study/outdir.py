@@ -48,8 +48,6 @@ def _same_file(a: str | os.PathLike[str], b: str | os.PathLike[str]) -> bool:
         return False
 
 
-
-
 def read_manifest(folder: Path) -> dict | None:
     try:
         m = json.loads((folder / MANIFEST).read_text(encoding="utf-8"))
@@ -58,9 +56,14 @@ def read_manifest(folder: Path) -> dict | None:
     return m if isinstance(m, dict) and m.get("tool") == TOOL else None
 
 
-def check_output_folder(out_dir: str | os.PathLike[str], *, overwrite: bool = False,
-                        kind: str = "export", protect: Iterable[str | os.PathLike[str]] = (),
-                        flag: str = "--out") -> Path:
+def check_output_folder(
+    out_dir: str | os.PathLike[str],
+    *,
+    overwrite: bool = False,
+    kind: str = "export",
+    protect: Iterable[str | os.PathLike[str]] = (),
+    flag: str = "--out",
+) -> Path:
     """Refuse (ExportError, one line) unless ``out_dir`` may be written; return it resolved."""
     given = Path(out_dir)
     out = Path(os.path.abspath(given)).resolve()  # symlinks, '.', '..' (an absent tail kept)
@@ -71,33 +74,43 @@ def check_output_folder(out_dir: str | os.PathLike[str], *, overwrite: bool = Fa
     for p in protected:
         for q in (p, Path(f"{p}-wal"), Path(f"{p}-shm")):
             if _holds_by_path(out, q):
-                raise ExportError(f"{what}: holds the study file {p}; choose a folder of its own "
-                                  "(e.g. a new one beside it)")
+                raise ExportError(
+                    f"{what}: holds the study file {p}; choose a folder of its own (e.g. a new one beside it)"
+                )
     if os.path.lexists(out):
         if not out.is_dir():
             raise ExportError(f"{what}: exists and is not a folder")
         if any(out.iterdir()):
             if not overwrite:
-                raise ExportError(f"{what}: the folder is not empty; choose a new or empty folder, "
-                                  f"or pass --overwrite to replace an earlier {kind} folder")
+                raise ExportError(
+                    f"{what}: the folder is not empty; choose a new or empty folder, "
+                    f"or pass --overwrite to replace an earlier {kind} folder"
+                )
             m = read_manifest(out)
             if m is None:
-                raise ExportError(f"{what}: not a folder written by thrifty-study (no {MANIFEST}); "
-                                  "--overwrite replaces only an earlier export or report folder")
+                raise ExportError(
+                    f"{what}: not a folder written by thrifty-study (no {MANIFEST}); "
+                    "--overwrite replaces only an earlier export or report folder"
+                )
             if m.get("kind") != kind:
-                raise ExportError(f"{what}: holds a thrifty-study {m.get('kind')!r} folder, not "
-                                  f"{kind!r}; --overwrite replaces only an earlier {kind}")
+                raise ExportError(
+                    f"{what}: holds a thrifty-study {m.get('kind')!r} folder, not "
+                    f"{kind!r}; --overwrite replaces only an earlier {kind}"
+                )
             listed = set(m.get("files") or []) | {MANIFEST}
             present = _files(out)
             for f in present:  # a protected file hard-linked in under a listed name
                 if any(_same_file(out / f, p) for p in protected):
-                    raise ExportError(f"{what}: {f} is the study file (a hard link); "
-                                      "refusing to replace the folder")
+                    raise ExportError(
+                        f"{what}: {f} is the study file (a hard link); refusing to replace the folder"
+                    )
             extra = [f for f in present if f not in listed]
             if extra:
                 more = f" and {len(extra) - 1} more" if len(extra) > 1 else ""
-                raise ExportError(f"{what}: holds {extra[0]}{more}, which thrifty-study did not "
-                                  "write; refusing to replace the folder")
+                raise ExportError(
+                    f"{what}: holds {extra[0]}{more}, which thrifty-study did not "
+                    "write; refusing to replace the folder"
+                )
     check_parent(out, what)
     return out
 
@@ -125,8 +138,13 @@ def _remove_written(folder: Path, manifest: dict) -> None:
 
 
 @contextmanager
-def atomic_folder(out_dir: str | Path, overwrite: bool = False, *, kind: str = "export",
-                  protect: Iterable[str | os.PathLike[str]] = ()) -> Iterator[Path]:
+def atomic_folder(
+    out_dir: str | Path,
+    overwrite: bool = False,
+    *,
+    kind: str = "export",
+    protect: Iterable[str | os.PathLike[str]] = (),
+) -> Iterator[Path]:
     """Yield a temp folder; on success it becomes ``out_dir`` (absent or empty, or — with
     ``overwrite`` — an earlier folder of this ``kind`` written here; see the module
     docstring); on failure it is removed and ``out_dir`` is untouched. Missing parent
@@ -146,8 +164,13 @@ def atomic_folder(out_dir: str | Path, overwrite: bool = False, *, kind: str = "
         raise ExportError(f"{out}: cannot create the output folder ({e.strerror or e})") from None
     try:
         yield tmp
-        manifest = {"tool": TOOL, "kind": kind, "software": _software(),
-                    "written_wall": time.time(), "files": _files(tmp)}
+        manifest = {
+            "tool": TOOL,
+            "kind": kind,
+            "software": _software(),
+            "written_wall": time.time(),
+            "files": _files(tmp),
+        }
         (tmp / MANIFEST).write_text(json.dumps(manifest, indent=2) + "\n", encoding="utf-8")
         os.chmod(tmp, 0o777 & ~_umask())
         # re-check right before the swap: the folder may have changed meanwhile
@@ -167,8 +190,7 @@ def atomic_folder(out_dir: str | Path, overwrite: bool = False, *, kind: str = "
     except OSError as e:
         shutil.rmtree(tmp, ignore_errors=True)
         _rmdirs(created)
-        raise ExportError(f"{out}: writing failed ({e.strerror or e}); nothing was written") \
-            from None
+        raise ExportError(f"{out}: writing failed ({e.strerror or e}); nothing was written") from None
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         _rmdirs(created)

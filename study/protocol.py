@@ -75,8 +75,11 @@ def _part_reminder(run: dict[str, Any]) -> str:
     when, never the algorithm's name."""
     import time as _time
 
-    what = ("you watched the robots and took one over when you chose" if run.get("gating") == "human"
-            else "the robots called you for help; you played Concentration in between")
+    what = (
+        "you watched the robots and took one over when you chose"
+        if run.get("gating") == "human"
+        else "the robots called you for help; you played Concentration in between"
+    )
     when = ""
     if run.get("started_wall"):
         when = _time.strftime("%H:%M", _time.localtime(run["started_wall"]))
@@ -94,8 +97,7 @@ def random_participant_id() -> str:
 
 def validate_participant_id(pid: Any) -> str:
     if not isinstance(pid, str) or not PARTICIPANT_ID_RE.match(pid):
-        raise ProtocolError(
-            f"participant ID {pid!r} is invalid: use 1-32 letters, digits, '_' or '-'")
+        raise ProtocolError(f"participant ID {pid!r} is invalid: use 1-32 letters, digits, '_' or '-'")
     return pid
 
 
@@ -106,57 +108,103 @@ def build_plan(config: StudyConfig, order: list[int], participant_id: str = "") 
     steps: list[dict[str, Any]] = []
 
     def add(kind: str, params: dict[str, Any], **cols: Any) -> None:
-        steps.append({"kind": kind, "params": params, "condition": None, "position": None,
-                      "algorithm": None, "gating": None, **cols})
+        steps.append(
+            {
+                "kind": kind,
+                "params": params,
+                "condition": None,
+                "position": None,
+                "algorithm": None,
+                "gating": None,
+                **cols,
+            }
+        )
 
     if pr.concentration:
         add("practice_concentration", {"cards": config.concentration.practice_cards})
     if pr.operator_demo:
-        add("practice_operator_demo",
-            {"episodes": 1, "robots": pr.robots, "by": "experimenter", "task": task,
-             "cards": config.concentration.study_cards},
-            algorithm=pr.robot_gated_algorithm, gating="robot")
+        add(
+            "practice_operator_demo",
+            {
+                "episodes": 1,
+                "robots": pr.robots,
+                "by": "experimenter",
+                "task": task,
+                "cards": config.concentration.study_cards,
+            },
+            algorithm=pr.robot_gated_algorithm,
+            gating="robot",
+        )
     if pr.robot_gated_episode:
-        add("practice_robot_gated",
-            {"episodes": 1, "robots": pr.robots, "by": "participant", "task": task,
-             "cards": config.concentration.study_cards, "min_interventions": 1,
-             "min_human_actions": pr.robot_gated_min_human_actions},
-            algorithm=pr.robot_gated_algorithm, gating="robot")
+        add(
+            "practice_robot_gated",
+            {
+                "episodes": 1,
+                "robots": pr.robots,
+                "by": "participant",
+                "task": task,
+                "cards": config.concentration.study_cards,
+                "min_interventions": 1,
+                "min_human_actions": pr.robot_gated_min_human_actions,
+            },
+            algorithm=pr.robot_gated_algorithm,
+            gating="robot",
+        )
     if pr.human_gated_exploration:
-        add("practice_human_gated",
+        add(
+            "practice_human_gated",
             {"free_exploration": True, "robots": pr.robots, "task": task},
-            algorithm=pr.human_gated_algorithm, gating="human")
+            algorithm=pr.human_gated_algorithm,
+            gating="human",
+        )
     mode = config.tlx.mode
     rng = tlxmod.range_for(mode)
     # pairwise weights: after each part's ratings, or once per session after all parts (its own
     # ``tlx`` step, params ``weights_for``); ``pairs``: the comparisons in the order and with the
     # sides this participant is shown (seeded, see study.tlx.pair_order)
     each_part = config.tlx.pairwise_weights and config.tlx.pairwise_when == "each_part"
-    tlx_common = {"mode": mode, "scales": list(tlxmod.scales_for(mode)), "low": rng.low,
-                  "high": rng.high, "step": rng.step, "pairwise": each_part}
+    tlx_common = {
+        "mode": mode,
+        "scales": list(tlxmod.scales_for(mode)),
+        "low": rng.low,
+        "high": rng.high,
+        "step": rng.step,
+        "pairwise": each_part,
+    }
 
     def pairs(salt: str) -> list[list[str]]:
         return [list(p) for p in tlxmod.pair_order(config.seed, participant_id, salt)]
+
     names = []
     for pos, ci in enumerate(order, start=1):
         c = config.conditions[ci]
         names.append(c.name)
-        params = {"fleet_steps": c.fleet_steps, "robots": c.robots,
-                  "online_learning": c.online_learning, "task": task,
-                  "of": len(order)}
+        params = {
+            "fleet_steps": c.fleet_steps,
+            "robots": c.robots,
+            "online_learning": c.online_learning,
+            "task": task,
+            "of": len(order),
+        }
         if c.gating == "robot":
             params["cards"] = c.cards
-        add("condition", params, condition=c.name, position=pos, algorithm=c.algorithm,
-            gating=c.gating)
+        add("condition", params, condition=c.name, position=pos, algorithm=c.algorithm, gating=c.gating)
         if mode in ("per_condition", "full"):
             extra = {"pairs": pairs(f"part{pos}")} if each_part else {}
-            add("tlx", {**tlx_common, "rates": [c.name], **extra}, condition=c.name, position=pos,
-                algorithm=c.algorithm)
+            add(
+                "tlx",
+                {**tlx_common, "rates": [c.name], **extra},
+                condition=c.name,
+                position=pos,
+                algorithm=c.algorithm,
+            )
     if mode == "paper":
         add("tlx", {**tlx_common, "rates": names})
     if config.tlx.pairwise_weights and not each_part:
-        add("tlx", {**tlx_common, "rates": [], "pairwise": True, "weights_for": names,
-                    "pairs": pairs("session")})
+        add(
+            "tlx",
+            {**tlx_common, "rates": [], "pairwise": True, "weights_for": names, "pairs": pairs("session")},
+        )
     return steps
 
 
@@ -196,8 +244,10 @@ class Step:
         if self.kind == "practice_human_gated":
             return "Practice: explore the human-gated interface"
         if self.kind == "condition":
-            return (f"Condition {self.position}/{p.get('of')}: {self.condition} "
-                    f"({self.algorithm}, {self.gating}-gated, {p.get('fleet_steps')} fleet steps)")
+            return (
+                f"Condition {self.position}/{p.get('of')}: {self.condition} "
+                f"({self.algorithm}, {self.gating}-gated, {p.get('fleet_steps')} fleet steps)"
+            )
         if self.kind == "tlx" and "weights_for" in p:
             return "NASA-TLX: the 15 pairwise comparisons (weights for every part)"
         if self.kind == "tlx":
@@ -230,8 +280,10 @@ class Progress:
 
     def format(self) -> str:
         p = self.participant
-        head = (f"participant {p.participant_id} (#{p.index}, order: {' > '.join(p.order)}): "
-                f"{self.done}/{self.total} steps done, {self.state.replace('_', ' ')}")
+        head = (
+            f"participant {p.participant_id} (#{p.index}, order: {' > '.join(p.order)}): "
+            f"{self.done}/{self.total} steps done, {self.state.replace('_', ' ')}"
+        )
         if self.stale:
             head += " - interrupted (its process is gone): resume it"
         lines = [head]
@@ -242,8 +294,10 @@ class Progress:
             if s.flags:
                 extra.append("flags " + ",".join(s.flags))
             if s.status == "ended_early":
-                extra.append(f"ran {s.steps_run} of {s.steps_planned} fleet steps"
-                             + (f", ended by the {s.ended_by}" if s.ended_by else ""))
+                extra.append(
+                    f"ran {s.steps_run} of {s.steps_planned} fleet steps"
+                    + (f", ended by the {s.ended_by}" if s.ended_by else "")
+                )
             if s.reason:
                 extra.append(f"reason: {s.reason}")
             tail = f"  [{'; '.join(extra)}]" if extra else ""
@@ -294,31 +348,35 @@ class Study:
         row = store.study_row()
         self.name: str = row["name"]
         self.config: StudyConfig = config_from_dict(
-            json.loads(row["config_json"]), source=f"{store.path} (stored config)")
+            json.loads(row["config_json"]), source=f"{store.path} (stored config)"
+        )
         self.owner = f"{socket.gethostname()}:{os.getpid()}:{uuid.uuid4().hex[:8]}"
         self._active: dict[int, int] = {}  # participant row id -> run row id activated here
 
     # -- opening ----------------------------------------------------------------------------
     @classmethod
-    def create(cls, db_path: str | Path, config: StudyConfig | str | Path | None = None,
-               clock: Clock | None = None) -> "Study":
+    def create(
+        cls, db_path: str | Path, config: StudyConfig | str | Path | None = None, clock: Clock | None = None
+    ) -> Study:
         """A new study file with ``config`` (a StudyConfig, a config file, or None: default)."""
         if not isinstance(config, StudyConfig):
             config = load_config(config)
-        store = StudyStore.create(db_path, name=config.name,
-                                  config_json=json.dumps(config.to_dict(), sort_keys=True),
-                                  config_source=config.source)
+        store = StudyStore.create(
+            db_path,
+            name=config.name,
+            config_json=json.dumps(config.to_dict(), sort_keys=True),
+            config_source=config.source,
+        )
         return cls(store, clock)
 
     @classmethod
-    def open(cls, db_path: str | Path, clock: Clock | None = None, *,
-             readonly: bool = False) -> "Study":
+    def open(cls, db_path: str | Path, clock: Clock | None = None, *, readonly: bool = False) -> Study:
         return cls(StudyStore.open(db_path, readonly=readonly), clock)
 
     def close(self) -> None:
         self.store.close()
 
-    def __enter__(self) -> "Study":
+    def __enter__(self) -> Study:
         return self
 
     def __exit__(self, *exc: Any) -> None:
@@ -337,32 +395,46 @@ class Study:
             if participant_id is None:
                 for _ in range(100):
                     cand = random_participant_id()
-                    if not conn.execute("SELECT 1 FROM participant WHERE participant_id = ?",
-                                        (cand,)).fetchone():
+                    if not conn.execute(
+                        "SELECT 1 FROM participant WHERE participant_id = ?", (cand,)
+                    ).fetchone():
                         participant_id = cand
                         break
                 else:  # pragma: no cover - 32^6 IDs
                     raise ProtocolError("could not find an unused random participant ID")
-            dup = conn.execute("SELECT participant_id FROM participant WHERE participant_id = ?",
-                               (participant_id,)).fetchone()
+            dup = conn.execute(
+                "SELECT participant_id FROM participant WHERE participant_id = ?", (participant_id,)
+            ).fetchone()
             if dup:
-                raise ProtocolError(f"participant ID {participant_id!r} is already used "
-                                    f"(as {dup[0]!r}; IDs are case-insensitive)")
+                raise ProtocolError(
+                    f"participant ID {participant_id!r} is already used "
+                    f"(as {dup[0]!r}; IDs are case-insensitive)"
+                )
             idx = conn.execute("SELECT COALESCE(MAX(idx) + 1, 0) FROM participant").fetchone()[0]
             order = condition_order(self.config.ordering, idx, n, self.config.seed)
             names = [self.config.conditions[i].name for i in order]
             cur = conn.execute(
                 "INSERT INTO participant (participant_id, idx, id_source, condition_order, "
                 "created_wall, note) VALUES (?,?,?,?,?,?)",
-                (participant_id, idx, source, json.dumps(names), self.clock.wall(), note))
+                (participant_id, idx, source, json.dumps(names), self.clock.wall(), note),
+            )
             pk = cur.lastrowid
             for i, s in enumerate(build_plan(self.config, order, participant_id)):
                 conn.execute(
                     "INSERT INTO condition_run (participant, step_index, attempt, kind, "
                     "condition, position, algorithm, gating, params, status) "
                     "VALUES (?,?,1,?,?,?,?,?,?, 'pending')",
-                    (pk, i, s["kind"], s["condition"], s["position"], s["algorithm"],
-                     s["gating"], json.dumps(s["params"], sort_keys=True)))
+                    (
+                        pk,
+                        i,
+                        s["kind"],
+                        s["condition"],
+                        s["position"],
+                        s["algorithm"],
+                        s["gating"],
+                        json.dumps(s["params"], sort_keys=True),
+                    ),
+                )
         return participant_id
 
     def participants(self) -> list[Participant]:
@@ -370,36 +442,57 @@ class Study:
         return [self._participant_from_row(r) for r in rows]
 
     def participant(self, participant_id: str) -> Participant:
-        rows = self.store.query("SELECT * FROM participant WHERE participant_id = ?",
-                                [participant_id])
+        rows = self.store.query("SELECT * FROM participant WHERE participant_id = ?", [participant_id])
         if not rows:
             raise ProtocolError(f"no participant {participant_id!r} in study {self.name!r}")
         return self._participant_from_row(rows[0])
 
     @staticmethod
     def _participant_from_row(r: dict[str, Any]) -> Participant:
-        return Participant(r["id"], r["participant_id"], r["idx"], r["id_source"],
-                           tuple(json.loads(r["condition_order"])), r["created_wall"], r["note"])
+        return Participant(
+            r["id"],
+            r["participant_id"],
+            r["idx"],
+            r["id_source"],
+            tuple(json.loads(r["condition_order"])),
+            r["created_wall"],
+            r["note"],
+        )
 
     # -- steps ------------------------------------------------------------------------------
     def _latest_rows(self, conn: Any, pk: int) -> list[dict[str, Any]]:
         cur = conn.execute(
             "SELECT * FROM condition_run r WHERE participant = ? AND attempt = "
             "(SELECT MAX(attempt) FROM condition_run r2 WHERE r2.participant = r.participant "
-            "AND r2.step_index = r.step_index) ORDER BY step_index", (pk,))
+            "AND r2.step_index = r.step_index) ORDER BY step_index",
+            (pk,),
+        )
         cols = [d[0] for d in cur.description]
         return [dict(zip(cols, row)) for row in cur.fetchall()]
 
     @staticmethod
     def _step(row: dict[str, Any], pid: str) -> Step:
-        return Step(run_id=row["id"], participant_id=pid, index=row["step_index"],
-                    attempt=row["attempt"], kind=row["kind"], status=row["status"],
-                    flags=_flags(row["flags"]), condition=row["condition"],
-                    position=row["position"], algorithm=row["algorithm"], gating=row["gating"],
-                    params=json.loads(row["params"]), reason=row["reason"], owner=row["owner"],
-                    started_wall=row["started_wall"], ended_wall=row["ended_wall"],
-                    steps_planned=row.get("steps_planned"), steps_run=row.get("steps_run"),
-                    ended_by=row.get("ended_by"))
+        return Step(
+            run_id=row["id"],
+            participant_id=pid,
+            index=row["step_index"],
+            attempt=row["attempt"],
+            kind=row["kind"],
+            status=row["status"],
+            flags=_flags(row["flags"]),
+            condition=row["condition"],
+            position=row["position"],
+            algorithm=row["algorithm"],
+            gating=row["gating"],
+            params=json.loads(row["params"]),
+            reason=row["reason"],
+            owner=row["owner"],
+            started_wall=row["started_wall"],
+            ended_wall=row["ended_wall"],
+            steps_planned=row.get("steps_planned"),
+            steps_run=row.get("steps_run"),
+            ended_by=row.get("ended_by"),
+        )
 
     def steps(self, participant_id: str) -> list[Step]:
         """The session's steps (latest attempt of each), in order."""
@@ -439,7 +532,8 @@ class Study:
         if any(s.status != "pending" for s in self.steps(participant_id)):
             raise ProtocolError(
                 f"participant {participant_id!r}'s session has already started: use next() to "
-                "go on, or resume() after a crash")
+                "go on, or resume() after a crash"
+            )
         step = self.next(participant_id)
         assert step is not None
         return step
@@ -457,13 +551,16 @@ class Study:
                     s = self._step(r, p.participant_id)
                     raise ProtocolError(
                         f"step {s.index + 1} ({s.title}) of participant {participant_id!r} is "
-                        f"still active: complete or abort it first")
+                        f"still active: complete or abort it first"
+                    )
             nxt = next((r for r in rows if r["status"] == "pending"), None)
             if nxt is None:
                 return None
             conn.execute(
                 "UPDATE condition_run SET status = 'active', started_wall = ?, started_mono = ?, "
-                "owner = ? WHERE id = ?", (wall, mono, self.owner, nxt["id"]))
+                "owner = ? WHERE id = ?",
+                (wall, mono, self.owner, nxt["id"]),
+            )
             nxt.update(status="active", started_wall=wall, started_mono=mono, owner=self.owner)
         self._activate(p.row_id, nxt["id"])
         return self._step(nxt, p.participant_id)
@@ -472,19 +569,20 @@ class Study:
         for r in self._latest_rows(conn, p.row_id):
             if r["status"] == "active":
                 return r
-        raise ProtocolError(f"participant {p.participant_id!r} has no active step "
-                            "(start() or next() first)")
+        raise ProtocolError(f"participant {p.participant_id!r} has no active step (start() or next() first)")
 
     def _check_owner(self, r: dict[str, Any], force: bool, pid: str) -> None:
         alive = _owner_alive(r["owner"], self.owner)
         if alive and not force:
             raise ProtocolError(
                 f"participant {pid!r}'s step {r['step_index'] + 1} is being run by another "
-                f"process ({r['owner']}); close it first")
+                f"process ({r['owner']}); close it first"
+            )
         if alive is None and not force:
             raise ProtocolError(
                 f"participant {pid!r}'s step {r['step_index'] + 1} was started on another "
-                f"machine ({r['owner']}); pass force=True if that program is closed")
+                f"machine ({r['owner']}); pass force=True if that program is closed"
+            )
 
     @staticmethod
     def _steps_of_run(conn: Any, r: dict[str, Any]) -> tuple[int | None, int | None]:
@@ -493,13 +591,15 @@ class Study:
         last ``condition_end``'s steps (else the largest fleet_step + 1; None: no events)."""
         planned = run = None
         for typ, data in conn.execute(
-                "SELECT type, data FROM events WHERE condition_run = ? AND type IN "
-                "('condition_start', 'condition_end') ORDER BY id", (r["id"],)):
+            "SELECT type, data FROM events WHERE condition_run = ? AND type IN "
+            "('condition_start', 'condition_end') ORDER BY id",
+            (r["id"],),
+        ):
             d = json.loads(data)
-            keys = ("planned_steps", "fleet_steps") if typ == "condition_start" \
-                else ("steps", "fleet_steps")
-            v = next((d[k] for k in keys if isinstance(d.get(k), int)
-                      and not isinstance(d.get(k), bool)), None)
+            keys = ("planned_steps", "fleet_steps") if typ == "condition_start" else ("steps", "fleet_steps")
+            v = next(
+                (d[k] for k in keys if isinstance(d.get(k), int) and not isinstance(d.get(k), bool)), None
+            )
             if typ == "condition_start" and planned is None:
                 planned = v
             elif typ == "condition_end" and v is not None:
@@ -508,13 +608,15 @@ class Study:
             fs = json.loads(r["params"]).get("fleet_steps")
             planned = fs if isinstance(fs, int) else None
         if run is None:
-            m = conn.execute("SELECT MAX(fleet_step) FROM events WHERE condition_run = ?",
-                             (r["id"],)).fetchone()[0]
+            m = conn.execute(
+                "SELECT MAX(fleet_step) FROM events WHERE condition_run = ?", (r["id"],)
+            ).fetchone()[0]
             run = None if m is None else int(m) + 1
         return planned, run
 
-    def complete(self, participant_id: str, note: str = "", by: str = "app",
-                 flags: tuple[str, ...] = ()) -> Step:
+    def complete(
+        self, participant_id: str, note: str = "", by: str = "app", flags: tuple[str, ...] = ()
+    ) -> Step:
         """Mark the active step done (a ``tlx`` step completes via :meth:`submit_tlx`).
 
         A ``condition`` whose events show it ran fewer fleet steps than planned becomes
@@ -529,22 +631,30 @@ class Study:
                 required = self._required_ratings(conn, p, json.loads(r["params"]))
                 if required:
                     raise ProtocolError(
-                        f"the NASA-TLX step needs answers for {', '.join(required)}: "
-                        "use submit_tlx()")
+                        f"the NASA-TLX step needs answers for {', '.join(required)}: use submit_tlx()"
+                    )
             planned = ran = None
             status = "completed"
             if r["kind"] == "condition":
                 planned, ran = self._steps_of_run(conn, r)
                 if planned is not None and ran is not None and ran < planned:
                     status = "ended_early"
-            new_flags = _add_flags(r["flags"], *flags, *(("ended_early",)
-                                                         if status == "ended_early" else ()))
+            new_flags = _add_flags(r["flags"], *flags, *(("ended_early",) if status == "ended_early" else ()))
             conn.execute(
                 "UPDATE condition_run SET status = ?, ended_wall = ?, ended_mono = ?, "
                 "reason = ?, flags = ?, steps_planned = ?, steps_run = ?, ended_by = ? "
-                "WHERE id = ?", (status, wall, mono, note, new_flags, planned, ran, by, r["id"]))
-            r.update(status=status, ended_wall=wall, reason=note, flags=new_flags,
-                     steps_planned=planned, steps_run=ran, ended_by=by)
+                "WHERE id = ?",
+                (status, wall, mono, note, new_flags, planned, ran, by, r["id"]),
+            )
+            r.update(
+                status=status,
+                ended_wall=wall,
+                reason=note,
+                flags=new_flags,
+                steps_planned=planned,
+                steps_run=ran,
+                ended_by=by,
+            )
         self._deactivate(p.row_id, r["id"])
         return self._step(r, p.participant_id)
 
@@ -553,8 +663,9 @@ class Study:
         it (flag ``not_run``). Either way the session can go on with :meth:`next`."""
         return self._abort(participant_id, reason, (), by)
 
-    def _abort(self, participant_id: str, reason: str, more_flags: tuple[str, ...],
-               by: str | None = None) -> Step:
+    def _abort(
+        self, participant_id: str, reason: str, more_flags: tuple[str, ...], by: str | None = None
+    ) -> Step:
         p = self.participant(participant_id)
         wall, mono = self._now()
         with self.store.transaction("aborting a step") as conn:
@@ -565,8 +676,7 @@ class Study:
                 r = next((x for x in rows if x["status"] == "pending"), None)
                 extra = ("aborted", "not_run")
             if r is None:
-                raise ProtocolError(f"participant {participant_id!r}'s session is finished: "
-                                    "nothing to abort")
+                raise ProtocolError(f"participant {participant_id!r}'s session is finished: nothing to abort")
             flags = _add_flags(r["flags"], *extra, *more_flags)
             planned = ran = None
             if r["kind"] == "condition" and r["status"] == "active":
@@ -574,9 +684,18 @@ class Study:
             conn.execute(
                 "UPDATE condition_run SET status = 'aborted', flags = ?, reason = ?, "
                 "ended_wall = ?, ended_mono = ?, steps_planned = ?, steps_run = ?, ended_by = ? "
-                "WHERE id = ?", (flags, reason, wall, mono, planned, ran, by, r["id"]))
-            r.update(status="aborted", flags=flags, reason=reason, ended_wall=wall,
-                     steps_planned=planned, steps_run=ran, ended_by=by)
+                "WHERE id = ?",
+                (flags, reason, wall, mono, planned, ran, by, r["id"]),
+            )
+            r.update(
+                status="aborted",
+                flags=flags,
+                reason=reason,
+                ended_wall=wall,
+                steps_planned=planned,
+                steps_run=ran,
+                ended_by=by,
+            )
         self._deactivate(p.row_id, r["id"])
         return self._step(r, p.participant_id)
 
@@ -590,8 +709,9 @@ class Study:
             self._abort(participant_id, reason, ("withdrawn",))
             n += 1
 
-    def resume(self, participant_id: str, *, continue_condition: bool = False,
-               force: bool = False) -> Step | None:
+    def resume(
+        self, participant_id: str, *, continue_condition: bool = False, force: bool = False
+    ) -> Step | None:
         """Pick up a session whose program stopped (crash, power loss, closed browser tab).
 
         * An interrupted ``condition`` step is **restarted**: its attempt keeps its events and
@@ -618,31 +738,62 @@ class Study:
             self._check_owner(r, force, participant_id)
             if r["kind"] == "condition" and not continue_condition:
                 last = conn.execute(
-                    "SELECT t_wall, t_mono FROM events WHERE condition_run = ? "
-                    "ORDER BY id DESC LIMIT 1", (r["id"],)).fetchone()
+                    "SELECT t_wall, t_mono FROM events WHERE condition_run = ? ORDER BY id DESC LIMIT 1",
+                    (r["id"],),
+                ).fetchone()
                 end_wall, end_mono = last if last else (r["started_wall"], r["started_mono"])
                 conn.execute(
                     "UPDATE condition_run SET status = 'interrupted', flags = ?, ended_wall = ?, "
                     "ended_mono = ?, reason = ? WHERE id = ?",
-                    (_add_flags(r["flags"], "interrupted"), end_wall, end_mono,
-                     "interrupted (its process stopped); restarted", r["id"]))
+                    (
+                        _add_flags(r["flags"], "interrupted"),
+                        end_wall,
+                        end_mono,
+                        "interrupted (its process stopped); restarted",
+                        r["id"],
+                    ),
+                )
                 flags = _add_flags("", "restarted")
                 cur = conn.execute(
                     "INSERT INTO condition_run (participant, step_index, attempt, kind, "
                     "condition, position, algorithm, gating, params, status, flags, owner, "
                     "started_wall, started_mono) VALUES (?,?,?,?,?,?,?,?,?, 'active', ?,?,?,?)",
-                    (p.row_id, r["step_index"], r["attempt"] + 1, r["kind"], r["condition"],
-                     r["position"], r["algorithm"], r["gating"], r["params"], flags,
-                     self.owner, wall, mono))
-                new = dict(r, id=cur.lastrowid, attempt=r["attempt"] + 1, status="active",
-                           flags=flags, owner=self.owner, started_wall=wall, started_mono=mono,
-                           ended_wall=None, ended_mono=None, reason="")
+                    (
+                        p.row_id,
+                        r["step_index"],
+                        r["attempt"] + 1,
+                        r["kind"],
+                        r["condition"],
+                        r["position"],
+                        r["algorithm"],
+                        r["gating"],
+                        r["params"],
+                        flags,
+                        self.owner,
+                        wall,
+                        mono,
+                    ),
+                )
+                new = dict(
+                    r,
+                    id=cur.lastrowid,
+                    attempt=r["attempt"] + 1,
+                    status="active",
+                    flags=flags,
+                    owner=self.owner,
+                    started_wall=wall,
+                    started_mono=mono,
+                    ended_wall=None,
+                    ended_mono=None,
+                    reason="",
+                )
                 self.store.mark_run_closed(r["id"])
                 r = new
             else:
                 flags = _add_flags(r["flags"], "interrupted", "continued")
-                conn.execute("UPDATE condition_run SET flags = ?, owner = ? WHERE id = ?",
-                             (flags, self.owner, r["id"]))
+                conn.execute(
+                    "UPDATE condition_run SET flags = ?, owner = ? WHERE id = ?", (flags, self.owner, r["id"])
+                )
                 r.update(flags=flags, owner=self.owner)
         self._activate(p.row_id, r["id"])
         return self._step(r, p.participant_id)
@@ -651,7 +802,9 @@ class Study:
     def _condition_run(self, conn: Any, pk: int, name: str) -> dict[str, Any] | None:
         cur = conn.execute(
             "SELECT * FROM condition_run WHERE participant = ? AND kind = 'condition' AND "
-            "condition = ? ORDER BY attempt DESC LIMIT 1", (pk, name))
+            "condition = ? ORDER BY attempt DESC LIMIT 1",
+            (pk, name),
+        )
         row = cur.fetchone()
         if row is None:
             return None
@@ -663,9 +816,13 @@ class Study:
         aborted, ended early, interrupted). For the session's pairwise step: the parts it
         weights that have ratings (no ratings, nothing to weigh)."""
         if "weights_for" in params:
-            rated = {r[0] for r in conn.execute(
-                "SELECT DISTINCT condition FROM tlx WHERE participant = ? AND mode = ?",
-                (p.row_id, params["mode"]))}
+            rated = {
+                r[0]
+                for r in conn.execute(
+                    "SELECT DISTINCT condition FROM tlx WHERE participant = ? AND mode = ?",
+                    (p.row_id, params["mode"]),
+                )
+            }
             return [n for n in params["weights_for"] if n in rated]
         out = []
         for name in params.get("rates", []):
@@ -673,8 +830,10 @@ class Study:
             if r is None:
                 continue
             if r["status"] == "completed" or (
-                    self.config.tlx.ask_incomplete and r["status"] not in ("pending",)
-                    and "not_run" not in _flags(r["flags"])):
+                self.config.tlx.ask_incomplete
+                and r["status"] not in ("pending",)
+                and "not_run" not in _flags(r["flags"])
+            ):
                 out.append(name)
         return out
 
@@ -688,28 +847,44 @@ class Study:
             conn = self.store._conn
             r = self._require_active(conn, p)
             if r["kind"] != "tlx":
-                raise ProtocolError(f"the active step of {participant_id!r} is {r['kind']}, "
-                                    "not a NASA-TLX step")
+                raise ProtocolError(
+                    f"the active step of {participant_id!r} is {r['kind']}, not a NASA-TLX step"
+                )
             params = json.loads(r["params"])
             asked = self._required_ratings(conn, p, params)
             runs = {n: self._condition_run(conn, p.row_id, n) for n in asked}
         if not asked:
             return None
-        pairs = params.get("pairs") or (tlxmod.pair_order(self.config.seed, participant_id,
-                                                          "session" if "weights_for" in params
-                                                          else f"part{r['position']}")
-                                        if params.get("pairwise") else None)
+        pairs = params.get("pairs") or (
+            tlxmod.pair_order(
+                self.config.seed,
+                participant_id,
+                "session" if "weights_for" in params else f"part{r['position']}",
+            )
+            if params.get("pairwise")
+            else None
+        )
         if "weights_for" in params:
             return tlxmod.Questionnaire(params["mode"], [], pairs=pairs, weights_step=True)
         parts = []
         for name in sorted(asked, key=lambda n: runs[n]["position"] or 0):
             run = runs[name]
-            parts.append(tlxmod.Part(name, f"Part {run['position']} of {len(self.config.conditions)}",
-                                     _part_reminder(run), run["status"] == "completed"))
+            parts.append(
+                tlxmod.Part(
+                    name,
+                    f"Part {run['position']} of {len(self.config.conditions)}",
+                    _part_reminder(run),
+                    run["status"] == "completed",
+                )
+            )
         return tlxmod.Questionnaire(params["mode"], parts, pairs=pairs if params.get("pairwise") else None)
 
-    def submit_tlx(self, participant_id: str, ratings: Mapping[str, Mapping[str, int]],
-                   pairwise: Mapping[str, Mapping[Any, str]] | None = None) -> Step:
+    def submit_tlx(
+        self,
+        participant_id: str,
+        ratings: Mapping[str, Mapping[str, int]],
+        pairwise: Mapping[str, Mapping[Any, str]] | None = None,
+    ) -> Step:
         """Store the active TLX step's answers and complete it (one transaction).
 
         ``ratings``: condition name -> {scale: value}. Every part the step asks about (see
@@ -726,8 +901,9 @@ class Study:
         with self.store.transaction("storing TLX answers") as conn:
             r = self._require_active(conn, p)
             if r["kind"] != "tlx":
-                raise ProtocolError(f"the active step of {participant_id!r} is {r['kind']}, "
-                                    "not a NASA-TLX step")
+                raise ProtocolError(
+                    f"the active step of {participant_id!r} is {r['kind']}, not a NASA-TLX step"
+                )
             params = json.loads(r["params"])
             mode, rates, want_pairs = params["mode"], params["rates"], params.get("pairwise")
             if "weights_for" in params:
@@ -735,16 +911,17 @@ class Study:
                 rates = []  # nothing else to store
             unknown = [c for c in ratings if c not in rates]
             if unknown:
-                raise TLXError(f"this TLX step rates {', '.join(rates)}; not "
-                               f"{', '.join(map(str, unknown))}")
+                raise TLXError(f"this TLX step rates {', '.join(rates)}; not {', '.join(map(str, unknown))}")
             required = [] if "weights_for" in params else self._required_ratings(conn, p, params)
             missing = [c for c in required if c not in ratings]
             if missing:
                 raise TLXError(f"TLX answers missing for {', '.join(missing)}")
             not_asked = [c for c in ratings if c not in required]
             if not_asked:
-                raise TLXError(f"{', '.join(map(str, not_asked))} did not complete: this study does "
-                               "not ask about it (set [tlx] ask_incomplete = true to ask)")
+                raise TLXError(
+                    f"{', '.join(map(str, not_asked))} did not complete: this study does "
+                    "not ask about it (set [tlx] ask_incomplete = true to ask)"
+                )
             clean: dict[str, dict[str, int]] = {}
             weights: dict[str, dict[str, int] | None] = {}
             for name in rates:
@@ -765,25 +942,35 @@ class Study:
                     conn.execute(
                         "INSERT INTO tlx (participant, condition, condition_run, tlx_run, mode, "
                         "scale, value, weight, t_wall) VALUES (?,?,?,?,?,?,?,?,?)",
-                        (p.row_id, name, crun["id"] if crun else None, r["id"], mode, scale,
-                         value, w, wall))
+                        (p.row_id, name, crun["id"] if crun else None, r["id"], mode, scale, value, w, wall),
+                    )
                 if weights[name]:
                     for pair, chosen in pairwise[name].items():  # type: ignore[index]
                         a, b = sorted(tlxmod._pair_key(pair))
                         conn.execute(
                             "INSERT INTO tlx_pairwise (participant, condition, tlx_run, scale_a, "
                             "scale_b, chosen, t_wall) VALUES (?,?,?,?,?,?,?)",
-                            (p.row_id, name, r["id"], a, b, chosen, wall))
+                            (p.row_id, name, r["id"], a, b, chosen, wall),
+                        )
             conn.execute(
-                "UPDATE condition_run SET status = 'completed', ended_wall = ?, ended_mono = ? "
-                "WHERE id = ?", (wall, mono, r["id"]))
+                "UPDATE condition_run SET status = 'completed', ended_wall = ?, ended_mono = ? WHERE id = ?",
+                (wall, mono, r["id"]),
+            )
             r.update(status="completed", ended_wall=wall)
         self._deactivate(p.row_id, r["id"])
         return self._step(r, p.participant_id)
 
-    def _store_session_weights(self, conn: Any, p: Participant, r: dict[str, Any],
-                               params: dict[str, Any], ratings: Any, pairwise: Any,
-                               wall: float, mono: float) -> None:
+    def _store_session_weights(
+        self,
+        conn: Any,
+        p: Participant,
+        r: dict[str, Any],
+        params: dict[str, Any],
+        ratings: Any,
+        pairwise: Any,
+        wall: float,
+        mono: float,
+    ) -> None:
         if ratings:
             raise TLXError("the pairwise step takes no ratings (ratings = {})")
         if not self._required_ratings(conn, p, params):
@@ -795,29 +982,38 @@ class Study:
             a, b = sorted(tlxmod._pair_key(pair))
             conn.execute(
                 "INSERT INTO tlx_pairwise (participant, condition, tlx_run, scale_a, scale_b, "
-                "chosen, t_wall) VALUES (?,?,?,?,?,?,?)", (p.row_id, "", r["id"], a, b, chosen, wall))
+                "chosen, t_wall) VALUES (?,?,?,?,?,?,?)",
+                (p.row_id, "", r["id"], a, b, chosen, wall),
+            )
         for scale, w in weights.items():
-            conn.execute("UPDATE tlx SET weight = ? WHERE participant = ? AND mode = ? AND scale = ?",
-                         (w, p.row_id, params["mode"], scale))
+            conn.execute(
+                "UPDATE tlx SET weight = ? WHERE participant = ? AND mode = ? AND scale = ?",
+                (w, p.row_id, params["mode"], scale),
+            )
         conn.execute(
-            "UPDATE condition_run SET status = 'completed', ended_wall = ?, ended_mono = ? "
-            "WHERE id = ?", (wall, mono, r["id"]))
+            "UPDATE condition_run SET status = 'completed', ended_wall = ?, ended_mono = ? WHERE id = ?",
+            (wall, mono, r["id"]),
+        )
         r.update(status="completed", ended_wall=wall)
 
     def tlx_weights(self, participant_id: str) -> dict[str, dict[str, int]]:
         """condition -> the weights stored with its ratings (parts without weights left out)."""
         p = self.participant(participant_id)
         out: dict[str, dict[str, int]] = {}
-        for row in self.store.query("SELECT condition, scale, weight FROM tlx WHERE participant = ? "
-                                    "AND weight IS NOT NULL ORDER BY id", [p.row_id]):
+        for row in self.store.query(
+            "SELECT condition, scale, weight FROM tlx WHERE participant = ? "
+            "AND weight IS NOT NULL ORDER BY id",
+            [p.row_id],
+        ):
             out.setdefault(row["condition"], {})[row["scale"]] = row["weight"]
         return out
 
     def tlx_answers(self, participant_id: str) -> dict[str, dict[str, int]]:
         p = self.participant(participant_id)
         out: dict[str, dict[str, int]] = {}
-        for row in self.store.query("SELECT condition, scale, value FROM tlx WHERE participant "
-                                    "= ? ORDER BY id", [p.row_id]):
+        for row in self.store.query(
+            "SELECT condition, scale, value FROM tlx WHERE participant = ? ORDER BY id", [p.row_id]
+        ):
             out.setdefault(row["condition"], {})[row["scale"]] = row["value"]
         return out
 
@@ -833,8 +1029,11 @@ class Study:
             state = "in_progress"
         else:
             state = "finished"
-        stale = bool(current and _owner_alive(current.owner, self.owner) is False
-                     and self._active.get(p.row_id) != current.run_id)
+        stale = bool(
+            current
+            and _owner_alive(current.owner, self.owner) is False
+            and self._active.get(p.row_id) != current.run_id
+        )
         return Progress(p, state, done, len(steps), steps, current, stale)
 
     def study_progress(self) -> list[Progress]:
@@ -852,13 +1051,14 @@ class Study:
                 # Between steps in this process. If a step is active in the file, another
                 # Study object started it: recording "between steps" would misfile the event.
                 rows = self.store.query(
-                    "SELECT step_index FROM condition_run WHERE participant = ? AND "
-                    "status = 'active'", [pk])
+                    "SELECT step_index FROM condition_run WHERE participant = ? AND status = 'active'", [pk]
+                )
                 if rows:
                     raise ProtocolError(
                         f"participant {participant_id!r}'s step {rows[0]['step_index'] + 1} is "
                         "active but was not started by this program: call resume() first; "
-                        "the event was not recorded")
+                        "the event was not recorded"
+                    )
             return pk, run
 
         return RunSink(self.store, target)

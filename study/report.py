@@ -18,8 +18,8 @@ from pathlib import Path
 from typing import Any
 
 from study.export import collect_condition_rows, tlx_rows
-from study.outdir import atomic_folder
 from study.metrics import SLOW_REALTIME_FACTOR, mean_sd
+from study.outdir import atomic_folder
 from study.protocol import Study
 from study.tlx import SCALES
 
@@ -60,8 +60,7 @@ def _table(header: list[str], rows: list[list[str]]) -> list[str]:
     return out
 
 
-def _bars(ax: Any, labels: list[str], series: list[tuple[str, list[list[float]]]],
-          ylabel: str) -> None:
+def _bars(ax: Any, labels: list[str], series: list[tuple[str, list[list[float]]]], ylabel: str) -> None:
     """Grouped bars: one group per label, one bar per series; error bars = sd."""
     import numpy as np
 
@@ -92,8 +91,9 @@ def _rtf_cell(runs: list) -> str:
     return cell + (" ⚠️" if lo < SLOW_REALTIME_FACTOR else "")
 
 
-def write_report(db_path: str | Path, out_dir: str | Path, *, overwrite: bool = False,
-                 include_ended_early: bool = False) -> Path:
+def write_report(
+    db_path: str | Path, out_dir: str | Path, *, overwrite: bool = False, include_ended_early: bool = False
+) -> Path:
     """Write the report folder (absent or empty unless ``overwrite``); return its path.
 
     ``include_ended_early``: count runs that ended before their fleet steps in Table 7 and the
@@ -104,8 +104,7 @@ def write_report(db_path: str | Path, out_dir: str | Path, *, overwrite: bool = 
     import matplotlib.pyplot as plt
 
     out = Path(out_dir)
-    with Study.open(db_path) as study, \
-            atomic_folder(out, overwrite, kind="report", protect=[db_path]) as tmp:
+    with Study.open(db_path) as study, atomic_folder(out, overwrite, kind="report", protect=[db_path]) as tmp:
         cfg = study.config
         names = [c.name for c in cfg.conditions]
         algo = {c.name: c.algorithm for c in cfg.conditions}
@@ -127,8 +126,7 @@ def write_report(db_path: str | Path, out_dir: str | Path, *, overwrite: bool = 
         tlx_mode = cfg.tlx.mode
         scales = ["mental_demand", "frustration"] if tlx_mode != "full" else list(SCALES)
         score_keys_tlx = ["raw_tlx", "weighted_tlx"] if tlx_mode == "full" else []
-        tlx: dict[str, dict[str, list[float]]] = {
-            n: {s: [] for s in scales + score_keys_tlx} for n in names}
+        tlx: dict[str, dict[str, list[float]]] = {n: {s: [] for s in scales + score_keys_tlx} for n in names}
         tlx_flagged: set[tuple[str, str]] = set()
         for t in tlx_rows(study):
             if t["flagged"]:
@@ -138,101 +136,183 @@ def write_report(db_path: str | Path, out_dir: str | Path, *, overwrite: bool = 
         parts = study.study_progress()
 
         lines = [f"# Study report: {study.name}", ""]
-        lines.append(f"Generated {_dt.datetime.now().astimezone().isoformat(timespec='seconds')}"
-                     f" from `{Path(db_path).name}`.")
+        lines.append(
+            f"Generated {_dt.datetime.now().astimezone().isoformat(timespec='seconds')}"
+            f" from `{Path(db_path).name}`."
+        )
         finished = sum(p.state == "finished" for p in parts)
-        what = ("completed condition runs and runs that ended early (marked †)"
-                if include_ended_early else "completed condition runs only (not those that "
-                "ended early)")
-        lines.append(f"Participants: {len(parts)} ({finished} finished). Statistics use "
-                     f"{what}; values are mean ± sample sd over participants (n/a with fewer "
-                     "than 2).")
+        what = (
+            "completed condition runs and runs that ended early (marked †)"
+            if include_ended_early
+            else "completed condition runs only (not those that ended early)"
+        )
+        lines.append(
+            f"Participants: {len(parts)} ({finished} finished). Statistics use "
+            f"{what}; values are mean ± sample sd over participants (n/a with fewer "
+            "than 2)."
+        )
         ran = [r for r in rows if r.metrics is not None and r.status != "pending"]
-        slow = [r for r in ran if r.metrics.realtime_factor is not None
-                and r.metrics.realtime_factor < SLOW_REALTIME_FACTOR]
+        slow = [
+            r
+            for r in ran
+            if r.metrics.realtime_factor is not None and r.metrics.realtime_factor < SLOW_REALTIME_FACTOR
+        ]
         if slow:
-            lines += ["", f"⚠️ **{len(slow)} run(s) ran below {SLOW_REALTIME_FACTOR}x real time** "
-                      "(the machine was too slow for the fleet clock): their wall clock times are "
-                      "inflated. " + ", ".join(
-                          f"{r.participant_id}/{r.condition} {r.metrics.realtime_factor:.2f}x"
-                          for r in slow)]
+            lines += [
+                "",
+                f"⚠️ **{len(slow)} run(s) ran below {SLOW_REALTIME_FACTOR}x real time** "
+                "(the machine was too slow for the fleet clock): their wall clock times are "
+                "inflated. "
+                + ", ".join(
+                    f"{r.participant_id}/{r.condition} {r.metrics.realtime_factor:.2f}x" for r in slow
+                ),
+            ]
         lines += ["", "## Conditions", ""]
-        lines += _table(["Condition", "Algorithm", "Gating", "Fleet steps", "Robots",
-                         "Completed runs", "Ended early", "Real-time factor"],
-                        [[c.name, c.algorithm, c.gating, _steps_cell(
-                            c.fleet_steps, [r for r in done if r.status == "completed"], c.name),
-                          str(c.robots),
-                          str(len([r for r in done if r.condition == c.name
-                                   and r.status == "completed"])),
-                          str(len([r for r in early if r.condition == c.name]))
-                          + (" (counted)" if include_ended_early and c.name in early_in else ""),
-                          _rtf_cell([r for r in done if r.condition == c.name])]
-                         for c in cfg.conditions])
+        lines += _table(
+            [
+                "Condition",
+                "Algorithm",
+                "Gating",
+                "Fleet steps",
+                "Robots",
+                "Completed runs",
+                "Ended early",
+                "Real-time factor",
+            ],
+            [
+                [
+                    c.name,
+                    c.algorithm,
+                    c.gating,
+                    _steps_cell(c.fleet_steps, [r for r in done if r.status == "completed"], c.name),
+                    str(c.robots),
+                    str(len([r for r in done if r.condition == c.name and r.status == "completed"])),
+                    str(len([r for r in early if r.condition == c.name]))
+                    + (" (counted)" if include_ended_early and c.name in early_in else ""),
+                    _rtf_cell([r for r in done if r.condition == c.name]),
+                ]
+                for c in cfg.conditions
+            ],
+        )
         lines += ["", "## Wall clock time (appendix Table 7)", ""]
-        lines += _table(["Algorithm", "Human Wall Clock Time (s)", "Total Wall Clock Time (s)"],
-                        [[f"{n} ({algo[n]}){mark[n]}", fmt_mean_sd(vals[n]["human_teleop_s"]),
-                          fmt_mean_sd(vals[n]["total_s"])] for n in names])
+        lines += _table(
+            ["Algorithm", "Human Wall Clock Time (s)", "Total Wall Clock Time (s)"],
+            [
+                [
+                    f"{n} ({algo[n]}){mark[n]}",
+                    fmt_mean_sd(vals[n]["human_teleop_s"]),
+                    fmt_mean_sd(vals[n]["total_s"]),
+                ]
+                for n in names
+            ],
+        )
         if early_in:
-            lines += ["", "† includes runs that ended before their fleet steps (see \"Ended "
-                      "early\")."]
+            lines += ["", '† includes runs that ended before their fleet steps (see "Ended early").']
         lines += ["", "![Wall clock time](wallclock.png)", "", "## Task scores", ""]
-        score_keys = ["robot_successes", "pairs_found", "interventions", "help_requests",
-                      "context_switches", "human_actions", "robot_actions", "queue_wait_mean_s"]
+        score_keys = [
+            "robot_successes",
+            "pairs_found",
+            "interventions",
+            "help_requests",
+            "context_switches",
+            "human_actions",
+            "robot_actions",
+            "queue_wait_mean_s",
+        ]
         label = dict(METRICS)
-        lines += _table(["Condition"] + [label[k] for k in score_keys],
-                        [[n] + [fmt_mean_sd(vals[n][k]) for k in score_keys] for n in names])
+        lines += _table(
+            ["Condition"] + [label[k] for k in score_keys],
+            [[n] + [fmt_mean_sd(vals[n][k]) for k in score_keys] for n in names],
+        )
         lines += ["", "![Scores](scores.png)", "", "![Interventions](interventions.png)", ""]
         rng = "1 (very low) - 5 (very high)" if tlx_mode != "full" else "0-100"
         lines += [f"## NASA-TLX ({tlx_mode}; {rng})", ""]
         if tlx_mode == "full":
-            lines.append("Performance is stored raw: 0 = perfect, 100 = failure (the standard's "
-                         "reversed anchors).")
+            lines.append(
+                "Performance is stored raw: 0 = perfect, 100 = failure (the standard's reversed anchors)."
+            )
             lines.append("")
-        lines += _table(["Condition"] + [SCALES[s].label for s in scales],
-                        [[n] + [fmt_mean_sd(tlx[n][s]) for s in scales] for n in names])
+        lines += _table(
+            ["Condition"] + [SCALES[s].label for s in scales],
+            [[n] + [fmt_mean_sd(tlx[n][s]) for s in scales] for n in names],
+        )
         if tlx_mode == "full":
             weighted = cfg.tlx.pairwise_weights
-            lines += ["", "Workload scores beside the paper's two-scale form (mental demand and "
-                      "frustration): raw TLX = the mean of the six scales; weighted TLX = "
-                      "sum(weight x rating) / 15, weights = times each scale was chosen in the "
-                      "15 pairwise comparisons"
-                      + (f" (asked {'once per session' if cfg.tlx.pairwise_when == 'session' else 'after each part'})."
-                         if weighted else " (not asked in this study: n/a)."), ""]
-            lines += _table(["Condition", "Mental demand", "Frustration", "Raw TLX", "Weighted TLX"],
-                            [[n] + [fmt_mean_sd(tlx[n][k]) for k in
-                                    ("mental_demand", "frustration", "raw_tlx", "weighted_tlx")]
-                             for n in names])
+            lines += [
+                "",
+                "Workload scores beside the paper's two-scale form (mental demand and "
+                "frustration): raw TLX = the mean of the six scales; weighted TLX = "
+                "sum(weight x rating) / 15, weights = times each scale was chosen in the "
+                "15 pairwise comparisons"
+                + (
+                    f" (asked {'once per session' if cfg.tlx.pairwise_when == 'session' else 'after each part'})."
+                    if weighted
+                    else " (not asked in this study: n/a)."
+                ),
+                "",
+            ]
+            lines += _table(
+                ["Condition", "Mental demand", "Frustration", "Raw TLX", "Weighted TLX"],
+                [
+                    [n]
+                    + [
+                        fmt_mean_sd(tlx[n][k])
+                        for k in ("mental_demand", "frustration", "raw_tlx", "weighted_tlx")
+                    ]
+                    for n in names
+                ],
+            )
         if tlx_flagged:
-            lines += ["", f"{len(tlx_flagged)} questionnaire(s) about parts that did not complete "
-                      "(flagged in tlx.csv) are not in these statistics."]
+            lines += [
+                "",
+                f"{len(tlx_flagged)} questionnaire(s) about parts that did not complete "
+                "(flagged in tlx.csv) are not in these statistics.",
+            ]
         lines += ["", "![NASA-TLX](tlx.png)", ""]
         if early:
             lines += ["## Ended early", ""]
-            lines.append("Condition runs stopped before their planned fleet steps. "
-                         + ("They are counted in the statistics above (marked †)."
-                            if include_ended_early else
-                            "They are not in Table 7, the figures or the statistics (write the "
-                            "report with --include-ended-early to count them)."))
+            lines.append(
+                "Condition runs stopped before their planned fleet steps. "
+                + (
+                    "They are counted in the statistics above (marked †)."
+                    if include_ended_early
+                    else "They are not in Table 7, the figures or the statistics (write the "
+                    "report with --include-ended-early to count them)."
+                )
+            )
             lines.append("")
-            lines += _table(["Participant", "Condition", "Fleet steps run", "Ended by",
-                             "Reason", "Real-time factor"],
-                            [[r.participant_id, r.condition,
-                              f"{r.steps_run if r.steps_run is not None else '?'} of "
-                              f"{r.steps_planned if r.steps_planned is not None else '?'}",
-                              r.ended_by or "-", r.end_reason or "-",
-                              _rtf_cell([r]) if r.metrics is not None else "n/a"]
-                             for r in early])
+            lines += _table(
+                ["Participant", "Condition", "Fleet steps run", "Ended by", "Reason", "Real-time factor"],
+                [
+                    [
+                        r.participant_id,
+                        r.condition,
+                        f"{r.steps_run if r.steps_run is not None else '?'} of "
+                        f"{r.steps_planned if r.steps_planned is not None else '?'}",
+                        r.ended_by or "-",
+                        r.end_reason or "-",
+                        _rtf_cell([r]) if r.metrics is not None else "n/a",
+                    ]
+                    for r in early
+                ],
+            )
             lines.append("")
         if excluded:
             lines += ["## Excluded runs", ""]
-            lines += _table(["Participant", "Condition", "Status", "Flags", "Attempts"],
-                            [[r.participant_id, r.condition, r.status, r.flags or "-",
-                              str(r.attempts)] for r in excluded])
+            lines += _table(
+                ["Participant", "Condition", "Status", "Flags", "Attempts"],
+                [
+                    [r.participant_id, r.condition, r.status, r.flags or "-", str(r.attempts)]
+                    for r in excluded
+                ],
+            )
             lines.append("")
         restarted = [r for r in done if r.attempts > 1]
         if restarted:
-            lines.append(f"{len(restarted)} completed run(s) were restarts of an interrupted "
-                         "attempt; only the final attempt is counted.")
+            lines.append(
+                f"{len(restarted)} completed run(s) were restarts of an interrupted "
+                "attempt; only the final attempt is counted."
+            )
             lines.append("")
         lines.append("Column definitions: docs/DATA.md.")
         (tmp / "report.md").write_text("\n".join(lines) + "\n", encoding="utf-8")
@@ -243,12 +323,28 @@ def write_report(db_path: str | Path, out_dir: str | Path, *, overwrite: bool = 
             for n in names:
                 for k, _ in METRICS:
                     m, sd = mean_sd(vals[n][k])
-                    w.writerow([n, algo[n], k, len(vals[n][k]), "" if m is None else repr(m),
-                                "" if sd is None else repr(sd)])
+                    w.writerow(
+                        [
+                            n,
+                            algo[n],
+                            k,
+                            len(vals[n][k]),
+                            "" if m is None else repr(m),
+                            "" if sd is None else repr(sd),
+                        ]
+                    )
                 for s in scales + score_keys_tlx:
                     m, sd = mean_sd(tlx[n][s])
-                    w.writerow([n, algo[n], f"tlx_{s}", len(tlx[n][s]),
-                                "" if m is None else repr(m), "" if sd is None else repr(sd)])
+                    w.writerow(
+                        [
+                            n,
+                            algo[n],
+                            f"tlx_{s}",
+                            len(tlx[n][s]),
+                            "" if m is None else repr(m),
+                            "" if sd is None else repr(sd),
+                        ]
+                    )
 
         def save(fig: Any, name: str) -> None:
             fig.tight_layout()
@@ -256,32 +352,35 @@ def write_report(db_path: str | Path, out_dir: str | Path, *, overwrite: bool = 
             plt.close(fig)
 
         fig, ax = plt.subplots(figsize=(7, 4))
-        _bars(ax, names, [("Human", [vals[n]["human_teleop_s"] for n in names]),
-                          ("Total", [vals[n]["total_s"] for n in names])], "Wall clock time (s)")
+        _bars(
+            ax,
+            names,
+            [
+                ("Human", [vals[n]["human_teleop_s"] for n in names]),
+                ("Total", [vals[n]["total_s"] for n in names]),
+            ],
+            "Wall clock time (s)",
+        )
         ax.set_title("Wall clock time per condition (mean ± sd)")
         save(fig, "wallclock.png")
 
         fig, ax = plt.subplots(figsize=(7, 4))
-        _bars(ax, names, [(SCALES[s].label, [tlx[n][s] for n in names]) for s in scales],
-              "Rating")
+        _bars(ax, names, [(SCALES[s].label, [tlx[n][s] for n in names]) for s in scales], "Rating")
         if tlx_mode != "full":
             ax.set_ylim(0, 5.5)
         ax.set_title("NASA-TLX (mean ± sd)")
         save(fig, "tlx.png")
 
         fig, axes = plt.subplots(1, 2, figsize=(10, 4))
-        _bars(axes[0], names, [("", [vals[n]["robot_successes"] for n in names])],
-              "Robot successes")
+        _bars(axes[0], names, [("", [vals[n]["robot_successes"] for n in names])], "Robot successes")
         _bars(axes[1], names, [("", [vals[n]["pairs_found"] for n in names])], "Pairs found")
         axes[0].set_title("Robot task successes")
         axes[1].set_title("Concentration pairs found")
         save(fig, "scores.png")
 
         fig, axes = plt.subplots(1, 2, figsize=(10, 4))
-        _bars(axes[0], names, [("", [vals[n]["interventions"] for n in names])],
-              "Interventions")
-        _bars(axes[1], names, [("", [vals[n]["context_switches"] for n in names])],
-              "Context switches")
+        _bars(axes[0], names, [("", [vals[n]["interventions"] for n in names])], "Interventions")
+        _bars(axes[1], names, [("", [vals[n]["context_switches"] for n in names])], "Context switches")
         axes[0].set_title("Interventions")
         axes[1].set_title("Context switches")
         save(fig, "interventions.png")

@@ -202,10 +202,11 @@ def apply_migrations(conn: sqlite3.Connection, target: int = SCHEMA_VERSION) -> 
                 bad = conn.execute("PRAGMA foreign_key_check").fetchall()
                 if bad:
                     raise sqlite3.IntegrityError(
-                        f"migration {version} would break {len(bad)} foreign key(s): {bad[:3]}")
+                        f"migration {version} would break {len(bad)} foreign key(s): {bad[:3]}"
+                    )
                 conn.execute(
-                    "INSERT INTO schema_version (version, description, applied_wall) "
-                    "VALUES (?,?,?)", (version, description, time.time()),
+                    "INSERT INTO schema_version (version, description, applied_wall) VALUES (?,?,?)",
+                    (version, description, time.time()),
                 )
                 conn.execute("COMMIT")
             except BaseException:
@@ -223,12 +224,15 @@ def _describe(e: sqlite3.Error, path: Path, what: str) -> StoreError:
     msg = str(e)
     low = msg.lower()
     if name.startswith(("SQLITE_BUSY", "SQLITE_LOCKED")) or "locked" in low or "busy" in low:
-        text = (f"{path}: the study database is locked by another program (another "
-                f"thrifty-study on the same file?); {what} was not done")
+        text = (
+            f"{path}: the study database is locked by another program (another "
+            f"thrifty-study on the same file?); {what} was not done"
+        )
     elif name.startswith("SQLITE_FULL") or "disk is full" in low or "disk full" in low:
         text = f"{path}: the disk is full; {what} was not done (free space, then resume)"
-    elif name.startswith(("SQLITE_NOTADB", "SQLITE_CORRUPT")) or "not a database" in low \
-            or "malformed" in low:
+    elif (
+        name.startswith(("SQLITE_NOTADB", "SQLITE_CORRUPT")) or "not a database" in low or "malformed" in low
+    ):
         text = f"{path}: the study database is corrupt or not a SQLite file ({msg})"
     elif name.startswith("SQLITE_READONLY") or "readonly" in low:
         text = f"{path}: the study database is read-only; {what} was not done"
@@ -329,12 +333,17 @@ class StudyStore:
     def _connect(path: Path, readonly: bool, busy_timeout_s: float) -> sqlite3.Connection:
         try:
             if readonly:
-                conn = sqlite3.connect(path.resolve().as_uri() + "?mode=ro", uri=True,
-                                       timeout=busy_timeout_s, isolation_level=None,
-                                       check_same_thread=False)
+                conn = sqlite3.connect(
+                    path.resolve().as_uri() + "?mode=ro",
+                    uri=True,
+                    timeout=busy_timeout_s,
+                    isolation_level=None,
+                    check_same_thread=False,
+                )
             else:
-                conn = sqlite3.connect(str(path), timeout=busy_timeout_s,
-                                       isolation_level=None, check_same_thread=False)
+                conn = sqlite3.connect(
+                    str(path), timeout=busy_timeout_s, isolation_level=None, check_same_thread=False
+                )
         except sqlite3.Error as e:
             raise _describe(e, path, "opening") from None
         try:
@@ -351,8 +360,15 @@ class StudyStore:
         return conn
 
     @classmethod
-    def create(cls, path: str | Path, *, name: str, config_json: str, config_source: str,
-               busy_timeout_s: float = DEFAULT_BUSY_TIMEOUT_S) -> "StudyStore":
+    def create(
+        cls,
+        path: str | Path,
+        *,
+        name: str,
+        config_json: str,
+        config_source: str,
+        busy_timeout_s: float = DEFAULT_BUSY_TIMEOUT_S,
+    ) -> StudyStore:
         """A new study file at ``path`` (which must not exist)."""
         path = Path(path)
         if path.exists():
@@ -382,8 +398,7 @@ class StudyStore:
             os.link(tmp, path)  # fails if ``path`` appeared meanwhile (no overwrite)
         except FileExistsError:
             tmp.unlink(missing_ok=True)
-            raise StoreError(f"{path}: a file already exists there; choose a new study file") \
-                from None
+            raise StoreError(f"{path}: a file already exists there; choose a new study file") from None
         except OSError:
             os.replace(tmp, path)
         tmp.unlink(missing_ok=True)
@@ -391,8 +406,14 @@ class StudyStore:
         return cls.open(path, busy_timeout_s=busy_timeout_s)
 
     @classmethod
-    def open(cls, path: str | Path, *, readonly: bool = False, check: bool = True,
-             busy_timeout_s: float = DEFAULT_BUSY_TIMEOUT_S) -> "StudyStore":
+    def open(
+        cls,
+        path: str | Path,
+        *,
+        readonly: bool = False,
+        check: bool = True,
+        busy_timeout_s: float = DEFAULT_BUSY_TIMEOUT_S,
+    ) -> StudyStore:
         """Open an existing study file, migrating an older schema (read-write only)."""
         path = Path(path)
         if not path.is_file():
@@ -403,20 +424,21 @@ class StudyStore:
                 res = conn.execute("PRAGMA quick_check").fetchone()[0]
                 if res != "ok":
                     raise StoreError(f"{path}: the study database is corrupt ({res})")
-            tables = {r[0] for r in conn.execute(
-                "SELECT name FROM sqlite_master WHERE type = 'table'")}
+            tables = {r[0] for r in conn.execute("SELECT name FROM sqlite_master WHERE type = 'table'")}
             if "schema_version" not in tables or "study" not in tables:
-                raise StoreError(f"{path}: not a thrifty-study database (no schema_version or "
-                                 "study table)")
+                raise StoreError(f"{path}: not a thrifty-study database (no schema_version or study table)")
             version = conn.execute("SELECT MAX(version) FROM schema_version").fetchone()[0] or 0
             if version > SCHEMA_VERSION:
                 raise StoreError(
                     f"{path}: written by a newer thrifty-study (schema version {version}; this "
-                    f"version reads up to {SCHEMA_VERSION}); upgrade thrifty-study to open it")
+                    f"version reads up to {SCHEMA_VERSION}); upgrade thrifty-study to open it"
+                )
             if version < SCHEMA_VERSION:
                 if readonly:
-                    raise StoreError(f"{path}: schema version {version} is older than "
-                                     f"{SCHEMA_VERSION}; open it read-write once to migrate")
+                    raise StoreError(
+                        f"{path}: schema version {version} is older than "
+                        f"{SCHEMA_VERSION}; open it read-write once to migrate"
+                    )
                 backup = path.with_name(f"{path.name}.schema-v{version}.bak")
                 if not backup.exists():
                     dst = sqlite3.connect(str(backup))
@@ -440,7 +462,7 @@ class StudyStore:
             except sqlite3.Error:
                 pass
 
-    def __enter__(self) -> "StudyStore":
+    def __enter__(self) -> StudyStore:
         return self
 
     def __exit__(self, *exc: Any) -> None:
@@ -465,9 +487,7 @@ class StudyStore:
                 _rollback(self._conn)
                 raise
 
-    def query(
-        self, sql: str, params: Sequence[Any] = (), what: str = "reading"
-    ) -> list[dict[str, Any]]:
+    def query(self, sql: str, params: Sequence[Any] = (), what: str = "reading") -> list[dict[str, Any]]:
         with self._lock:
             try:
                 cur = self._conn.execute(sql, params)
@@ -508,8 +528,14 @@ class StudyStore:
         """Record ``event`` into the current run; returns once it is committed to disk."""
         self.record(event)
 
-    def record(self, event: Event, *, participant: int | None = None,
-               run: int | None = None, use_current: bool = True) -> int:
+    def record(
+        self,
+        event: Event,
+        *,
+        participant: int | None = None,
+        run: int | None = None,
+        use_current: bool = True,
+    ) -> int:
         """Insert one event (one fsynced transaction) and return its id."""
         if self.readonly:
             raise StoreError(f"{self.path}: opened read-only; event {event.type!r} not recorded")
@@ -530,8 +556,9 @@ class StudyStore:
             if use_current and run is None:
                 participant, run = self._current
             if run is not None and run in self._closed_runs:
-                raise StoreError(f"event {event.type!r} arrived after its step (run {run}) "
-                                 "ended; not recorded")
+                raise StoreError(
+                    f"event {event.type!r} arrived after its step (run {run}) ended; not recorded"
+                )
             try:
                 cur = self._conn.execute(
                     "INSERT INTO events (participant, condition_run, type, robot, fleet_step, "
@@ -544,8 +571,14 @@ class StudyStore:
             return self.last_event_id
 
     # -- reading events ---------------------------------------------------------------------
-    def iter_events(self, run: int | None = None, *, types: Sequence[str] | None = None,
-                    arrays: bool = False, batch: int = 2000) -> Iterator[StoredEvent]:
+    def iter_events(
+        self,
+        run: int | None = None,
+        *,
+        types: Sequence[str] | None = None,
+        arrays: bool = False,
+        batch: int = 2000,
+    ) -> Iterator[StoredEvent]:
         """Events in id order (all, or one run's), optionally only some types."""
         cols = "id, participant, condition_run, type, robot, fleet_step, t_mono, t_wall, data"
         if arrays:
@@ -560,16 +593,27 @@ class StudyStore:
         last = 0
         while True:
             clause = " AND ".join(["id > ?"] + where)
-            rows = self.query(f"SELECT {cols} FROM events WHERE {clause} ORDER BY id LIMIT ?",
-                              [last, *params, batch])
+            rows = self.query(
+                f"SELECT {cols} FROM events WHERE {clause} ORDER BY id LIMIT ?", [last, *params, batch]
+            )
             for r in rows:
                 try:
                     data = json.loads(r["data"])
                     arr = decode_arrays(r["arrays"]) if arrays else None
                 except (ValueError, OSError) as e:
                     raise StoreError(f"{self.path}: event {r['id']} is unreadable ({e})") from None
-                yield StoredEvent(r["id"], r["participant"], r["condition_run"], r["type"],
-                                  r["robot"], r["fleet_step"], r["t_mono"], r["t_wall"], data, arr)
+                yield StoredEvent(
+                    r["id"],
+                    r["participant"],
+                    r["condition_run"],
+                    r["type"],
+                    r["robot"],
+                    r["fleet_step"],
+                    r["t_mono"],
+                    r["t_wall"],
+                    data,
+                    arr,
+                )
             if len(rows) < batch:
                 return
             last = rows[-1]["id"]
@@ -577,8 +621,7 @@ class StudyStore:
     def event_count(self, run: int | None = None) -> int:
         if run is None:
             return int(self.query("SELECT COUNT(*) AS n FROM events")[0]["n"])
-        return int(self.query("SELECT COUNT(*) AS n FROM events WHERE condition_run = ?",
-                              [run])[0]["n"])
+        return int(self.query("SELECT COUNT(*) AS n FROM events WHERE condition_run = ?", [run])[0]["n"])
 
 
 class RunSink:

@@ -45,21 +45,42 @@ class Scale:
 
 
 FULL_SCALES: tuple[Scale, ...] = (
-    Scale("mental_demand", "Mental demand", "How mentally demanding was the task?",
-          "Very low", "Very high"),
-    Scale("physical_demand", "Physical demand", "How physically demanding was the task?",
-          "Very low", "Very high"),
-    Scale("temporal_demand", "Temporal demand", "How hurried or rushed was the pace of the task?",
-          "Very low", "Very high"),
-    Scale("performance", "Performance",
-          "How successful were you in accomplishing what you were asked to do?",
-          "Perfect", "Failure"),  # reversed anchors, as in the standard
-    Scale("effort", "Effort",
-          "How hard did you have to work to accomplish your level of performance?",
-          "Very low", "Very high"),
-    Scale("frustration", "Frustration",
-          "How insecure, discouraged, irritated, stressed, and annoyed were you?",
-          "Very low", "Very high"),
+    Scale("mental_demand", "Mental demand", "How mentally demanding was the task?", "Very low", "Very high"),
+    Scale(
+        "physical_demand",
+        "Physical demand",
+        "How physically demanding was the task?",
+        "Very low",
+        "Very high",
+    ),
+    Scale(
+        "temporal_demand",
+        "Temporal demand",
+        "How hurried or rushed was the pace of the task?",
+        "Very low",
+        "Very high",
+    ),
+    Scale(
+        "performance",
+        "Performance",
+        "How successful were you in accomplishing what you were asked to do?",
+        "Perfect",
+        "Failure",
+    ),  # reversed anchors, as in the standard
+    Scale(
+        "effort",
+        "Effort",
+        "How hard did you have to work to accomplish your level of performance?",
+        "Very low",
+        "Very high",
+    ),
+    Scale(
+        "frustration",
+        "Frustration",
+        "How insecure, discouraged, irritated, stressed, and annoyed were you?",
+        "Very low",
+        "Very high",
+    ),
 )
 SCALES: dict[str, Scale] = {s.key: s for s in FULL_SCALES}
 PAPER_SCALES: tuple[str, ...] = ("mental_demand", "frustration")
@@ -97,8 +118,10 @@ def validate_ratings(mode: str, ratings: Mapping[str, Any], where: str = "") -> 
     rng = range_for(mode)
     extra = sorted(set(ratings) - set(keys))
     if extra:
-        raise TLXError(f"{prefix}unknown TLX scale(s) {', '.join(map(str, extra))} for mode "
-                       f"{mode!r} (expected {', '.join(keys)})")
+        raise TLXError(
+            f"{prefix}unknown TLX scale(s) {', '.join(map(str, extra))} for mode "
+            f"{mode!r} (expected {', '.join(keys)})"
+        )
     out: dict[str, int] = {}
     for k in keys:
         if k not in ratings:
@@ -110,8 +133,11 @@ def validate_ratings(mode: str, ratings: Mapping[str, Any], where: str = "") -> 
             else:
                 raise TLXError(f"{prefix}TLX {k} must be an integer, got {v!r}")
         if not rng.low <= v <= rng.high or (v - rng.low) % rng.step:
-            what = (f"an integer {rng.low}-{rng.high}" if rng.step == 1
-                    else f"{rng.low}-{rng.high} in steps of {rng.step}")
+            what = (
+                f"an integer {rng.low}-{rng.high}"
+                if rng.step == 1
+                else f"{rng.low}-{rng.high} in steps of {rng.step}"
+            )
             raise TLXError(f"{prefix}TLX {k} must be {what}, got {v}")
         out[k] = v
     return out
@@ -158,8 +184,7 @@ def weights_from_pairwise(choices: Mapping[Any, str]) -> dict[str, int]:
 def validate_weights(weights: Mapping[str, Any]) -> dict[str, int]:
     """Weights given directly: the six subscales, integers 0-5, summing to 15."""
     if set(weights) != set(FULL_SCALE_KEYS):
-        raise TLXError("TLX weights must give exactly the six subscales "
-                       f"{', '.join(FULL_SCALE_KEYS)}")
+        raise TLXError(f"TLX weights must give exactly the six subscales {', '.join(FULL_SCALE_KEYS)}")
     out = {}
     for k in FULL_SCALE_KEYS:
         v = weights[k]
@@ -201,8 +226,10 @@ def pair_order(seed: int, participant_id: str, salt: str = "") -> list[tuple[str
 def scores(ratings: Mapping[str, int], weights: Mapping[str, int] | None) -> dict[str, float | None]:
     """``raw_tlx`` (mean of the six) and ``weighted_tlx`` (``sum(w * r) / 15``; None without
     weights) of one part's full-mode ratings."""
-    return {"raw_tlx": raw_tlx(ratings),
-            "weighted_tlx": None if weights is None else weighted_workload(ratings, weights)}
+    return {
+        "raw_tlx": raw_tlx(ratings),
+        "weighted_tlx": None if weights is None else weighted_workload(ratings, weights),
+    }
 
 
 @dataclass(frozen=True)
@@ -222,8 +249,14 @@ class Questionnaire:
     refuses (naming what is missing) while anything is unanswered. Pure: no I/O, no threads
     (the caller locks)."""
 
-    def __init__(self, mode: str, parts: list[Part], *, pairs: list[tuple[str, str]] | None = None,
-                 weights_step: bool = False) -> None:
+    def __init__(
+        self,
+        mode: str,
+        parts: list[Part],
+        *,
+        pairs: list[tuple[str, str]] | None = None,
+        weights_step: bool = False,
+    ) -> None:
         self.mode = mode
         self.scales = scales_for(mode) if parts else ()
         self.range = range_for(mode)

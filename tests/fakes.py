@@ -12,8 +12,15 @@ class FakeTask:
     """A point on a line: x += 0.1 * action[0]; success when x >= 1. Obs = (x, t, gripper)."""
 
     def __init__(self, horizon: int = 20, start: float = 0.0) -> None:
-        self.spec = TaskSpec(name="fake", obs_dim=3, action_dim=5, horizon=horizon, settle_steps=0,
-                             control_freq=20.0, obs_layout=(("x", 1), ("t", 1), ("g", 1)))
+        self.spec = TaskSpec(
+            name="fake",
+            obs_dim=3,
+            action_dim=5,
+            horizon=horizon,
+            settle_steps=0,
+            control_freq=20.0,
+            obs_layout=(("x", 1), ("t", 1), ("g", 1)),
+        )
         self.start = start
         self.x = start
         self._t = 0
@@ -36,7 +43,12 @@ class FakeTask:
         self._t += 1
         self.steps += 1
         success = self.x >= 1.0 - 1e-9
-        return self._obs(), success, success or self._t >= self.spec.horizon, {"t": self._t, "executed_action": a}
+        return (
+            self._obs(),
+            success,
+            success or self._t >= self.spec.horizon,
+            {"t": self._t, "executed_action": a},
+        )
 
     def get_state(self):
         return np.array([self.x, float(self._t), self.g])

@@ -14,7 +14,6 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-
 from waiting import free_port, wait_for  # noqa: E402
 
 from app.ui import MODE_COLOR
@@ -22,8 +21,15 @@ from app.ui import MODE_COLOR
 pytestmark = pytest.mark.browser
 
 CHROMIUM = shutil.which("chromium")
-ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-background-networking",
-        "--disable-component-update", "--disable-sync", "--no-first-run"]
+ARGS = [
+    "--headless",
+    "--no-sandbox",
+    "--disable-gpu",
+    "--disable-background-networking",
+    "--disable-component-update",
+    "--disable-sync",
+    "--no-first-run",
+]
 ALWAYS_ASK_CEDE = {"delta_h": -1.0, "beta_h": 2.0, "delta_r": 1e9, "beta_r": 2.0}
 
 
@@ -37,23 +43,26 @@ def shot(page, name: str) -> None:
         page.screenshot(path=str(Path(folder) / f"{name}.png"))
 
 
-
-
 @pytest.fixture(scope="module")
 def app(tmp_path_factory):
     if CHROMIUM is None:
         pytest.skip("Debian chromium is not installed (apt-get install -y chromium)")
-    from app.prepare import PrepareConfig
-    from app.server import ServeConfig, ThriftyApp
-
     import os
     import tempfile
+
+    from app.prepare import PrepareConfig
+    from app.server import ServeConfig, ThriftyApp
 
     # prepared policies are cached by their settings: reruns start in seconds
     cache = Path(os.environ.get("THRIFTY_TEST_CACHE", Path(tempfile.gettempdir()) / "thrifty-test-cache"))
     cfg = ServeConfig(
-        demo=True, port=free_port(), experimenter_port=free_port(), bridge_port=free_port(),
-        cache=cache, speed=2.0, blackout=True,
+        demo=True,
+        port=free_port(),
+        experimenter_port=free_port(),
+        bridge_port=free_port(),
+        cache=cache,
+        speed=2.0,
+        blackout=True,
         prepare=PrepareConfig(demos=2, q_rollouts=1, policy_steps=60, q_steps=60, workers=1),
         threshold_overrides={"thrifty": ALWAYS_ASK_CEDE},
     )
@@ -73,8 +82,15 @@ def page(app):
         pg = browser.new_page(viewport={"width": 1280, "height": 760})
         pg.goto(f"http://127.0.0.1:{app.cfg.port}")
         pg.wait_for_selector("[data-testid=teleop-banner]", timeout=60_000)
-        wait_for(lambda: app.participant is not None and app.bridge.page(app.participant)
-                 and app.bridge.page(app.participant).connected, 30, "the bridge to connect")
+        wait_for(
+            lambda: (
+                app.participant is not None
+                and app.bridge.page(app.participant)
+                and app.bridge.page(app.participant).connected
+            ),
+            30,
+            "the bridge to connect",
+        )
         yield pg
         browser.close()
 
@@ -85,14 +101,19 @@ def events(app, *types):
 
 def test_page_shows_the_robots_and_the_teleop_view(app, page):
     # robot-gated with a forced "always ask": robot 1 is served, the others wait
-    wait_for(lambda: page.get_attribute("[data-testid=teleop-banner]", "data-state") == "help", 30, "a request")
+    wait_for(
+        lambda: page.get_attribute("[data-testid=teleop-banner]", "data-state") == "help", 30, "a request"
+    )
     banner = page.inner_text("[data-testid=teleop-banner]")
     assert "needs your help" in banner
     served = app.controller.activity.condition.snapshot().serving
     assert f"Robot {served + 1} needs your help" in banner
     # the teleop view shows the served robot, and only it, with its status label and colour
-    wait_for(lambda: [r.root_frame.visible for r in app.scene.robots] == [i == served for i in range(3)], 10,
-             "the teleop view of the served robot")
+    wait_for(
+        lambda: [r.root_frame.visible for r in app.scene.robots] == [i == served for i in range(3)],
+        10,
+        "the teleop view of the served robot",
+    )
     rs = app.scene.robots[served]
     assert rs.label.text.startswith(f"Robot {served + 1} · human control")
     assert tuple(rs.status_plate.color) == MODE_COLOR["human"]
@@ -115,8 +136,13 @@ def test_a_request_chimes_and_keys_move_the_robot_until_it_cedes(app, page):
     chimes_before = app.bridge.page(app.participant).chimes_played
     n_human = len(events(app, "human_action"))
     # armed, and the page confirmed it shows the served robot (keys count after its lockout)
-    wait_for(lambda: page.evaluate("document.body.dataset.thriftyArmed + document.body.dataset.thriftyKeys")
-             == "11", 10, "the page to arm")
+    wait_for(
+        lambda: (
+            page.evaluate("document.body.dataset.thriftyArmed + document.body.dataset.thriftyKeys") == "11"
+        ),
+        10,
+        "the page to arm",
+    )
     page.keyboard.press("s")  # +x: toward the viewer
     wait_for(lambda: len(events(app, "human_action")) > n_human, 15, "the key to execute")
     ev = events(app, "human_action")[-1]
@@ -159,7 +185,9 @@ def test_the_idle_teleop_view_is_black_and_says_so(app, page):
             break
         page.keyboard.press("s")  # serve the queue down (each cedes after a step)
         time.sleep(0.5)
-    wait_for(lambda: page.get_attribute("[data-testid=teleop-banner]", "data-state") == "idle", 30, "idle banner")
+    wait_for(
+        lambda: page.get_attribute("[data-testid=teleop-banner]", "data-state") == "idle", 30, "idle banner"
+    )
     assert "No robot currently needs help" in page.inner_text("[data-testid=teleop-banner]")
     assert app._black is True
     assert not any(r.root_frame.visible for r in app.scene.robots)
@@ -169,18 +197,34 @@ def test_the_idle_teleop_view_is_black_and_says_so(app, page):
 def test_human_gated_take_over_and_hand_back(app, page):
     page.get_by_role("combobox", name="Algorithm", exact=True).click()
     page.get_by_role("option", name="HG-DAgger (human-gated)").click()
-    wait_for(lambda: app.controller.algorithm == "hgdagger" and app.controller.activity.condition is not None
-             and app.controller.activity.condition.fleet.human_gated, 60, "the switch to HG-DAgger")
+    wait_for(
+        lambda: (
+            app.controller.algorithm == "hgdagger"
+            and app.controller.activity.condition is not None
+            and app.controller.activity.condition.fleet.human_gated
+        ),
+        60,
+        "the switch to HG-DAgger",
+    )
     cond = app.controller.activity.condition
-    wait_for(lambda: page.get_attribute("[data-testid=teleop-banner]", "data-state") == "watching", 20, "HG view")
+    wait_for(
+        lambda: page.get_attribute("[data-testid=teleop-banner]", "data-state") == "watching", 20, "HG view"
+    )
     wait_for(lambda: all(r.mode.value == "autonomous" for r in cond.fleet.robots), 30, "robots running")
     page.keyboard.press("2")
     wait_for(lambda: cond.snapshot().serving == 1, 15, "take-over of robot 2")
     take = [e for e in cond.emitter.sink.events if e.type == "takeover"]
     assert take and take[-1].robot == 1 and take[-1].data["source"] == "key"
     steps_before = cond.fleet.robots[1].t
-    wait_for(lambda: app.bridge.is_armed(app.participant) and page.evaluate(
-        "document.body.dataset.thriftyArmed + document.body.dataset.thriftyKeys") == "11", 10, "the page to arm")
+    wait_for(
+        lambda: (
+            app.bridge.is_armed(app.participant)
+            and page.evaluate("document.body.dataset.thriftyArmed + document.body.dataset.thriftyKeys")
+            == "11"
+        ),
+        10,
+        "the page to arm",
+    )
     page.keyboard.press("r")
     wait_for(lambda: cond.fleet.robots[1].t > steps_before, 15, "the held robot to step")
     # holding W drives the held robot, not viser's camera
@@ -194,6 +238,7 @@ def test_human_gated_take_over_and_hand_back(app, page):
     time.sleep(0.5)
     assert np.linalg.norm(np.array(client.camera.position) - pos0) < 1e-6
     assert np.linalg.norm(np.array(client.camera.look_at) - look0) < 1e-6
+
     def w_steps():
         return [e for e in cond.emitter.sink.events if e.type == "human_action" and e.data["key"] == "w"]
 

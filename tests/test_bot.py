@@ -17,7 +17,6 @@ from collections import Counter
 from pathlib import Path
 
 import pytest
-
 from waiting import free_port  # noqa: E402
 
 pytestmark = pytest.mark.browser
@@ -27,19 +26,25 @@ ALWAYS_ASK_CEDE = {"delta_h": -1.0, "beta_h": 2.0, "delta_r": 1e9, "beta_r": 2.0
 TOKEN = "bot-test-token"
 
 
-
 def study_config(fleet_steps: int, robots: int, *, practice: bool = True) -> dict:
     return {
         "study": {"name": "bot-dry-run", "ordering": "latin"},
         "defaults": {"fleet_steps": fleet_steps, "robots": robots},
-        "practice": {"concentration": practice, "operator_demo": practice, "robot_gated_episode": practice,
-                     "human_gated_exploration": practice, "robots": robots},
+        "practice": {
+            "concentration": practice,
+            "operator_demo": practice,
+            "robot_gated_episode": practice,
+            "human_gated_exploration": practice,
+            "robots": robots,
+        },
         "concentration": {"practice_cards": 12, "study_cards": 12},
         "tlx": {"mode": "paper"},
-        "conditions": [{"name": "SafeDAgger", "algorithm": "safedagger"},
-                       {"name": "LazyDAgger", "algorithm": "lazydagger"},
-                       {"name": "ThriftyDAgger", "algorithm": "thrifty", "fleet_steps": 3 * fleet_steps},
-                       {"name": "HG-DAgger", "algorithm": "hgdagger", "fleet_steps": 3 * fleet_steps}],
+        "conditions": [
+            {"name": "SafeDAgger", "algorithm": "safedagger"},
+            {"name": "LazyDAgger", "algorithm": "lazydagger"},
+            {"name": "ThriftyDAgger", "algorithm": "thrifty", "fleet_steps": 3 * fleet_steps},
+            {"name": "HG-DAgger", "algorithm": "hgdagger", "fleet_steps": 3 * fleet_steps},
+        ],
     }
 
 
@@ -57,10 +62,20 @@ def app(tmp_path_factory):
     st.add_participant("B1")
     st.close()
     cache = Path(os.environ.get("THRIFTY_TEST_CACHE", Path(tempfile.gettempdir()) / "thrifty-test-cache"))
-    cfg = ServeConfig(study=db, participant="B1", port=free_port(), experimenter_port=free_port(),
-                      bridge_port=free_port(), cache=cache, speed=2.0, robots=2, debug_endpoint=True, token=TOKEN,
-                      prepare=PrepareConfig(demos=2, q_rollouts=1, policy_steps=60, q_steps=60, workers=1),
-                      threshold_overrides={"thrifty": ALWAYS_ASK_CEDE})
+    cfg = ServeConfig(
+        study=db,
+        participant="B1",
+        port=free_port(),
+        experimenter_port=free_port(),
+        bridge_port=free_port(),
+        cache=cache,
+        speed=2.0,
+        robots=2,
+        debug_endpoint=True,
+        token=TOKEN,
+        prepare=PrepareConfig(demos=2, q_rollouts=1, policy_steps=60, q_steps=60, workers=1),
+        threshold_overrides={"thrifty": ALWAYS_ASK_CEDE},
+    )
     a = ThriftyApp(cfg).start()
     assert a.ready.wait(900), "the app did not get ready"
     assert not a.message, a.message
@@ -72,23 +87,50 @@ def test_the_bot_does_a_whole_study_and_the_study_file_shows_it(app, tmp_path):
     from app.bot import BotConfig, BrowserBot
     from study.protocol import Study
 
-    cfg = BotConfig(url=f"http://127.0.0.1:{app.cfg.port}/?token={TOKEN}",
-                    experimenter_url=f"http://127.0.0.1:{app.cfg.experimenter_port}",
-                    reaction_s=0.2, key_interval_s=0.05, flip_interval_s=0.25, memory=0.9, next_delay_s=0.3,
-                    practice_timeout_s=3.0, exploration_s=5.0, max_minutes=8, takeover_patience=1,
-                    max_hold_steps=4, sample_s=2.0, seed=3)
+    cfg = BotConfig(
+        url=f"http://127.0.0.1:{app.cfg.port}/?token={TOKEN}",
+        experimenter_url=f"http://127.0.0.1:{app.cfg.experimenter_port}",
+        reaction_s=0.2,
+        key_interval_s=0.05,
+        flip_interval_s=0.25,
+        memory=0.9,
+        next_delay_s=0.3,
+        practice_timeout_s=3.0,
+        exploration_s=5.0,
+        max_minutes=8,
+        takeover_patience=1,
+        max_hold_steps=4,
+        sample_s=2.0,
+        seed=3,
+    )
     bot = BrowserBot(cfg, say=lambda m: None)
     try:
         rep = bot.open().run()
     finally:
         bot.close()
     rep.write(tmp_path / "report.json")
-    print("bot parts:", [(p["step_kind"] or p["kind"], round((p["t_end"] or rep.seconds) - p["t_start"], 1))
-                         for p in rep.parts], "errors:", rep.errors)
+    print(
+        "bot parts:",
+        [
+            (p["step_kind"] or p["kind"], round((p["t_end"] or rep.seconds) - p["t_start"], 1))
+            for p in rep.parts
+        ],
+        "errors:",
+        rep.errors,
+    )
     assert rep.finished, rep.errors
     kinds = [p["step_kind"] for p in rep.parts if p["kind"] not in ("waiting", "none", "done")]
-    assert kinds == ["practice_concentration", "practice_operator_demo", "practice_robot_gated",
-                     "practice_human_gated", "condition", "condition", "condition", "condition", "tlx"]
+    assert kinds == [
+        "practice_concentration",
+        "practice_operator_demo",
+        "practice_robot_gated",
+        "practice_human_gated",
+        "condition",
+        "condition",
+        "condition",
+        "condition",
+        "tlx",
+    ]
     assert len(rep.errors) <= 6, rep.errors  # page hiccups the bot retried (a loaded machine)
     # its timings are its own: never a key before the configured reaction time
     assert rep.reaction_s and min(rep.reaction_s) >= cfg.reaction_s
@@ -100,8 +142,10 @@ def test_the_bot_does_a_whole_study_and_the_study_file_shows_it(app, tmp_path):
         run_of = {s.condition: s.run_id for s in steps if s.kind == "condition"}
 
         def count(type_: str, run: int | None = None, **where) -> int:
-            rows = q("SELECT data FROM events WHERE type = ?" + (" AND condition_run = ?" if run else ""),
-                     [type_] + ([run] if run else []))
+            rows = q(
+                "SELECT data FROM events WHERE type = ?" + (" AND condition_run = ?" if run else ""),
+                [type_] + ([run] if run else []),
+            )
             return sum(all(json.loads(r["data"]).get(k) == v for k, v in where.items()) for r in rows)
 
         # every condition ran its fleet steps; the events written are what the fleet counted
@@ -109,10 +153,14 @@ def test_the_bot_does_a_whole_study_and_the_study_file_shows_it(app, tmp_path):
             end = q("SELECT id, data FROM events WHERE type = 'condition_end' AND condition_run = ?", [run])
             assert len(end) == 1, name
             d = json.loads(end[0]["data"])
-            assert d["reason"] == "done" and d["steps"] == (24 if name in ("ThriftyDAgger", "HG-DAgger") else 8), (name, d)
+            assert d["reason"] == "done" and d["steps"] == (
+                24 if name in ("ThriftyDAgger", "HG-DAgger") else 8
+            ), (name, d)
             for kind in ("robot_action", "human_action"):
-                before = q("SELECT COUNT(*) AS n FROM events WHERE type = ? AND condition_run = ? AND id < ?",
-                           [kind, run, end[0]["id"]])[0]["n"]
+                before = q(
+                    "SELECT COUNT(*) AS n FROM events WHERE type = ? AND condition_run = ? AND id < ?",
+                    [kind, run, end[0]["id"]],
+                )[0]["n"]
                 after = count(kind, run) - before  # steps in flight when the condition ended
                 assert before == d[f"total_{kind}s"], (name, kind)
                 assert 0 <= after <= 2, (name, kind)
@@ -129,8 +177,9 @@ def test_the_bot_does_a_whole_study_and_the_study_file_shows_it(app, tmp_path):
         hg = run_of["HG-DAgger"]
         assert 1 <= count("takeover") <= rep.takeovers
         assert count("handback", how="hand_back") <= rep.handbacks
-        assert count("takeover", hg) + count("takeover", [s.run_id for s in steps
-                                                          if s.kind == "practice_human_gated"][0]) == count("takeover")
+        assert count("takeover", hg) + count(
+            "takeover", [s.run_id for s in steps if s.kind == "practice_human_gated"][0]
+        ) == count("takeover")
         # Concentration: the practice game was finished; every flip the page showed is recorded
         flips = count("game_flip")
         assert rep.flips_seen <= flips <= rep.flips

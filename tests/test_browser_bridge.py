@@ -94,9 +94,7 @@ def _wait_until(pred: Callable[[], bool], timeout: float = 5.0, step: float = 0.
 @pytest.fixture
 def bare_bridge() -> Iterator[tuple[KeyBridge, Recorder]]:
     rec = Recorder()
-    bridge = KeyBridge(
-        None, on_key=rec.on_key, on_page=rec.on_page, rate_hz=50, burst=40, max_invalid=30
-    )
+    bridge = KeyBridge(None, on_key=rec.on_key, on_page=rec.on_page, rate_hz=50, burst=40, max_invalid=30)
     try:
         yield bridge, rec
     finally:
@@ -382,8 +380,6 @@ def page(browser: Any, app: App) -> Iterator[tuple[Any, int]]:
         context.close()
 
 
-
-
 @pytest.mark.browser
 def test_keys_arrive_with_the_right_client_id(page: tuple[Any, int], app: App) -> None:
     pg, cid = page
@@ -545,7 +541,7 @@ def test_keydown_to_python_latency(page: tuple[Any, int], app: App) -> None:
     page_to_py: list[float] = []
     issue_to_py: list[float] = []
     n = 50
-    for i in range(n):
+    for _ in range(n):
         before = len(app.rec.of(cid))
         t0 = time.time()
         pg.keyboard.down("d")

@@ -66,31 +66,37 @@ def afile(tmp_path) -> Path:
 
 
 # ----------------------------------------------------------------------------- one error path
-@pytest.mark.parametrize("argv,needle", [
-    (["demos"], "--out"),                                          # a missing required flag
-    (["demos", "--out", "x.hdf5", "--episodes", "abc"], "--episodes"),
-    (["demos", "--out", "x.hdf5", "--task", "nope"], "'nope'"),    # an unknown choice
-    (["nosuch"], "nosuch"),                                        # an unknown subcommand
-    ([], "missing subcommand"),
-    (["study"], "missing subcommand"),
-    (["serve", "--port"], "--port"),
-    (["export", "--study", "x.db", "--out", "o", "--bogus"], "--bogus"),
-])
+@pytest.mark.parametrize(
+    "argv,needle",
+    [
+        (["demos"], "--out"),  # a missing required flag
+        (["demos", "--out", "x.hdf5", "--episodes", "abc"], "--episodes"),
+        (["demos", "--out", "x.hdf5", "--task", "nope"], "'nope'"),  # an unknown choice
+        (["nosuch"], "nosuch"),  # an unknown subcommand
+        ([], "missing subcommand"),
+        (["study"], "missing subcommand"),
+        (["serve", "--port"], "--port"),
+        (["export", "--study", "x.db", "--out", "o", "--bogus"], "--bogus"),
+    ],
+)
 def test_parse_errors_are_one_line(argv, needle, capsys):
     line = refused(argv, capsys, needle)
     assert "--help" in line  # says where the full help is
 
 
 def test_tyro_box_to_one_line():
-    box = ("\u256d\u2500 Required options \u2500\u2500\u256e\n"
-           "\u2502 Missing from thrifty-study demos:  \u2502\n"
-           "\u2502     --out PATH                     \u2502\n"
-           "\u2502         Output HDF5 file. (required)\u2502\n"
-           "\u2502 \u2500\u2500\u2500\u2500\u2500\u2500\u2500\u2500\u2500\u2500 \u2502\n"
-           "\u2502     thrifty-study demos --help      \u2502\n"
-           "\u2570\u2500\u2500\u2500\u2500\u256f\n")
-    assert tyro_one_line(box) == ("Missing from thrifty-study demos: --out PATH "
-                                  "(see `thrifty-study demos --help`)")
+    box = (
+        "\u256d\u2500 Required options \u2500\u2500\u256e\n"
+        "\u2502 Missing from thrifty-study demos:  \u2502\n"
+        "\u2502     --out PATH                     \u2502\n"
+        "\u2502         Output HDF5 file. (required)\u2502\n"
+        "\u2502 \u2500\u2500\u2500\u2500\u2500\u2500\u2500\u2500\u2500\u2500 \u2502\n"
+        "\u2502     thrifty-study demos --help      \u2502\n"
+        "\u2570\u2500\u2500\u2500\u2500\u256f\n"
+    )
+    assert tyro_one_line(box) == (
+        "Missing from thrifty-study demos: --out PATH (see `thrifty-study demos --help`)"
+    )
     assert tyro_one_line("") == "invalid command line"
 
 
@@ -112,11 +118,22 @@ def test_help_has_text_on_every_option(capsys):
     from app import cli
     from app.bot import BotConfig
 
-    subs = {"serve": [cli.Serve], "demos": [cli.Demos], "convert-demos": [cli.ConvertDemos],
-            "experiment": [cli.Experiment], "table": [cli.Table], "sweep": [cli.Sweep], "export": [cli.Export],
-            "report": [cli.Report], "simulate": [cli.Simulate], "bot": [cli.Bot, BotConfig],
-            "study create": [cli.StudyCreate], "study add": [cli.StudyAdd],
-            "study progress": [cli.StudyProgress], "study abort": [cli.StudyAbort]}
+    subs = {
+        "serve": [cli.Serve],
+        "demos": [cli.Demos],
+        "convert-demos": [cli.ConvertDemos],
+        "experiment": [cli.Experiment],
+        "table": [cli.Table],
+        "sweep": [cli.Sweep],
+        "export": [cli.Export],
+        "report": [cli.Report],
+        "simulate": [cli.Simulate],
+        "bot": [cli.Bot, BotConfig],
+        "study create": [cli.StudyCreate],
+        "study add": [cli.StudyAdd],
+        "study progress": [cli.StudyProgress],
+        "study abort": [cli.StudyAbort],
+    }
     for sub, classes in subs.items():
         documented: set[str] = set()
         for cls in classes:
@@ -191,8 +208,9 @@ def test_overwrite_replaces_only_an_earlier_export(study, tmp_path, capsys):
     manifest = out / ".thrifty-study-output.json"
     assert manifest.is_file()
     # the HDF5 file has the mode of the CSVs (0644 under the usual umask), not mkstemp's 0600
-    assert stat.S_IMODE((out / "transitions.hdf5").stat().st_mode) == \
-        stat.S_IMODE((out / "events.csv").stat().st_mode)
+    assert stat.S_IMODE((out / "transitions.hdf5").stat().st_mode) == stat.S_IMODE(
+        (out / "events.csv").stat().st_mode
+    )
     refused(["export", "--study", study, "--out", out], capsys, "--overwrite")
     ino = (out / "events.csv").stat().st_ino
     rc, o, err = run(["export", "--study", study, "--out", out, "--overwrite"], capsys)
@@ -224,8 +242,7 @@ def test_export_out_edges(study, afile, tmp_path, capsys):
     refused(["export", "--study", study, "--out", afile / "x"], capsys, "not a folder")
     refused(["export", "--study", study, "--out", "/proc/thrifty-x"], capsys, "cannot write")
     refused(["export", "--study", afile, "--out", tmp_path / "e"], capsys, "not a thrifty-study")
-    refused(["export", "--study", tmp_path / "none.db", "--out", tmp_path / "e"], capsys,
-            "no study database")
+    refused(["export", "--study", tmp_path / "none.db", "--out", tmp_path / "e"], capsys, "no study database")
     assert not (tmp_path / "e").exists() and afile.read_text() == "not a folder\n"
     assert sha(study) == before
 
@@ -264,8 +281,11 @@ def test_demos_and_convert_refuse_before_work(tmp_path, afile, capsys):
     # --force is still accepted (the old name): this refusal is about --episodes, not the file
     refused(["demos", "--out", out, "--force", "--episodes", "0"], capsys, "--episodes")
     assert out.read_bytes() == b"old"
-    refused(["convert-demos", "--src", tmp_path / "none.npz", "--out", tmp_path / "c.hdf5"],
-            capsys, "no such file")
+    refused(
+        ["convert-demos", "--src", tmp_path / "none.npz", "--out", tmp_path / "c.hdf5"],
+        capsys,
+        "no such file",
+    )
     refused(["convert-demos", "--src", out, "--out", out, "--overwrite"], capsys, "input file")
     refused(["convert-demos", "--src", out, "--out", afile / "c.hdf5"], capsys, "not a folder")
     other = tmp_path / "c.hdf5"
@@ -280,8 +300,13 @@ def test_overwrite_of_a_file_is_atomic_and_keeps_the_mode(tmp_path):
 
     from thrifty_core.datasets import Episode, load_dataset, write_dataset
 
-    ep = Episode(obs=np.zeros((3, 4)), actions=np.zeros((3, 5)), next_obs=np.zeros((3, 4)),
-                 action_mode=np.full(3, -1, np.int8), success=True)
+    ep = Episode(
+        obs=np.zeros((3, 4)),
+        actions=np.zeros((3, 5)),
+        next_obs=np.zeros((3, 4)),
+        action_mode=np.full(3, -1, np.int8),
+        success=True,
+    )
     p = tmp_path / "new" / "d.hdf5"  # missing folder: created
     write_dataset(p, [ep], env_args={})
     csv = tmp_path / "x.csv"
@@ -293,8 +318,7 @@ def test_overwrite_of_a_file_is_atomic_and_keeps_the_mode(tmp_path):
 
 def test_study_commands(study, tmp_path, afile, capsys):
     before = sha(study)
-    refused(["study", "abort", "--study", study, "--participant", "P1", "--reason", ""], capsys,
-            "--reason")
+    refused(["study", "abort", "--study", study, "--participant", "P1", "--reason", ""], capsys, "--reason")
     refused(["study", "abort", "--study", study, "--participant", "P1", "--reason", "  "], capsys)
     refused(["study", "add", "--study", study, "--id", "bad id!"], capsys, "invalid")
     refused(["study", "progress", "--study", afile], capsys, "not a thrifty-study")
@@ -305,11 +329,15 @@ def test_study_commands(study, tmp_path, afile, capsys):
     assert sha(study) == before
     refused(["study", "create", "--study", study], capsys, "already exists")
     refused(["study", "create", "--study", afile / "s.db"], capsys, "not a folder")
-    refused(["study", "create", "--study", tmp_path / "s.db", "--config", tmp_path / "no.toml"],
-            capsys, "no such file")
+    refused(
+        ["study", "create", "--study", tmp_path / "s.db", "--config", tmp_path / "no.toml"],
+        capsys,
+        "no such file",
+    )
     assert not (tmp_path / "s.db").exists()
-    rc, out, err = run(["study", "abort", "--study", study, "--participant", "P1",
-                        "--reason", "declined"], capsys)
+    rc, out, err = run(
+        ["study", "abort", "--study", study, "--participant", "P1", "--reason", "declined"], capsys
+    )
     assert rc == 0 and "aborted step 1" in out, err
 
 
@@ -330,8 +358,7 @@ def test_simulate_refuses_before_creating_the_study(tmp_path, afile, capsys):
 
 def test_table_and_bot_outputs(tmp_path, afile, capsys):
     refused(["table", tmp_path, "--csv", afile / "t.csv"], capsys, "not a folder")
-    refused(["bot", "--url", "http://127.0.0.1:1", "--report", afile / "r.json"], capsys,
-            "not a folder")
+    refused(["bot", "--url", "http://127.0.0.1:1", "--report", afile / "r.json"], capsys, "not a folder")
     refused(["bot", "--url", "http://127.0.0.1:1", "--report", tmp_path], capsys, "is a folder")
     assert sorted(p.name for p in tmp_path.iterdir()) == ["afile"]
 
@@ -361,8 +388,7 @@ def test_serve_refuses_a_taken_port_naming_the_flag(tmp_path, capsys):
         s.bind(("127.0.0.1", 0))
         s.listen()
         taken = s.getsockname()[1]
-        ports = {"--port": free_port(), "--experimenter-port": free_port(),
-                 "--bridge-port": free_port()}
+        ports = {"--port": free_port(), "--experimenter-port": free_port(), "--bridge-port": free_port()}
         for flag in ports:
             argv = ["serve", "--study", new, "--cache", tmp_path / "cache"]
             for f, p in ports.items():
@@ -381,10 +407,15 @@ def test_serve_exits_when_start_up_fails(tmp_path, capsys):
     from thrifty_core.errors import ThriftyError
 
     cache = tmp_path / "cache"
-    cfg = ServeConfig(study=tmp_path / "s.db", port=free_port(), experimenter_port=free_port(),
-                      bridge_port=free_port(), cache=cache, robots=1,
-                      prepare=PrepareConfig(demos=2, q_rollouts=1, policy_steps=60, q_steps=60,
-                                            workers=1))
+    cfg = ServeConfig(
+        study=tmp_path / "s.db",
+        port=free_port(),
+        experimenter_port=free_port(),
+        bridge_port=free_port(),
+        cache=cache,
+        robots=1,
+        prepare=PrepareConfig(demos=2, q_rollouts=1, policy_steps=60, q_steps=60, workers=1),
+    )
     app = ThriftyApp(cfg)
     pcfg = PrepareConfig(**{**cfg.prepare.__dict__, **app._study_task_options()})
     cache.mkdir()
@@ -403,11 +434,21 @@ def test_console_script_one_line_and_status(tmp_path):
     """The installed entry point, end to end (a subprocess: real stderr, real exit status)."""
     exe = Path(sys.executable).with_name("thrifty-study")
     cmd = [str(exe)] if exe.exists() else [sys.executable, "-m", "app.cli"]
-    p = subprocess.run(cmd + ["demos", "--out", str(tmp_path / "d.hdf5"), "--episodes", "abc"],
-                       capture_output=True, text=True, timeout=120, cwd=ROOT)
+    p = subprocess.run(
+        cmd + ["demos", "--out", str(tmp_path / "d.hdf5"), "--episodes", "abc"],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        cwd=ROOT,
+    )
     assert p.returncode == 2 and p.stderr.count("\n") == 1 and "--episodes" in p.stderr
-    p = subprocess.run(cmd + ["export", "--study", str(tmp_path / "x.db"), "--out", "."],
-                       capture_output=True, text=True, timeout=120, cwd=tmp_path)
+    p = subprocess.run(
+        cmd + ["export", "--study", str(tmp_path / "x.db"), "--out", "."],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        cwd=tmp_path,
+    )
     assert p.returncode == 2 and p.stderr.startswith("thrifty-study: error: ")
     assert "Traceback" not in p.stderr and p.stderr.count("\n") == 1
 
@@ -419,8 +460,9 @@ def test_simulate_that_fails_later_removes_the_study_it_created(tmp_path, capsys
     from study.config import load_config
 
     t = load_config(None).task
-    key = PrepareConfig(task=t.name, action_scale=float(t.action_scale),
-                        noise_std=float(t.noise_std), horizon=t.horizon).key()
+    key = PrepareConfig(
+        task=t.name, action_scale=float(t.action_scale), noise_std=float(t.noise_std), horizon=t.horizon
+    ).key()
     cache = tmp_path / "cache"
     cache.mkdir()
     (cache / key).write_text("in the way")

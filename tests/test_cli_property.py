@@ -29,9 +29,13 @@ from hypothesis import strategies as st  # noqa: E402
 
 from app.cli import main  # noqa: E402
 
-SETTINGS = settings(max_examples=40, deadline=None, derandomize=True, database=None,
-                    suppress_health_check=[HealthCheck.function_scoped_fixture,
-                                           HealthCheck.too_slow])
+SETTINGS = settings(
+    max_examples=40,
+    deadline=None,
+    derandomize=True,
+    database=None,
+    suppress_health_check=[HealthCheck.function_scoped_fixture, HealthCheck.too_slow],
+)
 
 
 def sha(p: Path) -> str:
@@ -56,19 +60,42 @@ class Workspace:
         self.existing = root / "existing.hdf5"
         self.cache = root / "cache"
         self.cache.mkdir()
-        self.sentinels = {self.afile: "a file\n", self.notes: "my notes\n",
-                          self.sub / "other.txt": "other\n", self.outdir / "keep.txt": "keep\n",
-                          self.existing: "not really hdf5\n", self.root / "keep.txt": "root\n",
-                          self.cache / "keep.txt": "cache\n"}
+        self.sentinels = {
+            self.afile: "a file\n",
+            self.notes: "my notes\n",
+            self.sub / "other.txt": "other\n",
+            self.outdir / "keep.txt": "keep\n",
+            self.existing: "not really hdf5\n",
+            self.root / "keep.txt": "root\n",
+            self.cache / "keep.txt": "cache\n",
+        }
         for p, text in self.sentinels.items():
             p.write_text(text)
         self.study_sha = sha(self.study)
         # relative paths are taken from the study's own folder: "." and ".." hold the study
-        self.paths = [str(self.study), "sim.db", ".", "..", "", str(self.sub), str(root),
-                      str(self.afile), str(self.afile / "x"), "/proc/thrifty-x",
-                      str(self.notes), str(self.outdir), str(self.outdir / "new"),
-                      str(root / "fresh" / "deeper"), "fresh2", str(self.existing),
-                      "sim.db/x", " spaced name", "\u00fcn\u00efcode", "-", str(self.cache)]
+        self.paths = [
+            str(self.study),
+            "sim.db",
+            ".",
+            "..",
+            "",
+            str(self.sub),
+            str(root),
+            str(self.afile),
+            str(self.afile / "x"),
+            "/proc/thrifty-x",
+            str(self.notes),
+            str(self.outdir),
+            str(self.outdir / "new"),
+            str(root / "fresh" / "deeper"),
+            "fresh2",
+            str(self.existing),
+            "sim.db/x",
+            " spaced name",
+            "\u00fcn\u00efcode",
+            "-",
+            str(self.cache),
+        ]
 
     def check(self) -> None:
         for p, text in self.sentinels.items():
@@ -103,12 +130,12 @@ def invoke(ws: Workspace, capsys, argv: list[str]) -> None:
 
 
 # ----------------------------------------------------------------------------- strategies
-JUNK = st.text(alphabet=st.characters(blacklist_characters="\x00", blacklist_categories=("Cs",)),
-               max_size=12)
-NUMBER = st.one_of(st.integers(-10**12, 10**12).map(str),
-                   st.floats(allow_nan=True, allow_infinity=True).map(
-                       lambda x: "nan" if math.isnan(x) else str(x)),
-                   JUNK)
+JUNK = st.text(alphabet=st.characters(blacklist_characters="\x00", blacklist_categories=("Cs",)), max_size=12)
+NUMBER = st.one_of(
+    st.integers(-(10**12), 10**12).map(str),
+    st.floats(allow_nan=True, allow_infinity=True).map(lambda x: "nan" if math.isnan(x) else str(x)),
+    JUNK,
+)
 
 
 def path_of(ws: Workspace):
@@ -118,6 +145,7 @@ def path_of(ws: Workspace):
 def with_one_bad(good: dict, bad: dict, flags: dict | None = None):
     """Options in any order: one drawn from ``bad`` (values validation must refuse), any of the
     others from ``good`` (or junk: refused or not, no matter), plus optional bare flags."""
+
     @st.composite
     def build(draw):
         name = draw(st.sampled_from(sorted(bad)))
@@ -130,6 +158,7 @@ def with_one_bad(good: dict, bad: dict, flags: dict | None = None):
             if allowed(name) and draw(st.booleans()):
                 argv.append(flag)
         return argv
+
     return build()
 
 
@@ -140,8 +169,7 @@ def test_export_and_report(ws, capsys, data):
     cmd = data.draw(st.sampled_from(["export", "report"]))
     argv = [cmd]
     if data.draw(st.integers(0, 9)) > 0:  # mostly the protected study
-        argv += ["--study", data.draw(st.one_of(st.just(str(ws.study)), st.just("sim.db"),
-                                                path_of(ws)))]
+        argv += ["--study", data.draw(st.one_of(st.just(str(ws.study)), st.just("sim.db"), path_of(ws)))]
     if data.draw(st.integers(0, 9)) > 0:
         argv += ["--out", data.draw(path_of(ws))]
     if data.draw(st.booleans()):
@@ -164,8 +192,10 @@ def test_study_subcommands(ws, capsys, data):
         argv += ["--config", data.draw(path_of(ws))]
     if sub == "add":
         if data.draw(st.booleans()):
-            argv += ["--id", data.draw(st.one_of(st.sampled_from(["P2", "bad id!", "", "../x",
-                                                                    "x" * 40]), JUNK))]
+            argv += [
+                "--id",
+                data.draw(st.one_of(st.sampled_from(["P2", "bad id!", "", "../x", "x" * 40]), JUNK)),
+            ]
         if data.draw(st.booleans()):
             argv += ["--note", data.draw(JUNK)]
     if sub in ("progress", "abort") and data.draw(st.booleans()):
@@ -193,9 +223,34 @@ def test_table_and_convert_demos(ws, capsys, data):
 
 
 @SETTINGS
-@given(argv=st.lists(st.one_of(JUNK, st.sampled_from(
-    ["serve", "demos", "export", "study", "add", "--study", "--out", "--help-me", "--overwrite",
-     "--episodes", "--seed", "--db", "-1", "nan", "--", "="])), max_size=5))
+@given(
+    argv=st.lists(
+        st.one_of(
+            JUNK,
+            st.sampled_from(
+                [
+                    "serve",
+                    "demos",
+                    "export",
+                    "study",
+                    "add",
+                    "--study",
+                    "--out",
+                    "--help-me",
+                    "--overwrite",
+                    "--episodes",
+                    "--seed",
+                    "--db",
+                    "-1",
+                    "nan",
+                    "--",
+                    "=",
+                ]
+            ),
+        ),
+        max_size=5,
+    )
+)
 def test_junk_command_lines(ws, capsys, argv):
     if argv and argv[0] in ("serve", "demos", "experiment", "simulate", "bot"):
         argv = argv + ["--no-such-flag"]  # never a valid (slow) command
@@ -210,52 +265,120 @@ def slow_groups(ws: Workspace) -> dict:
     good_path_file = st.sampled_from([str(ws.root / "d.hdf5"), "fresh.h5"])
     groups = {
         "demos": with_one_bad(
-            {"--out": good_path_file, "--episodes": st.sampled_from(["1", "30"]),
-             "--seed": st.sampled_from(["0", "100000"]), "--task": st.sampled_from(["peg", "stack"]),
-             "--noise-std": st.sampled_from(["0", "0.1414"]),
-             "--action-scale": st.sampled_from(["1", "2"])},
-            {"--seed": ["-5", "-1", str(2**33)], "--episodes": ["0", "-3"],
-             "--noise-std": ["nan", "-1", "inf", "1e6"], "--action-scale": ["0", "-1", "nan", "inf"],
-             "--out": [str(ws.afile), str(ws.afile / "x.hdf5"), "/proc/x.hdf5", str(ws.notes),
-                       str(ws.sub), str(ws.existing), "sim.db", ".", ""]},
-            {"--overwrite": lambda bad: bad != "--out"}),
+            {
+                "--out": good_path_file,
+                "--episodes": st.sampled_from(["1", "30"]),
+                "--seed": st.sampled_from(["0", "100000"]),
+                "--task": st.sampled_from(["peg", "stack"]),
+                "--noise-std": st.sampled_from(["0", "0.1414"]),
+                "--action-scale": st.sampled_from(["1", "2"]),
+            },
+            {
+                "--seed": ["-5", "-1", str(2**33)],
+                "--episodes": ["0", "-3"],
+                "--noise-std": ["nan", "-1", "inf", "1e6"],
+                "--action-scale": ["0", "-1", "nan", "inf"],
+                "--out": [
+                    str(ws.afile),
+                    str(ws.afile / "x.hdf5"),
+                    "/proc/x.hdf5",
+                    str(ws.notes),
+                    str(ws.sub),
+                    str(ws.existing),
+                    "sim.db",
+                    ".",
+                    "",
+                ],
+            },
+            {"--overwrite": lambda bad: bad != "--out"},
+        ),
         "experiment": with_one_bad(
-            {"--algo": st.sampled_from(["thrifty", "bc", "hgdagger"]),
-             "--out": st.sampled_from([str(ws.root / "run"), "run2"]),
-             "--seed": st.sampled_from(["0", "7"]), "--horizon": st.sampled_from(["5", "175"])},
-            {"--horizon": ["0", "-3"], "--policy-steps": ["0", "-1"], "--q-steps": ["0"],
-             "--seed": ["-1", str(10**6)], "--alpha-h": ["nan", "0", "1", "inf", "-0.5"],
-             "--eval-episodes": ["0"], "--iteration-steps": ["0", "-2"], "--demos": ["0"],
-             "--q-rollouts": ["-1"],
-             "--out": [str(ws.afile), str(ws.afile / "x"), "/proc/thrifty-x", str(ws.study),
-                       str(ws.notes)],
-             "--demos-file": [str(ws.notes), str(ws.root / "none.hdf5"), str(ws.sub)]}),
+            {
+                "--algo": st.sampled_from(["thrifty", "bc", "hgdagger"]),
+                "--out": st.sampled_from([str(ws.root / "run"), "run2"]),
+                "--seed": st.sampled_from(["0", "7"]),
+                "--horizon": st.sampled_from(["5", "175"]),
+            },
+            {
+                "--horizon": ["0", "-3"],
+                "--policy-steps": ["0", "-1"],
+                "--q-steps": ["0"],
+                "--seed": ["-1", str(10**6)],
+                "--alpha-h": ["nan", "0", "1", "inf", "-0.5"],
+                "--eval-episodes": ["0"],
+                "--iteration-steps": ["0", "-2"],
+                "--demos": ["0"],
+                "--q-rollouts": ["-1"],
+                "--out": [
+                    str(ws.afile),
+                    str(ws.afile / "x"),
+                    "/proc/thrifty-x",
+                    str(ws.study),
+                    str(ws.notes),
+                ],
+                "--demos-file": [str(ws.notes), str(ws.root / "none.hdf5"), str(ws.sub)],
+            },
+        ),
         "simulate": with_one_bad(
-            {"--study": st.sampled_from([str(ws.root / "sim2.db"), str(ws.study)]),
-             "--participants": st.sampled_from(["1", "4"]), "--steps": st.sampled_from(["10"]),
-             "--speed": st.sampled_from(["0", "1"]), "--cache": st.just(str(ws.cache))},
-            {"--speed": ["-1", "nan", "inf", "-inf", "1e9"], "--participants": ["0", "-1"],
-             "--steps": ["0", "-5"],
-             "--cache": [str(ws.afile), str(ws.afile / "c"), "/proc/thrifty-c", str(ws.study)],
-             "--study": [str(ws.notes), str(ws.afile), str(ws.afile / "s.db"), str(ws.sub),
-                         str(ws.existing)]}),
+            {
+                "--study": st.sampled_from([str(ws.root / "sim2.db"), str(ws.study)]),
+                "--participants": st.sampled_from(["1", "4"]),
+                "--steps": st.sampled_from(["10"]),
+                "--speed": st.sampled_from(["0", "1"]),
+                "--cache": st.just(str(ws.cache)),
+            },
+            {
+                "--speed": ["-1", "nan", "inf", "-inf", "1e9"],
+                "--participants": ["0", "-1"],
+                "--steps": ["0", "-5"],
+                "--cache": [str(ws.afile), str(ws.afile / "c"), "/proc/thrifty-c", str(ws.study)],
+                "--study": [
+                    str(ws.notes),
+                    str(ws.afile),
+                    str(ws.afile / "s.db"),
+                    str(ws.sub),
+                    str(ws.existing),
+                ],
+            },
+        ),
         "serve": with_one_bad(
-            {"--study": st.sampled_from([str(ws.root / "serve.db"), str(ws.study)]),
-             "--participant": st.sampled_from(["P1", "S2"]), "--cache": st.just(str(ws.cache)),
-             "--speed": st.sampled_from(["0", "1"]), "--robots": st.sampled_from(["1", "3"])},
-            {"--participant": ["bad id!", "", "../x", "x" * 40],
-             "--study": [str(ws.notes), str(ws.afile), str(ws.afile / "s.db"), str(ws.sub),
-                         str(ws.existing)],
-             "--cache": [str(ws.afile), str(ws.afile / "c"), "/proc/thrifty-c"],
-             "--speed": ["nan", "-1", "inf"], "--port": ["-1", "70000"],
-             "--robots": ["0", "7"], "--host": ["0.0.0.0"]}),
+            {
+                "--study": st.sampled_from([str(ws.root / "serve.db"), str(ws.study)]),
+                "--participant": st.sampled_from(["P1", "S2"]),
+                "--cache": st.just(str(ws.cache)),
+                "--speed": st.sampled_from(["0", "1"]),
+                "--robots": st.sampled_from(["1", "3"]),
+            },
+            {
+                "--participant": ["bad id!", "", "../x", "x" * 40],
+                "--study": [
+                    str(ws.notes),
+                    str(ws.afile),
+                    str(ws.afile / "s.db"),
+                    str(ws.sub),
+                    str(ws.existing),
+                ],
+                "--cache": [str(ws.afile), str(ws.afile / "c"), "/proc/thrifty-c"],
+                "--speed": ["nan", "-1", "inf"],
+                "--port": ["-1", "70000"],
+                "--robots": ["0", "7"],
+                "--host": ["0.0.0.0"],
+            },
+        ),
         "bot": with_one_bad(
-            {"--url": st.just("http://127.0.0.1:1"), "--memory": st.sampled_from(["0.5"]),
-             "--report": st.sampled_from([str(ws.root / "r.json")])},
-            {"--memory": ["2", "-0.1", "nan"], "--reaction-s": ["-1", "1e9"],
-             "--url": ["ftp://x", "http://", "http://127.0.0.1:99999"],
-             "--report": [str(ws.afile / "r.json"), str(ws.sub), "/proc/version/r.json"],
-             "--max-minutes": ["0", "-1"]}),
+            {
+                "--url": st.just("http://127.0.0.1:1"),
+                "--memory": st.sampled_from(["0.5"]),
+                "--report": st.sampled_from([str(ws.root / "r.json")]),
+            },
+            {
+                "--memory": ["2", "-0.1", "nan"],
+                "--reaction-s": ["-1", "1e9"],
+                "--url": ["ftp://x", "http://", "http://127.0.0.1:99999"],
+                "--report": [str(ws.afile / "r.json"), str(ws.sub), "/proc/version/r.json"],
+                "--max-minutes": ["0", "-1"],
+            },
+        ),
     }
 
     return groups
@@ -265,8 +388,13 @@ _GROUPS: dict = {}
 
 
 @pytest.mark.parametrize("cmd", ["demos", "experiment", "simulate", "serve", "bot"])
-@settings(max_examples=30, deadline=None, derandomize=True, database=None,
-          suppress_health_check=[HealthCheck.function_scoped_fixture, HealthCheck.too_slow])
+@settings(
+    max_examples=30,
+    deadline=None,
+    derandomize=True,
+    database=None,
+    suppress_health_check=[HealthCheck.function_scoped_fixture, HealthCheck.too_slow],
+)
 @given(data=st.data())
 def test_slow_commands_always_refused(ws, capsys, cmd, data):
     groups = _GROUPS.setdefault(id(ws), slow_groups(ws))
@@ -280,6 +408,12 @@ def test_slow_commands_always_refused(ws, capsys, cmd, data):
     assert len(lines) == 1 and lines[0].startswith("thrifty-study: error: "), (argv, err)
     assert "Traceback" not in out + err
     ws.check()
-    for made in (ws.root / "run", ws.sub / "run2", ws.root / "sim2.db", ws.root / "serve.db",
-                 ws.root / "d.hdf5", ws.sub / "fresh.h5"):
+    for made in (
+        ws.root / "run",
+        ws.sub / "run2",
+        ws.root / "sim2.db",
+        ws.root / "serve.db",
+        ws.root / "d.hdf5",
+        ws.sub / "fresh.h5",
+    ):
         assert not made.exists(), f"{argv} made {made}"

@@ -78,8 +78,13 @@ def test_write_is_atomic_and_keeps_the_old_file_on_failure(tmp_path):
 
 def test_mismatched_episode_arrays_are_refused():
     with pytest.raises(DatasetError, match="disagree in length"):
-        Episode(obs=np.zeros((3, 2)), actions=np.zeros((2, 5)), next_obs=np.zeros((3, 2)),
-                action_mode=np.zeros(3), success=True)
+        Episode(
+            obs=np.zeros((3, 2)),
+            actions=np.zeros((2, 5)),
+            next_obs=np.zeros((3, 2)),
+            action_mode=np.zeros(3),
+            success=True,
+        )
 
 
 @pytest.mark.parametrize("content, needle", [(b"not hdf5 at all", "not an HDF5 file"), (None, "not found")])

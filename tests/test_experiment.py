@@ -13,14 +13,29 @@ from thrifty_core.tables import aggregate, csv_text, markdown
 
 
 def ep(success, human, robot, ints):
-    return {"iteration": 1, "episode": 0, "seed": 0, "success": success, "steps": human + robot,
-            "human_actions": human, "robot_actions": robot, "interventions": ints}
+    return {
+        "iteration": 1,
+        "episode": 0,
+        "seed": 0,
+        "success": success,
+        "steps": human + robot,
+        "human_actions": human,
+        "robot_actions": robot,
+        "interventions": ints,
+    }
 
 
 def test_summary_is_computed_as_in_the_appendix_tables():
-    st = RunState(iteration=5, env_steps=10_000, offline_human_actions=2687, auto_success=52,
-                  auto_episodes=100, robot_mode_steps=6000, phase="complete",
-                  episodes=[ep(True, 30, 40, 1), ep(True, 50, 20, 3), ep(False, 10, 165, 2)])
+    st = RunState(
+        iteration=5,
+        env_steps=10_000,
+        offline_human_actions=2687,
+        auto_success=52,
+        auto_episodes=100,
+        robot_mode_steps=6000,
+        phase="complete",
+        episodes=[ep(True, 30, 40, 1), ep(True, 50, 20, 3), ep(False, 10, 165, 2)],
+    )
     s = summarize(ExperimentConfig(algo="thrifty"), st)
     # per successful trajectory, mean and population std
     assert s["ints_mean"] == 2.0 and s["ints_std"] == 1.0
@@ -49,8 +64,18 @@ def test_a_tiny_run_interrupted_and_resumed(tmp_path, monkeypatch):
 
     demos = tmp_path / "demos.hdf5"
     write_demos(demos, "peg", 2, mode="continuous")
-    cfg = ExperimentConfig(algo="thrifty", online_steps=50, iteration_steps=25, demos=2, eval_episodes=2,
-                           q_rollouts=1, policy_steps=20, q_steps=20, demos_file=str(demos), horizon=30)
+    cfg = ExperimentConfig(
+        algo="thrifty",
+        online_steps=50,
+        iteration_steps=25,
+        demos=2,
+        eval_episodes=2,
+        q_rollouts=1,
+        policy_steps=20,
+        q_steps=20,
+        demos_file=str(demos),
+        horizon=30,
+    )
     out = tmp_path / "run"
     calls = {"n": 0}
     real = Experiment._iteration

@@ -11,8 +11,9 @@ pytestmark = pytest.mark.slow
 
 
 def test_reduced_thriftydagger_run(tmp_path):
-    cfg = ExperimentConfig(algo="thrifty", online_steps=2000, iteration_steps=1000, demos=10,
-                           eval_episodes=10, q_rollouts=2)
+    cfg = ExperimentConfig(
+        algo="thrifty", online_steps=2000, iteration_steps=1000, demos=10, eval_episodes=10, q_rollouts=2
+    )
     s = Experiment(cfg, tmp_path / "run", log=lambda m: None).run()
     assert s["phase"] == "complete" and s["iterations"] == 2
     assert 2000 <= s["online_steps"] < 2000 + 175  # ends at the first episode boundary after the budget

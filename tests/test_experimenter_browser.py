@@ -20,8 +20,7 @@ import time
 from pathlib import Path
 
 import pytest
-
-from waiting import free_port, running_app, policy_cache, tiny_prepare, wait_for  # noqa: E402
+from waiting import free_port, policy_cache, running_app, tiny_prepare, wait_for  # noqa: E402
 
 pytestmark = pytest.mark.browser
 
@@ -47,20 +46,36 @@ def app(tmp_path_factory):
     from study.protocol import Study
 
     db = tmp_path_factory.mktemp("experimenter") / "study.db"
-    raw = {"study": {"name": "experimenter-guards", "ordering": "latin"},
-           "defaults": {"fleet_steps": 5000, "robots": 2},
-           "practice": {"concentration": False, "operator_demo": False, "robot_gated_episode": True,
-                        "human_gated_exploration": False, "robots": 2},
-           "concentration": {"study_cards": 12},
-           "tlx": {"mode": "paper"},
-           "conditions": [{"name": "ThriftyDAgger", "algorithm": "thrifty"},
-                          {"name": "HG-DAgger", "algorithm": "hgdagger"}]}
+    raw = {
+        "study": {"name": "experimenter-guards", "ordering": "latin"},
+        "defaults": {"fleet_steps": 5000, "robots": 2},
+        "practice": {
+            "concentration": False,
+            "operator_demo": False,
+            "robot_gated_episode": True,
+            "human_gated_exploration": False,
+            "robots": 2,
+        },
+        "concentration": {"study_cards": 12},
+        "tlx": {"mode": "paper"},
+        "conditions": [
+            {"name": "ThriftyDAgger", "algorithm": "thrifty"},
+            {"name": "HG-DAgger", "algorithm": "hgdagger"},
+        ],
+    }
     with Study.create(db, config_from_dict(raw)) as st:
         st.add_participant(PID)
-    cfg = ServeConfig(study=db, port=free_port(), experimenter_port=free_port(), bridge_port=free_port(),
-                      cache=policy_cache(), speed=2.0, robots=2,
-                      prepare=tiny_prepare(),
-                      threshold_overrides={"thrifty": ALWAYS_ASK_CEDE})
+    cfg = ServeConfig(
+        study=db,
+        port=free_port(),
+        experimenter_port=free_port(),
+        bridge_port=free_port(),
+        cache=policy_cache(),
+        speed=2.0,
+        robots=2,
+        prepare=tiny_prepare(),
+        threshold_overrides={"thrifty": ALWAYS_ASK_CEDE},
+    )
     yield from running_app(cfg)
 
 
@@ -90,8 +105,10 @@ def button(ex, name):
 
 
 def enabled(ex) -> dict[str, bool]:
-    return {n: button(ex, n).is_enabled() for n in ("Start next part", "Complete current part",
-                                                    "Abort current part")}
+    return {
+        n: button(ex, n).is_enabled()
+        for n in ("Start next part", "Complete current part", "Abort current part")
+    }
 
 
 def step_of(app, index):
@@ -101,21 +118,41 @@ def step_of(app, index):
 def test_buttons_disabled_and_the_practice_rule(app, pages):
     part, ex = pages
     # no session runs: nothing of the session can act
-    wait_for(lambda: enabled(ex) == {"Start next part": False, "Complete current part": False,
-                                     "Abort current part": False}, 20, "all session buttons disabled")
+    wait_for(
+        lambda: (
+            enabled(ex)
+            == {"Start next part": False, "Complete current part": False, "Abort current part": False}
+        ),
+        20,
+        "all session buttons disabled",
+    )
     ex.get_by_role("button", name="Start / resume on the participant page", exact=True).click()
     # the robot-gated practice runs: "Start next part" cannot act, complete and abort can
-    wait_for(lambda: enabled(ex) == {"Start next part": False, "Complete current part": True,
-                                     "Abort current part": True}, 30, "buttons of a running part")
+    wait_for(
+        lambda: (
+            enabled(ex)
+            == {"Start next part": False, "Complete current part": True, "Abort current part": True}
+        ),
+        30,
+        "buttons of a running part",
+    )
     assert step_of(app, 0).kind == "practice_robot_gated" and step_of(app, 0).status == "active"
-    ex.get_by_text("0/1 help requests served and handed back · 0/1 human actions", exact=False) \
-        .wait_for(timeout=30_000)
+    ex.get_by_text("0/1 help requests served and handed back · 0/1 human actions", exact=False).wait_for(
+        timeout=30_000
+    )
     cond = app.controller.activity.condition
     wait_for(lambda: cond.snapshot().serving is not None, 30, "a served request")
     time.sleep(2.0)  # served and waiting: the practice does not end without the participant
     assert step_of(app, 0).status == "active" and not cond.finished
-    wait_for(lambda: app.participant is not None and app.bridge.page(app.participant)
-             and app.bridge.page(app.participant).connected, 30, "the participant page's key channel")
+    wait_for(
+        lambda: (
+            app.participant is not None
+            and app.bridge.page(app.participant)
+            and app.bridge.page(app.participant).connected
+        ),
+        30,
+        "the participant page's key channel",
+    )
 
     def press():
         if step_of(app, 0).status == "active":
@@ -129,15 +166,24 @@ def test_buttons_disabled_and_the_practice_rule(app, pages):
     assert any(e.type == "human_action" for e in evs)
     assert any(e.type == "help_ended" and e.data.get("how") == "cede" for e in evs)
     # between parts: only "Start next part" can act
-    wait_for(lambda: enabled(ex) == {"Start next part": True, "Complete current part": False,
-                                     "Abort current part": False}, 20, "buttons between parts")
+    wait_for(
+        lambda: (
+            enabled(ex)
+            == {"Start next part": True, "Complete current part": False, "Abort current part": False}
+        ),
+        20,
+        "buttons between parts",
+    )
 
 
 def test_ending_a_condition_early_asks_and_is_stored_as_ended_early(app, pages):
     part, ex = pages
     button(ex, "Start next part").click()
-    wait_for(lambda: step_of(app, 1).status == "active" and app.controller.activity.condition is not None,
-             30, "the first condition")
+    wait_for(
+        lambda: step_of(app, 1).status == "active" and app.controller.activity.condition is not None,
+        30,
+        "the first condition",
+    )
     cond = app.controller.activity.condition
     wait_for(lambda: cond.snapshot().fleet_step >= 3, 60, "a few fleet steps")
     wait_for(lambda: not button(ex, "Start next part").is_enabled(), 10, "next disabled while it runs")
@@ -178,8 +224,9 @@ def test_abort_needs_a_reason_and_a_confirmation(app, pages):
     assert step_of(app, 2).status == "active"
     # a reason: the modal names the consequence; Confirm aborts with the reason stored
     # (viser does not tie the label to its input: find the input next to the label)
-    ex.locator("xpath=//label[normalize-space(.)='Abort reason']/ancestor::*[.//input][1]//input") \
-        .first.fill("participant asked to stop")
+    ex.locator("xpath=//label[normalize-space(.)='Abort reason']/ancestor::*[.//input][1]//input").first.fill(
+        "participant asked to stop"
+    )
     wait_for(lambda: app.experimenter.reason.value == "participant asked to stop", 10, "the reason")
     button(ex, "Abort current part").click()
     dialog = ex.get_by_role("dialog")
@@ -188,5 +235,7 @@ def test_abort_needs_a_reason_and_a_confirmation(app, pages):
     assert "Abort Part 2?" in text and "participant asked to stop" in text and "aborted" in text
     dialog.get_by_role("button", name="Confirm", exact=True).click()
     s2 = wait_for(lambda: step_of(app, 2) if step_of(app, 2).status != "active" else None, 30, "the abort")
-    assert s2.status == "aborted" and s2.reason == "participant asked to stop" and s2.ended_by == "experimenter"
+    assert (
+        s2.status == "aborted" and s2.reason == "participant asked to stop" and s2.ended_by == "experimenter"
+    )
     assert s2.steps_planned == 5000 and s2.steps_run is not None and s2.steps_run < 5000

@@ -22,14 +22,12 @@ import shutil
 import sqlite3
 import subprocess
 import tempfile
-import threading
 import time
 import urllib.error
 import urllib.request
 from pathlib import Path
 
 import pytest
-
 from waiting import free_port, wait_for  # noqa: E402
 
 pytestmark = pytest.mark.browser
@@ -39,16 +37,17 @@ TOKEN = "faults-access-token"
 ASK_NEVER_CEDE = {"delta_h": -1.0, "beta_h": 2.0, "delta_r": -1.0, "beta_r": -1.0}
 
 
-
-
 def _try_tmpfs(folder: Path, size_mb: int) -> bool:
     """A small real filesystem for the disk-full case (root only; else the test uses SQLite's
     max_page_count, the same SQLITE_FULL error path)."""
     if os.geteuid() != 0 or shutil.which("mount") is None:
         return False
     folder.mkdir(parents=True, exist_ok=True)
-    r = subprocess.run(["mount", "-t", "tmpfs", "-o", f"size={size_mb}m", "tmpfs", str(folder)],
-                       capture_output=True, timeout=20)
+    r = subprocess.run(
+        ["mount", "-t", "tmpfs", "-o", f"size={size_mb}m", "tmpfs", str(folder)],
+        capture_output=True,
+        timeout=20,
+    )
     return r.returncode == 0
 
 
@@ -66,23 +65,42 @@ def app(tmp_path_factory):
     real_disk = _try_tmpfs(disk, 48)
     disk.mkdir(exist_ok=True)
     db = disk / "study.db"
-    raw = {"study": {"name": "faults", "ordering": "latin"},
-           "defaults": {"fleet_steps": 5000, "robots": 2},
-           "practice": {"concentration": False, "operator_demo": False, "robot_gated_episode": False,
-                        "human_gated_exploration": False, "robots": 2},
-           "concentration": {"study_cards": 12},
-           "tlx": {"mode": "paper"},
-           "conditions": [{"name": "ThriftyDAgger", "algorithm": "thrifty"},
-                          {"name": "HG-DAgger", "algorithm": "hgdagger"}]}
+    raw = {
+        "study": {"name": "faults", "ordering": "latin"},
+        "defaults": {"fleet_steps": 5000, "robots": 2},
+        "practice": {
+            "concentration": False,
+            "operator_demo": False,
+            "robot_gated_episode": False,
+            "human_gated_exploration": False,
+            "robots": 2,
+        },
+        "concentration": {"study_cards": 12},
+        "tlx": {"mode": "paper"},
+        "conditions": [
+            {"name": "ThriftyDAgger", "algorithm": "thrifty"},
+            {"name": "HG-DAgger", "algorithm": "hgdagger"},
+        ],
+    }
     with Study.create(db, config_from_dict(raw)) as st:
         for pid in ("P1", "P2", "P3"):  # Latin rows: P1 and P3 start with ThriftyDAgger, P2 with HG
             st.add_participant(pid)
     cache = Path(os.environ.get("THRIFTY_TEST_CACHE", Path(tempfile.gettempdir()) / "thrifty-test-cache"))
-    cfg = ServeConfig(host="0.0.0.0", token=TOKEN, study=db, participant="P1", port=free_port(),
-                      experimenter_port=free_port(), bridge_port=free_port(), cache=cache, speed=2.0, robots=2,
-                      debug_endpoint=True,
-                      prepare=PrepareConfig(demos=2, q_rollouts=1, policy_steps=60, q_steps=60, workers=1),
-                      threshold_overrides={"thrifty": ASK_NEVER_CEDE})
+    cfg = ServeConfig(
+        host="0.0.0.0",
+        token=TOKEN,
+        study=db,
+        participant="P1",
+        port=free_port(),
+        experimenter_port=free_port(),
+        bridge_port=free_port(),
+        cache=cache,
+        speed=2.0,
+        robots=2,
+        debug_endpoint=True,
+        prepare=PrepareConfig(demos=2, q_rollouts=1, policy_steps=60, q_steps=60, workers=1),
+        threshold_overrides={"thrifty": ASK_NEVER_CEDE},
+    )
     acked: list[tuple] = []
     a = ThriftyApp(cfg)
     original = a._on_fleet_event
@@ -158,8 +176,9 @@ def db_events(app, run: int | None = None) -> list[dict]:
     con = sqlite3.connect(f"file:{app.cfg.study}?mode=ro", uri=True, timeout=30)
     try:
         sql = "SELECT id, condition_run, type, robot, fleet_step, t_mono FROM events"
-        rows = con.execute(sql + (" WHERE condition_run = ?" if run else "") + " ORDER BY id",
-                           ([run] if run else [])).fetchall()
+        rows = con.execute(
+            sql + (" WHERE condition_run = ?" if run else "") + " ORDER BY id", ([run] if run else [])
+        ).fetchall()
     finally:
         con.close()
     return [dict(zip(("id", "run", "type", "robot", "fleet_step", "t_mono"), r)) for r in rows]
@@ -174,8 +193,11 @@ def bot(app, browser):
     from app.bot import BotConfig, BrowserBot
 
     page = open_page(browser, url(app))
-    b = BrowserBot(BotConfig(url=url(app), reaction_s=0.0, key_interval_s=0.05, flip_interval_s=5.0),
-                   page=page, say=lambda m: None)
+    b = BrowserBot(
+        BotConfig(url=url(app), reaction_s=0.0, key_interval_s=0.05, flip_interval_s=5.0),
+        page=page,
+        say=lambda m: None,
+    )
     b._browser = browser
     yield b
 
@@ -189,10 +211,15 @@ def test_without_the_token_a_page_gets_nothing_and_the_server_refuses_it(app, bo
         ServeConfig(host="0.0.0.0", demo=True).validate()
     assert app.server.get_host() == "0.0.0.0" and app.bridge.host == "0.0.0.0"
     assert app.experimenter.server.get_host() == "127.0.0.1"  # never exposed off loopback
-    wait_for(lambda: role_of(app, bot.page) == "participant", 30, "the page with the token to be the participant")
+    wait_for(
+        lambda: role_of(app, bot.page) == "participant", 30, "the page with the token to be the participant"
+    )
     refused0 = app.bridge.stats.refused_access
     keys0 = len(events_of(app, "key_press"))
-    pages = [open_page(browser, url(app, None), small=True), open_page(browser, url(app, "wrong-token"), small=True)]
+    pages = [
+        open_page(browser, url(app, None), small=True),
+        open_page(browser, url(app, "wrong-token"), small=True),
+    ]
     try:
         for pg in pages:
             pg.get_by_text("Access denied", exact=True).wait_for(timeout=90_000)
@@ -260,7 +287,9 @@ def test_reload_or_closed_tab_during_an_intervention_loses_nothing(app, bot, bro
     end = time.monotonic() + 3.0
     while time.monotonic() < end:
         snap = cond.snapshot()
-        samples.append((snap.serving, tuple(snap.queue), fleet.robots[serving].t, fleet.robots[serving].mode.value))
+        samples.append(
+            (snap.serving, tuple(snap.queue), fleet.robots[serving].t, fleet.robots[serving].mode.value)
+        )
         time.sleep(0.1)
     if how == "close":
         assert app.participant is None  # the seat is free; nobody answers for the participant
@@ -294,8 +323,14 @@ def test_a_second_tab_is_an_observer_that_cannot_act(app, bot, browser):
         # robot-gated part (a robot is served, cards on the table): keys and card clicks are refused
         game = ctrl.activity.game
         assert game is not None and ctrl.activity.condition.snapshot().serving is not None
-        assert obs.locator("[data-testid=concentration] img[onclick*=flip]").count() == 0  # no clickable cards
-        flips0, keys0, moves0 = game.stats.total_flips, len(events_of(app, "key_press")), len(events_of(app, "human_action"))
+        assert (
+            obs.locator("[data-testid=concentration] img[onclick*=flip]").count() == 0
+        )  # no clickable cards
+        flips0, keys0, moves0 = (
+            game.stats.total_flips,
+            len(events_of(app, "key_press")),
+            len(events_of(app, "human_action")),
+        )
         ui0 = app.bridge.stats.ui_events
         obs.keyboard.press("s")
         obs.evaluate("window.__thriftyBridge.ui('flip', 0)")  # a crafted card click
@@ -308,8 +343,15 @@ def test_a_second_tab_is_an_observer_that_cannot_act(app, bot, browser):
         # human-gated part: the observer has no take-over buttons, and its number keys do nothing
         ctrl.complete()  # ThriftyDAgger done: the experimenter starts HG-DAgger
         ctrl.next()
-        cond = wait_for(lambda: ctrl.activity.condition if ctrl.activity.condition is not None
-                        and ctrl.activity.condition.fleet.human_gated else None, 30, "the HG-DAgger part")
+        cond = wait_for(
+            lambda: (
+                ctrl.activity.condition
+                if ctrl.activity.condition is not None and ctrl.activity.condition.fleet.human_gated
+                else None
+            ),
+            30,
+            "the HG-DAgger part",
+        )
         wait_for(lambda: all(r.mode.value == "autonomous" for r in cond.fleet.robots), 60, "robots running")
         bot.page.get_by_role("button").filter(has_text="Take over").first.wait_for(timeout=30_000)
         obs.get_by_text("Observer view", exact=False).wait_for(timeout=30_000)
@@ -381,9 +423,20 @@ def _next_part_runs(app, pid: str) -> None:
     ctrl.next()
     cond = wait_for(lambda: ctrl.activity.condition, 30, "the next part")
     run = app.study.current_step(pid).run_id
-    wait_for(lambda: len([e for e in db_events(app, run)
-                          if e["type"] in ("robot_action", "human_action", "help_request")]) >= 2, 60,
-             "the next part's robots to step")
+    wait_for(
+        lambda: (
+            len(
+                [
+                    e
+                    for e in db_events(app, run)
+                    if e["type"] in ("robot_action", "human_action", "help_request")
+                ]
+            )
+            >= 2
+        ),
+        60,
+        "the next part's robots to step",
+    )
     assert cond.error is None
     ctrl.complete()
 
@@ -446,8 +499,10 @@ def test_a_full_disk_stops_the_condition_cleanly_and_says_so(app, bot):
         filler.unlink(missing_ok=True)
         with store._lock:
             store._conn.execute("PRAGMA max_page_count = 1073741823")
-    print(f"full disk ({'tmpfs' if app.real_disk else 'max_page_count'}): stopped after {n} "
-          "acknowledged events, 0 lost")
+    print(
+        f"full disk ({'tmpfs' if app.real_disk else 'max_page_count'}): stopped after {n} "
+        "acknowledged events, 0 lost"
+    )
     _next_part_runs(app, "P3")
     with sqlite3.connect(str(app.cfg.study)) as con:
         assert con.execute("PRAGMA quick_check").fetchone()[0] == "ok"

@@ -27,7 +27,6 @@ import time
 from pathlib import Path
 
 import pytest
-
 from waiting import free_port  # noqa: E402
 
 pytestmark = pytest.mark.browser
@@ -38,12 +37,13 @@ ALWAYS_ASK_CEDE = {"delta_h": -1.0, "beta_h": 2.0, "delta_r": 1e9, "beta_r": 2.0
 STEPS = 300  # long enough that the page (slow to confirm its first view under load) gets keys in
 
 
-
 def read_events(db: Path) -> dict[int, tuple]:
     """Every committed event: id -> (run, type, robot, fleet_step, t_mono, data)."""
     con = sqlite3.connect(f"file:{db}?mode=ro", uri=True, timeout=30)
     try:
-        rows = con.execute("SELECT id, condition_run, type, robot, fleet_step, t_mono, data FROM events").fetchall()
+        rows = con.execute(
+            "SELECT id, condition_run, type, robot, fleet_step, t_mono, data FROM events"
+        ).fetchall()
     finally:
         con.close()
     return {r[0]: tuple(r[1:]) for r in rows}
@@ -52,7 +52,9 @@ def read_events(db: Path) -> dict[int, tuple]:
 def active_run(db: Path) -> int | None:
     con = sqlite3.connect(f"file:{db}?mode=ro", uri=True, timeout=30)
     try:
-        row = con.execute("SELECT id FROM condition_run WHERE status = 'active' AND kind = 'condition'").fetchone()
+        row = con.execute(
+            "SELECT id FROM condition_run WHERE status = 'active' AND kind = 'condition'"
+        ).fetchone()
     finally:
         con.close()
     return row[0] if row else None
@@ -74,34 +76,64 @@ def test_sigkill_mid_condition_then_restart_loses_no_acknowledged_event(tmp_path
     note = f"(THRIFTY_KILL_SEED={seed}: kill after {kill_after_events} events + {kill_delay:.2f} s)"
 
     db = tmp_path / "crash.db"
-    raw = {"study": {"name": "crash"}, "defaults": {"fleet_steps": STEPS, "robots": 2},
-           "practice": {"concentration": False, "operator_demo": False, "robot_gated_episode": False,
-                        "human_gated_exploration": False, "robots": 2},
-           "concentration": {"study_cards": 12}, "tlx": {"mode": "paper"},
-           "conditions": [{"name": "ThriftyDAgger", "algorithm": "thrifty"}]}
+    raw = {
+        "study": {"name": "crash"},
+        "defaults": {"fleet_steps": STEPS, "robots": 2},
+        "practice": {
+            "concentration": False,
+            "operator_demo": False,
+            "robot_gated_episode": False,
+            "human_gated_exploration": False,
+            "robots": 2,
+        },
+        "concentration": {"study_cards": 12},
+        "tlx": {"mode": "paper"},
+        "conditions": [{"name": "ThriftyDAgger", "algorithm": "thrifty"}],
+    }
     with Study.create(db, config_from_dict(raw)) as st:
         st.add_participant("K1")
     cache = Path(os.environ.get("THRIFTY_TEST_CACHE", Path(tempfile.gettempdir()) / "thrifty-test-cache"))
-    cfg = ServeConfig(study=db, participant="K1", port=free_port(), experimenter_port=free_port(),
-                      bridge_port=free_port(), cache=cache, speed=4.0, robots=2, debug_endpoint=True, token=TOKEN,
-                      prepare=PrepareConfig(demos=2, q_rollouts=1, policy_steps=60, q_steps=60, workers=1),
-                      threshold_overrides={"thrifty": ALWAYS_ASK_CEDE})
+    cfg = ServeConfig(
+        study=db,
+        participant="K1",
+        port=free_port(),
+        experimenter_port=free_port(),
+        bridge_port=free_port(),
+        cache=cache,
+        speed=4.0,
+        robots=2,
+        debug_endpoint=True,
+        token=TOKEN,
+        prepare=PrepareConfig(demos=2, q_rollouts=1, policy_steps=60, q_steps=60, workers=1),
+        threshold_overrides={"thrifty": ALWAYS_ASK_CEDE},
+    )
     log_path = tmp_path / "server.log"
     servers = [ServerProcess(cfg, log_path).start()]
     bot = None
     try:
         servers[0].wait_ready(600)
-        bot = BrowserBot(BotConfig(url=f"http://127.0.0.1:{cfg.port}/?token={TOKEN}",
-                                   experimenter_url=f"http://127.0.0.1:{cfg.experimenter_port}",
-                                   reaction_s=0.1, key_interval_s=0.05, flip_interval_s=0.5, next_delay_s=0.3,
-                                   outage_timeout_s=600, seed=seed), say=lambda m: None).open()
+        bot = BrowserBot(
+            BotConfig(
+                url=f"http://127.0.0.1:{cfg.port}/?token={TOKEN}",
+                experimenter_url=f"http://127.0.0.1:{cfg.experimenter_port}",
+                reaction_s=0.1,
+                key_interval_s=0.05,
+                flip_interval_s=0.5,
+                next_delay_s=0.3,
+                outage_timeout_s=600,
+                seed=seed,
+            ),
+            say=lambda m: None,
+        ).open()
         run1 = None
         while run1 is None:
             bot.step()
             run1 = active_run(db)
         end = time.monotonic() + 300
         while (n := sum(1 for e in read_events(db).values() if e[0] == run1)) < kill_after_events:
-            assert time.monotonic() < end and active_run(db) == run1, f"only {n} events in the condition {note}"
+            assert time.monotonic() < end and active_run(db) == run1, (
+                f"only {n} events in the condition {note}"
+            )
             bot.step()
         t_end = time.monotonic() + kill_delay
         while time.monotonic() < t_end:
@@ -131,15 +163,20 @@ def test_sigkill_mid_condition_then_restart_loses_no_acknowledged_event(tmp_path
         assert sum(e[1] == "help_request" for e in rows) >= seen_counters.get("help_requests", 0), note
         assert sum(e[1] == "human_action" for e in rows) >= acked_presses, note
         assert acked_presses >= 1 and seen_counters.get("human_actions", 0) >= 1, note
-        print(f"SIGKILL after {len(in_run)} committed events of the condition ({len(committed)} in the file); "
-              f"{len(after_kill) - len(committed)} more were in flight; the bot saw {seen_counters} and had "
-              f"{acked_presses} presses executed; all {len(committed)} committed events survived")
+        print(
+            f"SIGKILL after {len(in_run)} committed events of the condition ({len(committed)} in the file); "
+            f"{len(after_kill) - len(committed)} more were in flight; the bot saw {seen_counters} and had "
+            f"{acked_presses} presses executed; all {len(committed)} committed events survived"
+        )
         # the workers notice their parent is gone and exit
         end = time.monotonic() + 30
         while any(Path(f"/proc/{p}").exists() for p in pids) and time.monotonic() < end:
             time.sleep(0.2)
-        assert not [p for p in pids if Path(f"/proc/{p}/status").exists()
-                    and "State:\tZ" not in Path(f"/proc/{p}/status").read_text()], "orphaned workers " + note
+        assert not [
+            p
+            for p in pids
+            if Path(f"/proc/{p}/status").exists() and "State:\tZ" not in Path(f"/proc/{p}/status").read_text()
+        ], "orphaned workers " + note
 
         # --- restart: the session resumes (the condition restarts as attempt 2) and finishes
         down_at = time.monotonic()
@@ -148,7 +185,9 @@ def test_sigkill_mid_condition_then_restart_loses_no_acknowledged_event(tmp_path
         assert rep.finished, (rep.errors, note)
         outages = [o for o in rep.outages if o["start"] + bot._t0 >= down_at - 1]
         assert len(outages) == 1 and outages[0]["seconds"] > 1.0, rep.outages
-        print(f"restart: the bot saw the server gone for {outages[0]['seconds']:.1f} s, then finished the session")
+        print(
+            f"restart: the bot saw the server gone for {outages[0]['seconds']:.1f} s, then finished the session"
+        )
     finally:
         if bot is not None:
             bot.close()
@@ -162,13 +201,15 @@ def test_sigkill_mid_condition_then_restart_loses_no_acknowledged_event(tmp_path
     with Study.open(db, readonly=True) as st:
         steps = st.steps("K1")
         assert [s.status for s in steps] == ["completed", "completed"]
-        runs = st.store.query("SELECT id, attempt, status, flags FROM condition_run WHERE kind = 'condition' "
-                              "ORDER BY attempt")
+        runs = st.store.query(
+            "SELECT id, attempt, status, flags FROM condition_run WHERE kind = 'condition' ORDER BY attempt"
+        )
         assert [(r["attempt"], r["status"]) for r in runs] == [(1, "interrupted"), (2, "completed")], runs
         assert runs[0]["id"] == run1 and "interrupted" in runs[0]["flags"] and "restarted" in runs[1]["flags"]
         assert st.store.event_count(run1) == sum(e[0] == run1 for e in after_kill.values())  # kept as it was
-        end2 = st.store.query("SELECT data FROM events WHERE type = 'condition_end' AND condition_run = ?",
-                              [runs[1]["id"]])
+        end2 = st.store.query(
+            "SELECT data FROM events WHERE type = 'condition_end' AND condition_run = ?", [runs[1]["id"]]
+        )
         assert len(end2) == 1 and json.loads(end2[0]["data"])["reason"] == "done"
         assert len(st.store.query("SELECT * FROM tlx")) == 2
         assert st.store.query("PRAGMA quick_check")[0]["quick_check"] == "ok"

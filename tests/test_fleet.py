@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-
 from fakes import ExpertResponder, FakeTask, NeverAsk, ScriptedController
+
 from thrifty_core.errors import ThriftyError
 from thrifty_core.events import Emitter, FakeClock, ListSink
 from thrifty_core.fleet import Fleet, LocalBackend, Mode, Reset, Step, run_headless
@@ -128,7 +128,9 @@ def test_condition_ends_after_the_configured_number_of_fleet_steps():
 
 
 def test_episode_end_under_human_control_returns_the_robot_and_resets():
-    fleet, backend, tasks, sink, _ = make(n=1, controller=ScriptedController(ask_from=0.0, ask_to=2.0, cede_after=99))
+    fleet, backend, tasks, sink, _ = make(
+        n=1, controller=ScriptedController(ask_from=0.0, ask_to=2.0, cede_after=99)
+    )
     backend.execute(fleet, fleet.tick())
     assert fleet.serving == 0
     for _ in range(10):  # 10 presses of 's' (+1 x each -> 0.1): success at x = 1
@@ -143,7 +145,9 @@ def test_episode_end_under_human_control_returns_the_robot_and_resets():
 
 
 def test_teleop_keys_map_to_actions_and_gripper_toggles():
-    fleet, backend, tasks, sink, _ = make(n=1, controller=ScriptedController(ask_from=0.0, ask_to=2.0, cede_after=99))
+    fleet, backend, tasks, sink, _ = make(
+        n=1, controller=ScriptedController(ask_from=0.0, ask_to=2.0, cede_after=99)
+    )
     backend.execute(fleet, fleet.tick())
     cmds, _ = fleet.human_key(0, " ")
     np.testing.assert_array_equal(cmds[0].action, [0, 0, 0, 0, 1.0])  # closes
@@ -161,7 +165,9 @@ def test_teleop_keys_map_to_actions_and_gripper_toggles():
 
 
 def test_presses_while_the_robot_moves_are_buffered_then_refused():
-    fleet, backend, tasks, sink, _ = make(n=1, controller=ScriptedController(ask_from=0.0, ask_to=2.0, cede_after=99))
+    fleet, backend, tasks, sink, _ = make(
+        n=1, controller=ScriptedController(ask_from=0.0, ask_to=2.0, cede_after=99)
+    )
     backend.execute(fleet, fleet.tick())
     first, why = fleet.human_key(0, "s")
     assert why == "ok"  # not executed yet: the robot is busy
@@ -198,14 +204,19 @@ def test_human_gated_take_over_and_hand_back():
 
 
 def test_condition_end_closes_open_requests():
-    fleet, backend, tasks, sink, _ = make(n=2, controller=ScriptedController(ask_from=0.0, ask_to=2.0), steps=2)
+    fleet, backend, tasks, sink, _ = make(
+        n=2, controller=ScriptedController(ask_from=0.0, ask_to=2.0), steps=2
+    )
     backend.execute(fleet, fleet.tick())
     assert fleet.serving == 0 and fleet.queue.robots() == [1]
     backend.execute(fleet, fleet.tick())
     backend.execute(fleet, fleet.tick())
     assert fleet.finished
     ends = sink.of_type("help_ended")
-    assert {(e.robot, e.data["how"], e.data["served"]) for e in ends} == {(0, "condition_end", True), (1, "condition_end", False)}
+    assert {(e.robot, e.data["how"], e.data["served"]) for e in ends} == {
+        (0, "condition_end", True),
+        (1, "condition_end", False),
+    }
     assert fleet.human_key(0, "s")[1] == "not under human control"
 
 

@@ -23,13 +23,10 @@ from pathlib import Path
 from typing import Any
 
 import pytest
-
 from waiting import free_port, wait_for  # noqa: E402
 
 ASK_NEVER_CEDE = {"delta_h": -1.0, "beta_h": 2.0, "delta_r": -1.0, "beta_r": -1.0}
 SEED = int(os.environ.get("THRIFTY_FUZZ_SEED", "1234"))
-
-
 
 
 class RawViser:
@@ -39,8 +36,12 @@ class RawViser:
         import viser
         from websockets.sync.client import connect
 
-        self.ws = connect(f"ws://127.0.0.1:{port}", subprotocols=[f"viser-v{viser.__version__}"], max_size=None,
-                          open_timeout=30)
+        self.ws = connect(
+            f"ws://127.0.0.1:{port}",
+            subprotocols=[f"viser-v{viser.__version__}"],
+            max_size=None,
+            open_timeout=30,
+        )
         self.gui: dict[str, dict[str, Any]] = {}  # uuid -> the latest add message
         self.closed = False
         self.send(camera())  # viser counts a client as connected after its first camera message
@@ -56,7 +57,6 @@ class RawViser:
     def pump(self, seconds: float = 0.5) -> None:
         import msgspec
         import zstandard
-
         from websockets.exceptions import ConnectionClosed
 
         end = time.monotonic() + seconds
@@ -70,7 +70,9 @@ class RawViser:
                 return
             n = int.from_bytes(frame[:8], "little")
             c = int.from_bytes(frame[8:16], "little")
-            inner = msgspec.msgpack.decode(zstandard.ZstdDecompressor().decompress(frame[16:16 + c], max_output_size=n))
+            inner = msgspec.msgpack.decode(
+                zstandard.ZstdDecompressor().decompress(frame[16 : 16 + c], max_output_size=n)
+            )
             for m in inner["messages"]:
                 t = m.get("type", "")
                 if t == "GuiRemoveMessage":
@@ -84,7 +86,9 @@ class RawViser:
         for uuid, m in self.gui.items():
             if m["type"] == f"Gui{kind}Message" and str(m["props"].get("label", "")).startswith(label):
                 return uuid
-        raise LookupError(f"no {kind} {label!r} among {[(m['type'], m['props'].get('label')) for m in self.gui.values()]}")
+        raise LookupError(
+            f"no {kind} {label!r} among {[(m['type'], m['props'].get('label')) for m in self.gui.values()]}"
+        )
 
     def html_containing(self, text: str) -> str | None:
         for m in self.gui.values():
@@ -94,8 +98,11 @@ class RawViser:
         return None
 
     def markdowns(self) -> str:
-        return "\n".join(str(m["props"].get("_markdown", "")) for m in self.gui.values()
-                         if m["type"] == "GuiMarkdownMessage")
+        return "\n".join(
+            str(m["props"].get("_markdown", ""))
+            for m in self.gui.values()
+            if m["type"] == "GuiMarkdownMessage"
+        )
 
     def update(self, uuid: str, **updates: Any) -> None:
         self.send({"type": "GuiUpdateMessage", "uuid": uuid, "updates": updates})
@@ -111,9 +118,18 @@ class RawViser:
 
 
 def camera(**over: Any) -> dict:
-    m = {"type": "ViewerCameraMessage", "wxyz": [1.0, 0.0, 0.0, 0.0], "position": [2.0, 0.0, 1.5], "fov": 1.0,
-         "near": 0.01, "far": 100.0, "image_height": 600, "image_width": 800, "look_at": [0.0, 0.0, 0.8],
-         "up_direction": [0.0, 0.0, 1.0]}
+    m = {
+        "type": "ViewerCameraMessage",
+        "wxyz": [1.0, 0.0, 0.0, 0.0],
+        "position": [2.0, 0.0, 1.5],
+        "fov": 1.0,
+        "near": 0.01,
+        "far": 100.0,
+        "image_height": 600,
+        "image_width": 800,
+        "look_at": [0.0, 0.0, 0.8],
+        "up_direction": [0.0, 0.0, 1.0],
+    }
     m.update(over)
     return m
 
@@ -134,9 +150,27 @@ def closes(ws, timeout: float = 15.0) -> bool:
 
 
 def junk_values(rng: random.Random) -> list[Any]:
-    return [None, "", "abc", "\x00\xff", "é" * 5000, -1, 0, 2**63 - 1, -2**63, 1e308, -1e308, float("nan"),
-            float("inf"), [], [1, 2], {"a": 1}, True, b"\x00\x01", "".join(rng.choice(string.printable)
-                                                                          for _ in range(300))]
+    return [
+        None,
+        "",
+        "abc",
+        "\x00\xff",
+        "é" * 5000,
+        -1,
+        0,
+        2**63 - 1,
+        -(2**63),
+        1e308,
+        -1e308,
+        float("nan"),
+        float("inf"),
+        [],
+        [1, 2],
+        {"a": 1},
+        True,
+        b"\x00\x01",
+        "".join(rng.choice(string.printable) for _ in range(300)),
+    ]
 
 
 @pytest.fixture(scope="module")
@@ -147,20 +181,37 @@ def app(tmp_path_factory):
     from study.protocol import Study
 
     db = tmp_path_factory.mktemp("fuzz") / "study.db"
-    raw = {"study": {"name": "fuzz"}, "defaults": {"fleet_steps": 5000, "robots": 1},
-           "practice": {"concentration": True, "operator_demo": False, "robot_gated_episode": False,
-                        "human_gated_exploration": False, "robots": 1},
-           # the condition is ended early below: ask_incomplete = true still asks its questionnaire
-           "concentration": {"practice_cards": 12, "study_cards": 12},
-           "tlx": {"mode": "paper", "ask_incomplete": True},
-           "conditions": [{"name": "ThriftyDAgger", "algorithm": "thrifty"}]}
+    raw = {
+        "study": {"name": "fuzz"},
+        "defaults": {"fleet_steps": 5000, "robots": 1},
+        "practice": {
+            "concentration": True,
+            "operator_demo": False,
+            "robot_gated_episode": False,
+            "human_gated_exploration": False,
+            "robots": 1,
+        },
+        # the condition is ended early below: ask_incomplete = true still asks its questionnaire
+        "concentration": {"practice_cards": 12, "study_cards": 12},
+        "tlx": {"mode": "paper", "ask_incomplete": True},
+        "conditions": [{"name": "ThriftyDAgger", "algorithm": "thrifty"}],
+    }
     with Study.create(db, config_from_dict(raw)) as st:
         st.add_participant("F1")
     cache = Path(os.environ.get("THRIFTY_TEST_CACHE", Path(tempfile.gettempdir()) / "thrifty-test-cache"))
-    cfg = ServeConfig(study=db, participant="F1", port=free_port(), experimenter_port=free_port(),
-                      bridge_port=free_port(), cache=cache, speed=2.0, robots=1, debug_endpoint=True,
-                      prepare=PrepareConfig(demos=2, q_rollouts=1, policy_steps=60, q_steps=60, workers=1),
-                      threshold_overrides={"thrifty": ASK_NEVER_CEDE})
+    cfg = ServeConfig(
+        study=db,
+        participant="F1",
+        port=free_port(),
+        experimenter_port=free_port(),
+        bridge_port=free_port(),
+        cache=cache,
+        speed=2.0,
+        robots=1,
+        debug_endpoint=True,
+        prepare=PrepareConfig(demos=2, q_rollouts=1, policy_steps=60, q_steps=60, workers=1),
+        threshold_overrides={"thrifty": ASK_NEVER_CEDE},
+    )
     a = ThriftyApp(cfg).start()
     try:
         assert a.ready.wait(900), "the app did not get ready"
@@ -187,8 +238,11 @@ def alive(app) -> None:
     wait_for(lambda: app.stats["ui_ticks"] > t0 + 5, 20, "the UI loop")
     probe = RawViser(app.server.get_port())
     try:
-        wait_for(lambda: (probe.pump(0.2), any(m["type"] == "GuiMarkdownMessage" for m in probe.gui.values()))[1],
-                 20, "a new page to get its GUI")
+        wait_for(
+            lambda: (probe.pump(0.2), any(m["type"] == "GuiMarkdownMessage" for m in probe.gui.values()))[1],
+            20,
+            "a new page to get its GUI",
+        )
     finally:
         probe.close()
 
@@ -230,11 +284,21 @@ def test_the_key_bridge_survives_junk_floods_and_huge_frames(app, pages):
         frames.append(json.dumps({"t": "ui", "n": "flip", "v": v}, default=str))
         frames.append(json.dumps({"t": "key", "k": str(v)[:20], "d": 1, "s": 1, "ts": 1.0}, default=str))
         frames.append(json.dumps({"t": str(v)[:20]}, default=str))
-    frames += ["", "{", "[]", "null", "1e999", '{"t": "key"}', '{"t":"ui","n":"","v":1}', "\ud800".encode("utf-8",
-               "surrogatepass").decode("utf-8", "replace"), json.dumps({"t": "ui", "n": "flip" * 20, "v": 1}),
-               json.dumps({"t": "ui", "n": "unknown_action", "v": 3}), json.dumps([{"t": "key"}] * 50),
-               "{" * 500 + "}" * 500]
-    for i in range(30):
+    frames += [
+        "",
+        "{",
+        "[]",
+        "null",
+        "1e999",
+        '{"t": "key"}',
+        '{"t":"ui","n":"","v":1}',
+        "\ud800".encode("utf-8", "surrogatepass").decode("utf-8", "replace"),
+        json.dumps({"t": "ui", "n": "flip" * 20, "v": 1}),
+        json.dumps({"t": "ui", "n": "unknown_action", "v": 3}),
+        json.dumps([{"t": "key"}] * 50),
+        "{" * 500 + "}" * 500,
+    ]
+    for _ in range(30):
         frames.append(bytes(rng.randrange(256) for _ in range(rng.randrange(1, 200))))  # binary frames
         frames.append("".join(rng.choice(string.printable) for _ in range(rng.randrange(1, 300))))
     frames = [f for f in frames if len(f) < 2000]  # bigger frames close the socket (tested below)
@@ -255,8 +319,12 @@ def test_the_key_bridge_survives_junk_floods_and_huge_frames(app, pages):
     # only well-formed card numbers flipped cards; every flip that counted is in the file
     time.sleep(1.0)
     n_flips = game.stats.total_flips - flips0
-    assert 0 < n_flips <= valid_flips + sum(isinstance(v, int) and not isinstance(v, bool) and 0 <= v < 12
-                                            for v in junk_values(rng))
+    assert (
+        0
+        < n_flips
+        <= valid_flips
+        + sum(isinstance(v, int) and not isinstance(v, bool) and 0 <= v < 12 for v in junk_values(rng))
+    )
     recorded = db_rows(app, "SELECT COUNT(*) FROM events WHERE type = 'game_flip'")[0][0]
     assert recorded == game.stats.total_flips
     # a flood of key presses is rate-limited, never queued up without bound
@@ -299,9 +367,11 @@ def test_gui_callbacks_take_malformed_messages_without_harm(app, pages):
     exp.update(exp.find("Dropdown", "Participant"), value="NOBODY")
     exp.click(exp.find("Button", "Start / resume"))
     exp.click(exp.find("Button", "Start next part"))  # refused: a part is running
-    for junk in ({"type": "GuiUpdateMessage", "uuid": "no-such-uuid", "updates": {"value": 1}},
-                 {"type": "GuiUpdateMessage", "uuid": add, "updates": {"no_such_prop": 1}},
-                 camera(position=[float("nan")] * 3, fov=-1.0, image_width=0)):
+    for junk in (
+        {"type": "GuiUpdateMessage", "uuid": "no-such-uuid", "updates": {"value": 1}},
+        {"type": "GuiUpdateMessage", "uuid": add, "updates": {"no_such_prop": 1}},
+        camera(position=[float("nan")] * 3, fov=-1.0, image_width=0),
+    ):
         exp.send(junk)
     exp.pump(1.0)
     assert not exp.closed
@@ -326,16 +396,28 @@ def test_gui_callbacks_take_malformed_messages_without_harm(app, pages):
     ctrl.complete()
     ctrl.next()
     assert ctrl.activity.kind == "tlx"
-    form = wait_for(lambda: (page.pump(0.2), page.html_containing("data-testid='tlx-form'"))[1], 30,
-                    "the questionnaire on the page")
+    form = wait_for(
+        lambda: (page.pump(0.2), page.html_containing("data-testid='tlx-form'"))[1],
+        30,
+        "the questionnaire on the page",
+    )
     assert " checked" not in form and form.count("type='radio'") == 2 * 5  # nothing pre-set
     # the form's marks and its Submit come over the bridge (ui 'tlx'): junk marks are ignored,
     # and every Submit before both scales are marked is refused (the page says what is missing)
     ws = bridge_socket(app, page)
     errors0 = app.bridge.stats.callback_errors
-    junk = [v for v in junk_values(rng)] + ["r:0:mental_demand:0", "r:0:mental_demand:6", "r:1:frustration:3",
-                                           "r:0:effort:3", "p:0:effort", "r:0:frustration:2.5", "r:-1:frustration:3",
-                                           "r::frustration:3", "r:0:frustration:" + "9" * 40, "submit "]
+    junk = [v for v in junk_values(rng)] + [
+        "r:0:mental_demand:0",
+        "r:0:mental_demand:6",
+        "r:1:frustration:3",
+        "r:0:effort:3",
+        "p:0:effort",
+        "r:0:frustration:2.5",
+        "r:-1:frustration:3",
+        "r::frustration:3",
+        "r:0:frustration:" + "9" * 40,
+        "submit ",
+    ]
     for v in junk:
         frame = json.dumps({"t": "ui", "n": "tlx", "v": v}, default=str)
         if len(frame) >= 2000:
@@ -345,8 +427,11 @@ def test_gui_callbacks_take_malformed_messages_without_harm(app, pages):
         time.sleep(0.05)  # under the page rate limit
     ws.send(json.dumps({"t": "ui", "n": "tlx", "v": "r:0:mental_demand:2"}))
     ws.send(json.dumps({"t": "ui", "n": "tlx", "v": "submit"}))  # frustration is still missing
-    wait_for(lambda: (page.pump(0.2), page.html_containing("Not answered yet: Part 1 of 1: Frustration"))[1], 20,
-             "the refusal naming the missing scale")
+    wait_for(
+        lambda: (page.pump(0.2), page.html_containing("Not answered yet: Part 1 of 1: Frustration"))[1],
+        20,
+        "the refusal naming the missing scale",
+    )
     page.pump(1.0)
     assert ctrl.activity.kind == "tlx"  # no junk answer was stored
     assert db_rows(app, "SELECT COUNT(*) FROM tlx") == [(0,)]
@@ -382,23 +467,26 @@ def run_bot_cli(argv: list[str]) -> tuple[int, str]:
     return run_cli(["bot", *argv])  # `thrifty-study bot ...`
 
 
-@pytest.mark.parametrize("argv,needle", [
-    (["serve", "--port", "-5", "--demo"], "--port must be 0..65535"),
-    (["serve", "--port", "99999", "--demo"], "--port must be 0..65535"),
-    (["serve", "--port", "abc", "--demo"], ""),
-    (["serve", "--robots", "0", "--demo"], "--robots must be 1..6"),
-    (["serve", "--speed", "-1", "--demo"], "--speed must be >= 0"),
-    (["serve", "--speed", "nan-ish", "--demo"], ""),
-    (["serve", "--host", "0.0.0.0", "--demo"], "--token"),
-    (["serve", "--port", "9000", "--bridge-port", "9000", "--demo"], "must differ"),
-    (["serve"], "--study"),
-    (["study", "add", "--db", "/nonexistent/dir/x.db"], "no study database"),
-    (["study", "add", "/nonexistent/dir/x.db"], ""),
-    (["export", "--study", "/nonexistent.db", "--out", "/tmp/out-x"], "no study database"),
-    (["serve", "--demo", "--no-such-flag"], ""),
-    (["\x00junk"], ""),
-    (["serve", "--port", "1" * 5000, "--demo"], ""),
-])
+@pytest.mark.parametrize(
+    "argv,needle",
+    [
+        (["serve", "--port", "-5", "--demo"], "--port must be 0..65535"),
+        (["serve", "--port", "99999", "--demo"], "--port must be 0..65535"),
+        (["serve", "--port", "abc", "--demo"], ""),
+        (["serve", "--robots", "0", "--demo"], "--robots must be 1..6"),
+        (["serve", "--speed", "-1", "--demo"], "--speed must be >= 0"),
+        (["serve", "--speed", "nan-ish", "--demo"], ""),
+        (["serve", "--host", "0.0.0.0", "--demo"], "--token"),
+        (["serve", "--port", "9000", "--bridge-port", "9000", "--demo"], "must differ"),
+        (["serve"], "--study"),
+        (["study", "add", "--db", "/nonexistent/dir/x.db"], "no study database"),
+        (["study", "add", "/nonexistent/dir/x.db"], ""),
+        (["export", "--study", "/nonexistent.db", "--out", "/tmp/out-x"], "no study database"),
+        (["serve", "--demo", "--no-such-flag"], ""),
+        (["\x00junk"], ""),
+        (["serve", "--port", "1" * 5000, "--demo"], ""),
+    ],
+)
 def test_cli_flags_with_junk_give_one_clear_error(argv, needle):
     rc, text = run_cli(argv)
     assert rc == 2, text
@@ -406,22 +494,25 @@ def test_cli_flags_with_junk_give_one_clear_error(argv, needle):
     assert needle in text
 
 
-@pytest.mark.parametrize("argv,needle", [
-    (["--url", "ftp://x"], "--url must be an http"),
-    (["--url", "http://"], "has no host"),
-    (["--url", "http://127.0.0.1:99999"], "Port out of range"),
-    (["--url", "http://127.0.0.1:1", "--memory", "2"], "--memory must be in [0, 1]"),
-    (["--url", "http://127.0.0.1:1", "--reaction-s", "-1"], "--reaction-s must be 0..3600"),
-    (["--url", "http://127.0.0.1:1", "--tlx-value", "1000"], "--tlx-value must be 0..100"),
-    (["--url", "http://127.0.0.1:1", "--max-minutes", "0"], "--max-minutes"),
-    (["--url", "http://127.0.0.1:1", "--participant", "../x"], "participant ID"),
-    (["--url", "http://127.0.0.1:1", "--participant", "P1"], "--participant needs --experimenter-url"),
-    (["--url", "http://127.0.0.1:1", "--chromium", "/no/such/chromium"], "no such file"),
-    (["--url", "http://127.0.0.1:1", "--report", "/proc/version/r.json"], "is not a folder"),
-    (["--url", "http://127.0.0.1:1"], "cannot open http://127.0.0.1:1"),
-    (["--url"], ""),
-    (["--url", "http://x", "--key-interval-s", "fast"], ""),
-])
+@pytest.mark.parametrize(
+    "argv,needle",
+    [
+        (["--url", "ftp://x"], "--url must be an http"),
+        (["--url", "http://"], "has no host"),
+        (["--url", "http://127.0.0.1:99999"], "Port out of range"),
+        (["--url", "http://127.0.0.1:1", "--memory", "2"], "--memory must be in [0, 1]"),
+        (["--url", "http://127.0.0.1:1", "--reaction-s", "-1"], "--reaction-s must be 0..3600"),
+        (["--url", "http://127.0.0.1:1", "--tlx-value", "1000"], "--tlx-value must be 0..100"),
+        (["--url", "http://127.0.0.1:1", "--max-minutes", "0"], "--max-minutes"),
+        (["--url", "http://127.0.0.1:1", "--participant", "../x"], "participant ID"),
+        (["--url", "http://127.0.0.1:1", "--participant", "P1"], "--participant needs --experimenter-url"),
+        (["--url", "http://127.0.0.1:1", "--chromium", "/no/such/chromium"], "no such file"),
+        (["--url", "http://127.0.0.1:1", "--report", "/proc/version/r.json"], "is not a folder"),
+        (["--url", "http://127.0.0.1:1"], "cannot open http://127.0.0.1:1"),
+        (["--url"], ""),
+        (["--url", "http://x", "--key-interval-s", "fast"], ""),
+    ],
+)
 def test_bot_flags_with_junk_give_one_clear_error(argv, needle):
     rc, text = run_bot_cli(argv)
     assert rc == 2, text

@@ -23,7 +23,6 @@ from types import SimpleNamespace
 
 import numpy as np
 import pytest
-
 from fakes import FakeTask, ScriptedController
 from waiting import free_port, wait_for
 
@@ -32,8 +31,15 @@ from thrifty_core.events import Emitter, FakeClock, ListSink
 from thrifty_core.fleet import Fleet, LocalBackend, Mode
 
 CHROMIUM = shutil.which("chromium")
-ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-background-networking",
-        "--disable-component-update", "--disable-sync", "--no-first-run"]
+ARGS = [
+    "--headless",
+    "--no-sandbox",
+    "--disable-gpu",
+    "--disable-background-networking",
+    "--disable-component-update",
+    "--disable-sync",
+    "--no-first-run",
+]
 ALWAYS_ASK_CEDE = {"delta_h": -1.0, "beta_h": 2.0, "delta_r": 1e9, "beta_r": 2.0}
 VIEWPORT = {"width": 1400, "height": 850}
 
@@ -69,8 +75,13 @@ def test_the_fleet_applies_a_key_only_to_the_shown_robot_while_it_is_served():
     cmds, outcome = fleet.shown_key(0, "r", view=7)
     assert (cmds, outcome) == ([], "dropped")
     drop = sink.of_type("key_dropped")[-1]
-    assert drop.robot == 0 and drop.data == {"key": "r", "shown": 0, "served": 1,
-                                             "why": "robot not shown", "view": 7}
+    assert drop.robot == 0 and drop.data == {
+        "key": "r",
+        "shown": 0,
+        "served": 1,
+        "why": "robot not shown",
+        "view": 7,
+    }
     # shown robot 1 but the app holds the key (not confirmed / lockout): dropped too
     cmds, outcome = fleet.shown_key(1, "r", hold="lockout")
     assert outcome == "dropped" and sink.of_type("key_dropped")[-1].data["why"] == "lockout"
@@ -100,8 +111,18 @@ def test_a_key_with_nothing_shown_and_nothing_served_is_a_refused_key_press():
 
 # ----------------------------------------------------------------------------- unit: the bridge
 def _ev(shown, view) -> KeyEvent:
-    return KeyEvent(client_id=5, key="w", down=True, repeat=False, synthetic=False, seq=1,
-                    client_time_ms=0.0, received_time=0.0, shown_robot=shown, view=view)
+    return KeyEvent(
+        client_id=5,
+        key="w",
+        down=True,
+        repeat=False,
+        synthetic=False,
+        seq=1,
+        client_time_ms=0.0,
+        received_time=0.0,
+        shown_robot=shown,
+        view=view,
+    )
 
 
 def test_the_bridge_holds_keys_until_the_page_confirms_the_view_plus_the_lockout():
@@ -186,8 +207,12 @@ def test_the_side_view_mirrors_the_served_robot_and_faces_the_camera(viser_serve
         to_cam[2] = 0.0
         assert y_axis @ to_cam / np.linalg.norm(to_cam) > 0.999
         # ... inside the picture, up and to the right of the served robot, and farther away
-        u, v = _project(SimpleNamespace(position=cam.position, look_at=cam.look_at, up_direction=(0, 0, 1),
-                                        fov=cam.fov, aspect=0.8), centre)
+        u, v = _project(
+            SimpleNamespace(
+                position=cam.position, look_at=cam.look_at, up_direction=(0, 0, 1), fov=cam.fov, aspect=0.8
+            ),
+            centre,
+        )
         assert 0.2 < u < 0.8 and 0.2 < v < 0.8
     datas[0].qpos[0] = 0.2
     mujoco.mj_forward(m, datas[0])
@@ -206,10 +231,16 @@ def test_the_overview_makes_the_robots_large(viser_server, aspect):
     m = mujoco.MjModel.from_xml_string(SMALL_XML)
     fleet = FleetScene(viser_server, [m] * 3, root=f"/t_ov{int(aspect * 100)}")
     pose = fleet.overview_pose(aspect=aspect)
-    cam = SimpleNamespace(position=pose.position, look_at=pose.look_at, up_direction=(0, 0, 1),
-                          fov=pose.fov, aspect=aspect)
-    pts = [r.world_table_center + np.array([dx, dy, dz]) for r in fleet.robots
-           for dx in (-0.4, 0.4) for dy in (-0.4, 0.4) for dz in (0.0, 0.85)]
+    cam = SimpleNamespace(
+        position=pose.position, look_at=pose.look_at, up_direction=(0, 0, 1), fov=pose.fov, aspect=aspect
+    )
+    pts = [
+        r.world_table_center + np.array([dx, dy, dz])
+        for r in fleet.robots
+        for dx in (-0.4, 0.4)
+        for dy in (-0.4, 0.4)
+        for dz in (0.0, 0.85)
+    ]
     uv = np.array([_project(cam, p) for p in pts])
     assert np.all(np.abs(uv) < 1.0)  # every table and arm in the picture
     width = uv[:, 0].max() - uv[:, 0].min()
@@ -226,8 +257,14 @@ def app():
 
     cache = Path(os.environ.get("THRIFTY_TEST_CACHE", Path(tempfile.gettempdir()) / "thrifty-test-cache"))
     cfg = ServeConfig(
-        demo=True, port=free_port(), experimenter_port=free_port(), bridge_port=free_port(),
-        cache=cache, speed=2.0, blackout=True, key_lockout_s=0.3,
+        demo=True,
+        port=free_port(),
+        experimenter_port=free_port(),
+        bridge_port=free_port(),
+        cache=cache,
+        speed=2.0,
+        blackout=True,
+        key_lockout_s=0.3,
         prepare=PrepareConfig(demos=2, q_rollouts=1, policy_steps=60, q_steps=60, workers=1),
         threshold_overrides={"thrifty": ALWAYS_ASK_CEDE},
     )
@@ -286,8 +323,15 @@ def page(app, browser):
     pg.route_web_socket(lambda url: f":{port}/ws?token=" in url, gate.handler)
     pg.goto(f"http://127.0.0.1:{app.cfg.port}")
     pg.wait_for_selector("[data-testid=teleop-banner]", timeout=60_000)
-    wait_for(lambda: app.participant is not None and app.bridge.page(app.participant)
-             and app.bridge.page(app.participant).connected, 30, "the bridge to connect")
+    wait_for(
+        lambda: (
+            app.participant is not None
+            and app.bridge.page(app.participant)
+            and app.bridge.page(app.participant).connected
+        ),
+        30,
+        "the bridge to connect",
+    )
     pg.gate = gate
     yield pg
     pg.close()
@@ -317,8 +361,10 @@ def events(app, *types):
 
 def shown_on_page(page):
     """The robot the page's bridge says it shows, and whether its keys count."""
-    return page.evaluate("[window.__thriftyBridge.state.shownRobot, document.body.dataset.thriftyKeys,"
-                         " document.body.dataset.thriftyArmed]")
+    return page.evaluate(
+        "[window.__thriftyBridge.state.shownRobot, document.body.dataset.thriftyKeys,"
+        " document.body.dataset.thriftyArmed]"
+    )
 
 
 def _ready_for(app, page, robot: int) -> None:
@@ -336,6 +382,7 @@ def test_the_teleop_view_has_a_side_view_of_the_served_robot(app, page):
     assert side.label.text == f"Robot {served + 1} · side view"
     # the side view mirrors the served robot's bodies (same poses in its own, turned frame)
     rs = app.scene.robots[served]
+
     def same_poses():
         shown = side._visible[side._moving_idx] & rs._visible[rs._moving_idx]
         a, b = side._last_pos[side._moving_idx][shown], rs._last_pos[rs._moving_idx][shown]
@@ -380,8 +427,15 @@ def test_a_key_for_the_robot_still_shown_after_a_switch_is_dropped(app, page):
     n_a = cond.fleet.robots[a].human_actions
     page.keyboard.press("s")  # applied to A; A cedes after one step and B is served
     wait_pg(page, lambda: cond.fleet.robots[a].human_actions > n_a, 20, "A's step")
-    b = wait_pg(page, lambda: cond.snapshot().serving not in (None, a) and cond.snapshot().serving + 1, 30,
-                 "the next robot") - 1
+    b = (
+        wait_pg(
+            page,
+            lambda: cond.snapshot().serving not in (None, a) and cond.snapshot().serving + 1,
+            30,
+            "the next robot",
+        )
+        - 1
+    )
     wait_pg(page, lambda: app.bridge.page(pid).view_robot == b, 10, "the server to switch the view")
     wait_pg(page, lambda: page.gate.held, 10, "the view message to be held")
     assert shown_on_page(page)[0] == a  # the page still shows A
@@ -403,8 +457,12 @@ def test_a_key_for_the_robot_still_shown_after_a_switch_is_dropped(app, page):
     page.keyboard.press("r")
     wait_pg(page, lambda: cond.fleet.robots[b].human_actions > n_b, 20, "the key on B")
     # the robot's counter moves when the step is dispatched; its event may still be on its way
-    step = wait_pg(page, lambda: [e for e in events(app, "human_action") if e.data.get("key") == "r"], 10,
-                   "the human_action event of the key on B")[-1]
+    step = wait_pg(
+        page,
+        lambda: [e for e in events(app, "human_action") if e.data.get("key") == "r"],
+        10,
+        "the human_action event of the key on B",
+    )[-1]
     assert step.robot == b
     assert cond.fleet.robots[a].human_actions == n_a
     # no key was ever applied to a robot other than the one its page showed
@@ -420,14 +478,20 @@ def test_the_observer_frames_the_served_robot_and_its_w_does_not_move_its_camera
         before = set(app.clients)
         obs.goto(f"http://127.0.0.1:{app.cfg.port}")
         obs.get_by_text("Observer view", exact=False).wait_for(timeout=60_000)
-        oid = wait_for(lambda: next((c for c in set(app.clients) - before
-                                     if app.clients[c].role == "observer"), None), 30, "the observer")
+        oid = wait_for(
+            lambda: next((c for c in set(app.clients) - before if app.clients[c].role == "observer"), None),
+            30,
+            "the observer",
+        )
         wait_for(lambda: app.bridge.page(oid) and app.bridge.page(oid).connected, 30, "its bridge")
         client = app.server.get_clients()[oid]
         served = wait_for(lambda: cond.snapshot().serving is not None and cond.snapshot().serving + 1, 60) - 1
         table = app.scene.robots[served].world_table_center
-        wait_for(lambda: abs(float(client.camera.look_at[1]) - float(table[1])) < 0.05, 15,
-                 "the observer's camera on the served robot")
+        wait_for(
+            lambda: abs(float(client.camera.look_at[1]) - float(table[1])) < 0.05,
+            15,
+            "the observer's camera on the served robot",
+        )
         u, v = _project(client.camera, table)
         assert abs(u) < 0.2 and abs(v) < 0.6
         # W (held) and A/S/D never reach viser's camera on an observer's page
@@ -443,7 +507,19 @@ def test_the_observer_frames_the_served_robot_and_its_w_does_not_move_its_camera
             obs.keyboard.press(k)
         time.sleep(0.8)
         st = obs.evaluate("window.__thriftyBridge.state")
-        assert st["cameraLocked"] and st["stopped"] >= 4, {k: st[k] for k in ("closed", "stopped", "sent", "received", "audioUnlocked", "seq", "notSent", "ignoredTyping")}
+        assert st["cameraLocked"] and st["stopped"] >= 4, {
+            k: st[k]
+            for k in (
+                "closed",
+                "stopped",
+                "sent",
+                "received",
+                "audioUnlocked",
+                "seq",
+                "notSent",
+                "ignoredTyping",
+            )
+        }
         if cond.snapshot().serving == served:  # (a switch would re-frame it on purpose)
             moved = (client.camera.position, pos0, client.camera.look_at, look0, client.camera.aspect)
             if np.linalg.norm(np.array(client.camera.position) - pos0) > 1e-6:
@@ -462,10 +538,23 @@ def test_the_observer_frames_the_served_robot_and_its_w_does_not_move_its_camera
 def test_human_gated_digits_hand_back_and_a_large_view_of_the_robots(app, page):
     page.get_by_role("combobox", name="Algorithm", exact=True).click()
     page.get_by_role("option", name="HG-DAgger (human-gated)").click()
-    wait_pg(page, lambda: app.controller.algorithm == "hgdagger" and app.controller.activity.condition is not None
-             and app.controller.activity.condition.fleet.human_gated, 60, "the switch to HG-DAgger")
+    wait_pg(
+        page,
+        lambda: (
+            app.controller.algorithm == "hgdagger"
+            and app.controller.activity.condition is not None
+            and app.controller.activity.condition.fleet.human_gated
+        ),
+        60,
+        "the switch to HG-DAgger",
+    )
     cond = app.controller.activity.condition
-    wait_pg(page, lambda: page.get_attribute("[data-testid=teleop-banner]", "data-state") == "watching", 20, "HG view")
+    wait_pg(
+        page,
+        lambda: page.get_attribute("[data-testid=teleop-banner]", "data-state") == "watching",
+        20,
+        "HG view",
+    )
     wait_pg(page, lambda: all(r.mode.value == "autonomous" for r in cond.fleet.robots), 30, "robots running")
     assert not app.scene.side.root_frame.visible  # HG: every robot in view, no side view
     # the three robots fill the picture: their tables span most of the canvas width
@@ -473,8 +562,11 @@ def test_human_gated_digits_hand_back_and_a_large_view_of_the_robots(app, page):
 
     def framed():  # the page has reported its new canvas and the camera the overview for it
         want = app.scene.overview_pose(aspect=float(client.camera.aspect))
-        return np.allclose(client.camera.position, want.position, atol=1e-3) and np.allclose(
-            client.camera.look_at, want.look_at, atol=1e-3) and abs(float(client.camera.fov) - want.fov) < 1e-3
+        return (
+            np.allclose(client.camera.position, want.position, atol=1e-3)
+            and np.allclose(client.camera.look_at, want.look_at, atol=1e-3)
+            and abs(float(client.camera.fov) - want.fov) < 1e-3
+        )
 
     wait_pg(page, framed, 15, "the overview camera")
     xs = []
@@ -499,8 +591,12 @@ def test_human_gated_digits_hand_back_and_a_large_view_of_the_robots(app, page):
     page.keyboard.press("3")  # take robot 3 (robot 2 is handed back) ...
     page.keyboard.press("r")  # ... and press at once: the page still shows robot 2
     wait_pg(page, lambda: cond.snapshot().serving == 2, 15, "take-over of robot 3")
-    wait_pg(page, lambda: events(app, "key_dropped")[drops0:] or cond.fleet.robots[2].human_actions > n2, 15,
-             "the key to be dropped or applied to robot 3")
+    wait_pg(
+        page,
+        lambda: events(app, "key_dropped")[drops0:] or cond.fleet.robots[2].human_actions > n2,
+        15,
+        "the key to be dropped or applied to robot 3",
+    )
     page.wait_for_timeout(1000 * 0.5)
     assert cond.fleet.robots[1].human_actions == n1  # never applied to the robot handed back
     for d in events(app, "key_dropped")[drops0:]:

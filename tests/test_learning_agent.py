@@ -11,11 +11,25 @@ import pytest
 import torch
 
 from thrifty_core.errors import UnknownNameError
-from thrifty_core.learning import (Agent, AgentConfig, ClassifierConfig, EnsembleConfig, LearningError,
-                                   NotFittedError, QConfig, Transitions, order_statistic)
+from thrifty_core.learning import (
+    Agent,
+    AgentConfig,
+    ClassifierConfig,
+    EnsembleConfig,
+    LearningError,
+    NotFittedError,
+    QConfig,
+    Transitions,
+    order_statistic,
+)
 
-TINY = dict(obs_dim=6, act_dim=3, ensemble=EnsembleConfig(hidden=(16, 16), epochs=2, steps_per_epoch=60),
-            q=QConfig(hidden=(16, 16), steps=100), classifier=ClassifierConfig(hidden=(16, 16), steps=100))
+TINY = dict(
+    obs_dim=6,
+    act_dim=3,
+    ensemble=EnsembleConfig(hidden=(16, 16), epochs=2, steps_per_epoch=60),
+    q=QConfig(hidden=(16, 16), steps=100),
+    classifier=ClassifierConfig(hidden=(16, 16), steps=100),
+)
 
 
 @pytest.fixture(autouse=True, scope="module")
@@ -33,8 +47,10 @@ def _data(n: int = 300, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
 
 
 def _transitions(obs: np.ndarray, act: np.ndarray) -> Transitions:
-    parts = [Transitions.from_trajectory(obs[i:i + 31], act[i:i + 30], success=(i // 30) % 2 == 0)
-             for i in range(0, 270, 30)]
+    parts = [
+        Transitions.from_trajectory(obs[i : i + 31], act[i : i + 30], success=(i // 30) % 2 == 0)
+        for i in range(0, 270, 30)
+    ]
     return Transitions.concat(parts)
 
 
@@ -56,7 +72,7 @@ def test_fit_initial_sets_delta_h_and_delta_r_from_the_split() -> None:
     ho, tr = init.holdout_index, init.train_index
     assert a.thresholds.delta_h == order_statistic(np.asarray(a.policy.novelty(obs[ho])), 1 - 0.01)
     expected_r = float(np.mean(np.sum((a.policy.act(obs[tr]) - act[tr]) ** 2, axis=1)))
-    assert a.thresholds.delta_r == pytest.approx(expected_r, rel=1e-6)   # labels are float32 inside
+    assert a.thresholds.delta_r == pytest.approx(expected_r, rel=1e-6)  # labels are float32 inside
     assert (a.thresholds.beta_h, a.thresholds.beta_r) == (pytest.approx(0.52), pytest.approx(0.505))
     assert len(init.policy.val_loss) == 2 and a.version == 1
 
@@ -66,12 +82,14 @@ def test_evaluate_shapes_and_consistency() -> None:
     obs, _ = _data(20, seed=5)
     ev = a.evaluate(obs[0])
     assert ev.action.shape == (3,) and isinstance(ev.novelty, float) and 0.0 <= ev.risk <= 1.0
-    assert math.isnan(ev.unsafe_prob)                       # Thrifty has no classifier
+    assert math.isnan(ev.unsafe_prob)  # Thrifty has no classifier
     evb = a.evaluate(obs)
     assert evb.action.shape == (20, 3) and evb.novelty.shape == (20,) and evb.risk.shape == (20,)
-    np.testing.assert_allclose(evb.action[0], ev.action, atol=1e-6)   # float32 round-off: batch vs single
+    np.testing.assert_allclose(evb.action[0], ev.action, atol=1e-6)  # float32 round-off: batch vs single
     np.testing.assert_allclose(a.policy.act(obs), evb.action)
-    np.testing.assert_allclose(evb.risk, 1.0 - np.asarray(a.q.q(obs, evb.action.astype(np.float32))), rtol=1e-6)
+    np.testing.assert_allclose(
+        evb.risk, 1.0 - np.asarray(a.q.q(obs, evb.action.astype(np.float32))), rtol=1e-6
+    )
 
 
 def test_thrifty_decisions_follow_thresholds_and_feed_the_tuner() -> None:
@@ -117,12 +135,12 @@ def test_models_must_be_trained_first() -> None:
         a.evaluate(o)
     obs, act = _data()
     a.fit_initial(obs, act)
-    assert math.isnan(a.evaluate(o).risk)                    # untrained Q: no risk yet
+    assert math.isnan(a.evaluate(o).risk)  # untrained Q: no risk yet
     with pytest.raises(NotFittedError, match="Q-function"):
         a.decide_robot(o)
     nr = Agent(algorithm="thrifty-no-risk", **TINY)
     nr.fit_initial(obs, act)
-    assert nr.decide_robot(o).reason in ("ok", "novelty")   # -Risk needs no Q
+    assert nr.decide_robot(o).reason in ("ok", "novelty")  # -Risk needs no Q
     with pytest.raises(LearningError, match="obs"):
         nr.decide_robot(np.zeros(5))
     with pytest.raises(LearningError, match="one observation"):
@@ -136,7 +154,7 @@ def test_safedagger_and_lazydagger_use_the_classifier() -> None:
     for name in ("safedagger", "lazydagger"):
         a = Agent(algorithm=name, **TINY)
         init = a.fit_initial(obs, act)
-        assert (init.n_train, init.n_holdout) == (210, 90)     # 30% hold-out (authors' code)
+        assert (init.n_train, init.n_holdout) == (210, 90)  # 30% hold-out (authors' code)
         assert init.classifier is not None and a.classifier.fitted
         o = obs[0]
         p = a.evaluate(o).unsafe_prob
@@ -150,7 +168,7 @@ def test_safedagger_and_lazydagger_use_the_classifier() -> None:
         else:
             assert a.decide_human(o, a_r) == (True, "cede")
             assert a.decide_human(o, a_r + 1.0) == (False, "hold")  # 3 > 0.075
-        assert not a.end_episode()                             # no tuning for these
+        assert not a.end_episode()  # no tuning for these
 
 
 def test_hgdagger_and_bc() -> None:
@@ -166,7 +184,7 @@ def test_hgdagger_and_bc() -> None:
     bc = Agent(algorithm="bc", **TINY)
     bc.fit_initial(obs, act)
     assert bc.decide_robot(obs[0])[:2] == (False, "ok")
-    assert bc.retrain(obs, act) == {}                         # frozen after the offline fit
+    assert bc.retrain(obs, act) == {}  # frozen after the offline fit
     assert bc.version == 1
 
 
@@ -174,15 +192,21 @@ def test_progress_callback_and_retrain() -> None:
     a = _thrifty()
     calls: list[tuple[str, int, int]] = []
     obs, act = _data()
-    reports = a.retrain(obs, act, _transitions(obs, act), lambda s, d, t: calls.append((s, d, t)),
-                        policy_steps=120, q_steps=250)
+    reports = a.retrain(
+        obs,
+        act,
+        _transitions(obs, act),
+        lambda s, d, t: calls.append((s, d, t)),
+        policy_steps=120,
+        q_steps=250,
+    )
     assert set(reports) == {"policy", "q"}
     for stage, total in (("policy", 120), ("q", 250)):
         mine = [c for c in calls if c[0] == stage]
         assert mine[-1] == (stage, total, total)
         done = [c[1] for c in mine]
         assert done == sorted(done) and len(done) >= 2
-    assert a.version == 4                                      # initial + q + policy + q
+    assert a.version == 4  # initial + q + policy + q
 
 
 def test_clone_and_pickle_are_independent_exact_copies() -> None:
@@ -213,7 +237,7 @@ def test_lazydagger_noise_and_model_swap() -> None:
     a_h = np.array([0.0, 0.5, 1.0])
     noisy = np.array([lazy.executed_supervisor_action(a_h, rng) for _ in range(4000)])
     assert np.all(np.abs(noisy) <= 1.0)
-    assert noisy[:, 0].std() == pytest.approx(np.sqrt(0.02), rel=0.05)      # variance 0.02 per dim
+    assert noisy[:, 0].std() == pytest.approx(np.sqrt(0.02), rel=0.05)  # variance 0.02 per dim
     assert noisy[:, 1].mean() == pytest.approx(0.5, abs=0.01)
     assert np.all(noisy[:, 2] <= 1.0) and np.mean(noisy[:, 2] == 1.0) > 0.4  # clipped at the box
     thr = Agent(algorithm="thrifty", **TINY)

@@ -10,13 +10,26 @@ import pytest
 import torch
 
 from thrifty_core.errors import ThriftyError
-
-from thrifty_core.learning import (Agent, CheckpointError, ClassifierConfig, EnsembleConfig, QConfig, Transitions,
-                                   load_agent, read_checkpoint_meta, save_agent)
+from thrifty_core.learning import (
+    Agent,
+    CheckpointError,
+    ClassifierConfig,
+    EnsembleConfig,
+    QConfig,
+    Transitions,
+    load_agent,
+    read_checkpoint_meta,
+    save_agent,
+)
 from thrifty_core.learning.checkpoint import META_FILE, WEIGHTS_FILE
 
-TINY = dict(obs_dim=6, act_dim=3, ensemble=EnsembleConfig(hidden=(16, 16), epochs=1, steps_per_epoch=80),
-            q=QConfig(hidden=(16, 16), steps=80), classifier=ClassifierConfig(hidden=(16, 16), steps=80))
+TINY = dict(
+    obs_dim=6,
+    act_dim=3,
+    ensemble=EnsembleConfig(hidden=(16, 16), epochs=1, steps_per_epoch=80),
+    q=QConfig(hidden=(16, 16), steps=80),
+    classifier=ClassifierConfig(hidden=(16, 16), steps=80),
+)
 
 
 @pytest.fixture(autouse=True, scope="module")
@@ -52,14 +65,14 @@ def _decisions(a: Agent, obs: np.ndarray) -> list:
 def test_round_trip_is_bit_exact(tmp_path: Path, name: str) -> None:
     a = _agent(name)
     probe = np.random.default_rng(1).uniform(-1, 1, size=(40, 6))
-    for o in probe[:30]:                            # some tuner samples to carry over
+    for o in probe[:30]:  # some tuner samples to carry over
         a.decide_robot(o, **({"human_wants_control": False} if name == "hgdagger" else {}))
     a.end_episode()
     save_agent(a, tmp_path / "ck")
     b = load_agent(tmp_path / "ck")
     ea, eb = a.evaluate(probe), b.evaluate(probe)
     for x, y in zip(ea, eb):
-        np.testing.assert_array_equal(x, y)         # NaNs (no classifier) compare equal too
+        np.testing.assert_array_equal(x, y)  # NaNs (no classifier) compare equal too
     assert b.thresholds == a.thresholds
     assert b.tuner.state_dict() == a.tuner.state_dict()
     assert b.version == a.version and b.config == a.config
@@ -69,7 +82,7 @@ def test_round_trip_is_bit_exact(tmp_path: Path, name: str) -> None:
     a.fit_policy(o, ac, steps=10)
     b.fit_policy(o, ac, steps=10)
     np.testing.assert_array_equal(a.evaluate(probe).action, b.evaluate(probe).action)
-    assert sorted(p.name for p in (tmp_path / "ck").iterdir()) == [META_FILE, WEIGHTS_FILE]   # no temp files
+    assert sorted(p.name for p in (tmp_path / "ck").iterdir()) == [META_FILE, WEIGHTS_FILE]  # no temp files
 
 
 def test_files_hold_only_tensors_and_json(tmp_path: Path) -> None:
@@ -77,11 +90,13 @@ def test_files_hold_only_tensors_and_json(tmp_path: Path) -> None:
     save_agent(a, tmp_path)
     tensors = torch.load(tmp_path / WEIGHTS_FILE, weights_only=True)
     assert isinstance(tensors, dict) and all(isinstance(v, torch.Tensor) for v in tensors.values())
-    assert any(k.startswith("classifier.") for k in tensors) and any(k.startswith("q.target.") for k in tensors)
+    assert any(k.startswith("classifier.") for k in tensors) and any(
+        k.startswith("q.target.") for k in tensors
+    )
     meta = read_checkpoint_meta(tmp_path)
     assert meta["config"]["algorithm"] == "safedagger" and meta["format"] == 1
     assert set(meta["versions"]) >= {"torch", "numpy", "thrifty-study"}
-    assert meta["tuner"]["thresholds"]["unsafe_discrepancy"] == pytest.approx(0.008 * 3 * 2**2)   # act_dim 3
+    assert meta["tuner"]["thresholds"]["unsafe_discrepancy"] == pytest.approx(0.008 * 3 * 2**2)  # act_dim 3
     # saving again over an existing checkpoint replaces it
     a.set_thresholds(unsafe_prob=0.7)
     save_agent(a, tmp_path)
@@ -133,7 +148,7 @@ def test_bad_json_and_inconsistent_meta(tmp_path: Path) -> None:
     with pytest.raises(CheckpointError, match="format 99"):
         load_agent(d)
     meta = json.loads(good)
-    meta["config"]["ensemble"]["hidden"] = [32, 32]       # weights no longer fit the config
+    meta["config"]["ensemble"]["hidden"] = [32, 32]  # weights no longer fit the config
     m.write_text(json.dumps(meta))
     with pytest.raises(CheckpointError, match="inconsistent"):
         load_agent(d)

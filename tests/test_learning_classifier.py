@@ -6,8 +6,15 @@ import numpy as np
 import pytest
 import torch
 
-from thrifty_core.learning import (Agent, ClassifierConfig, DiscrepancyClassifier, EnsembleConfig, LearningError,
-                                   discrepancy, discrepancy_labels)
+from thrifty_core.learning import (
+    Agent,
+    ClassifierConfig,
+    DiscrepancyClassifier,
+    EnsembleConfig,
+    LearningError,
+    discrepancy,
+    discrepancy_labels,
+)
 
 
 @pytest.fixture(autouse=True, scope="module")
@@ -22,7 +29,7 @@ def test_discrepancy_and_labels() -> None:
     a = np.array([[0.0, 0.0], [1.0, 0.0], [0.3, 0.4]])
     b = np.zeros((3, 2))
     np.testing.assert_allclose(discrepancy(a, b), [0.0, 1.0, 0.25])
-    assert discrepancy_labels(a, b, 0.25).tolist() == [False, True, False]   # strictly greater
+    assert discrepancy_labels(a, b, 0.25).tolist() == [False, True, False]  # strictly greater
     assert discrepancy(np.ones(3), np.zeros(3)) == 3.0
 
 
@@ -30,8 +37,10 @@ def test_discrepancy_and_labels() -> None:
 def test_classifier_learns_an_imbalanced_rule(balance: bool) -> None:
     rng = np.random.default_rng(0)
     x = rng.uniform(-1, 1, size=(3000, 3))
-    y = (x[:, 0] > 0.6) & (x[:, 1] > -0.5)        # ~15% positives
-    clf = DiscrepancyClassifier(3, ClassifierConfig(hidden=(32, 32), steps=1500, balance_classes=balance), rng)
+    y = (x[:, 0] > 0.6) & (x[:, 1] > -0.5)  # ~15% positives
+    clf = DiscrepancyClassifier(
+        3, ClassifierConfig(hidden=(32, 32), steps=1500, balance_classes=balance), rng
+    )
     rep = clf.fit(x, y, rng)
     assert 0.1 < y.mean() < 0.2
     if balance:
@@ -42,7 +51,7 @@ def test_classifier_learns_an_imbalanced_rule(balance: bool) -> None:
     yt = (xt[:, 0] > 0.6) & (xt[:, 1] > -0.5)
     pred = np.asarray(clf.unsafe_prob(xt)) > 0.5
     assert np.mean(pred == yt) > 0.93
-    assert np.mean(pred[yt]) > 0.8                 # recall on the minority class
+    assert np.mean(pred[yt]) > 0.8  # recall on the minority class
     p1 = clf.unsafe_prob(xt[0])
     assert isinstance(p1, float) and 0.0 <= p1 <= 1.0
 
@@ -57,7 +66,9 @@ def test_balancing_flags_a_region_where_unsafe_is_likely_but_not_the_majority() 
     outside = np.linspace(-1.0, 0.4, 50)[:, None]
     recalls = {}
     for balance in (True, False):
-        clf = DiscrepancyClassifier(1, ClassifierConfig(hidden=(16, 16), steps=1500, balance_classes=balance), rng)
+        clf = DiscrepancyClassifier(
+            1, ClassifierConfig(hidden=(16, 16), steps=1500, balance_classes=balance), rng
+        )
         clf.fit(x, y, rng)
         recalls[balance] = float(np.mean(np.asarray(clf.unsafe_prob(region)) > 0.5))
         assert np.mean(np.asarray(clf.unsafe_prob(outside)) > 0.5) < 0.1
@@ -68,7 +79,7 @@ def test_pos_weight_is_capped_and_single_class_ok() -> None:
     rng = np.random.default_rng(1)
     x = rng.uniform(size=(500, 2))
     y = np.zeros(500, bool)
-    y[:2] = True                                   # 2 positives vs 498 negatives
+    y[:2] = True  # 2 positives vs 498 negatives
     clf = DiscrepancyClassifier(2, ClassifierConfig(hidden=(8,), steps=20, max_class_weight=10.0), rng)
     assert clf.fit(x, y, rng).extra["pos_weight"] == 10.0
     rep = clf.fit(x, np.zeros(500, bool), rng, steps=300)
@@ -79,21 +90,31 @@ def test_pos_weight_is_capped_and_single_class_ok() -> None:
 
 def test_agent_scales_the_paper_thresholds_and_labels_with_the_current_policy() -> None:
     safe = Agent(algorithm="safedagger", obs_dim=4, act_dim=5)
-    assert safe.thresholds.unsafe_discrepancy == pytest.approx(0.16)          # 0.008 * 5 * 2^2
+    assert safe.thresholds.unsafe_discrepancy == pytest.approx(0.16)  # 0.008 * 5 * 2^2
     lazy = Agent(algorithm="lazydagger", obs_dim=4, act_dim=5)
     assert lazy.thresholds.unsafe_discrepancy == pytest.approx(0.3)
     assert lazy.thresholds.lazy_cede_discrepancy == pytest.approx(0.075)
-    raw = Agent(algorithm="lazydagger", obs_dim=4, act_dim=5, scale_discrepancy_by_action_range=False,
-                discrepancy_beta_h=0.05, lazy_beta_r_ratio=0.5)
+    raw = Agent(
+        algorithm="lazydagger",
+        obs_dim=4,
+        act_dim=5,
+        scale_discrepancy_by_action_range=False,
+        discrepancy_beta_h=0.05,
+        lazy_beta_r_ratio=0.5,
+    )
     assert raw.thresholds.unsafe_discrepancy == 0.05 and raw.thresholds.lazy_cede_discrepancy == 0.025
     assert Agent(algorithm="thrifty", obs_dim=4, act_dim=5).classifier is None
     # labels come from the current policy: fit the policy to zeros, supervisor labels differ
     rng = np.random.default_rng(2)
     obs = rng.uniform(-1, 1, size=(400, 4))
     act = np.zeros((400, 5))
-    act[:100, 0] = 1.0                              # discrepancy ~1 > 0.16 on these rows
-    a = Agent(algorithm="safedagger", obs_dim=4, act_dim=5,
-              ensemble=EnsembleConfig(hidden=(16,), epochs=1, steps_per_epoch=300))
+    act[:100, 0] = 1.0  # discrepancy ~1 > 0.16 on these rows
+    a = Agent(
+        algorithm="safedagger",
+        obs_dim=4,
+        act_dim=5,
+        ensemble=EnsembleConfig(hidden=(16,), epochs=1, steps_per_epoch=300),
+    )
     a.fit_policy(obs, np.zeros((400, 5)))
     labels = a.classifier_labels(obs, act)
     assert labels[:100].all() and not labels[100:].any()

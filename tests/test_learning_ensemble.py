@@ -8,6 +8,7 @@ import torch
 
 from thrifty_core.learning import EnsembleConfig, EnsemblePolicy, LearningError, LoopEnsemble
 
+
 @pytest.fixture(autouse=True, scope="module")
 def _one_torch_thread():
     # the app trains with 1 thread next to the simulator; oversubscribing 2 shared cores is slow
@@ -21,7 +22,9 @@ SMALL = EnsembleConfig(hidden=(64, 64), epochs=1, steps_per_epoch=500, batch_siz
 
 
 def _target(x: np.ndarray) -> np.ndarray:
-    return np.stack([0.6 * np.sin(2 * x[:, 0]), 0.5 * x[:, 1] * x[:, 2], 0.7 * x[:, 3], -0.4 * x[:, 0] + 0.3 * x[:, 1]], 1)
+    return np.stack(
+        [0.6 * np.sin(2 * x[:, 0]), 0.5 * x[:, 1] * x[:, 2], 0.7 * x[:, 3], -0.4 * x[:, 0] + 0.3 * x[:, 1]], 1
+    )
 
 
 def test_novelty_zero_for_identical_members_and_positive_for_different() -> None:
@@ -42,7 +45,7 @@ def test_novelty_zero_for_identical_members_and_positive_for_different() -> None
         pol.net.biases[-1][2] += 0.3
     pol.invalidate_cache()
     m = pol.members(obs).astype(np.float64)
-    expected = m.var(axis=0).mean(axis=-1)      # np.var is the population variance (ddof=0)
+    expected = m.var(axis=0).mean(axis=-1)  # np.var is the population variance (ddof=0)
     nov = np.asarray(pol.novelty(obs))
     assert np.all(nov > 1e-4)
     np.testing.assert_allclose(nov, expected, rtol=1e-9, atol=1e-12)
@@ -50,7 +53,7 @@ def test_novelty_zero_for_identical_members_and_positive_for_different() -> None
     np.testing.assert_allclose(pol.act(obs), m.mean(axis=0), rtol=1e-12)
     a1, n1 = pol.act_and_novelty(obs[3])
     assert a1.shape == (3,) and isinstance(n1, float)
-    np.testing.assert_allclose(a1, m.mean(axis=0)[3], atol=1e-6)   # float32: single vs batch
+    np.testing.assert_allclose(a1, m.mean(axis=0)[3], atol=1e-6)  # float32: single vs batch
 
 
 def test_ensemble_fits_a_known_function() -> None:
@@ -78,7 +81,9 @@ def test_each_member_trains_on_its_own_bootstrap_resample() -> None:
     rng = np.random.default_rng(2)
     x = np.eye(n)
     y = rng.choice([-0.5, 0.5], size=(n, 1))
-    pol = EnsemblePolicy(n, 1, EnsembleConfig(hidden=(64, 64), epochs=1, steps_per_epoch=400, batch_size=24), rng)
+    pol = EnsemblePolicy(
+        n, 1, EnsembleConfig(hidden=(64, 64), epochs=1, steps_per_epoch=400, batch_size=24), rng
+    )
     pol.fit(x, y, rng)
     boot = pol.last_bootstrap
     assert boot.shape == (5, n)
@@ -113,12 +118,15 @@ def test_loop_variant_fits_like_the_batched_one() -> None:
     assert loop.members(xt).shape == (3, 500, 4)
 
 
-@pytest.mark.parametrize("obs, act, msg", [
-    (np.zeros((5, 3)), np.zeros((5, 2)), "shape"),
-    (np.zeros((5, 4)), np.zeros((4, 2)), "5 observations but 4"),
-    (np.zeros((0, 4)), np.zeros((0, 2)), "empty"),
-    (np.full((5, 4), np.nan), np.zeros((5, 2)), "NaN"),
-])
+@pytest.mark.parametrize(
+    "obs, act, msg",
+    [
+        (np.zeros((5, 3)), np.zeros((5, 2)), "shape"),
+        (np.zeros((5, 4)), np.zeros((4, 2)), "5 observations but 4"),
+        (np.zeros((0, 4)), np.zeros((0, 2)), "empty"),
+        (np.full((5, 4), np.nan), np.zeros((5, 2)), "NaN"),
+    ],
+)
 def test_bad_training_data_is_rejected(obs: np.ndarray, act: np.ndarray, msg: str) -> None:
     pol = EnsemblePolicy(4, 2, EnsembleConfig(hidden=(8,)))
     with pytest.raises(LearningError, match=msg):

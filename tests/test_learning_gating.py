@@ -9,20 +9,39 @@ import numpy as np
 import pytest
 
 from thrifty_core.errors import ThriftyError, UnknownNameError
-from thrifty_core.learning import (ALGORITHM_NAMES, HUMAN, REASONS, ROBOT, GateSignals, LearningError,
-                                   SimulatedHuman, SimulatedHumanConfig, Thresholds, get_algorithm, make_gate,
-                                   scaled_discrepancy_threshold)
+from thrifty_core.learning import (
+    ALGORITHM_NAMES,
+    HUMAN,
+    REASONS,
+    ROBOT,
+    GateSignals,
+    LearningError,
+    SimulatedHuman,
+    SimulatedHumanConfig,
+    Thresholds,
+    get_algorithm,
+    make_gate,
+    scaled_discrepancy_threshold,
+)
 
-TH = Thresholds(delta_h=0.1, delta_r=0.2, beta_h=0.5, beta_r=0.3, unsafe_discrepancy=0.16,
-                lazy_cede_discrepancy=0.04)
+TH = Thresholds(
+    delta_h=0.1, delta_r=0.2, beta_h=0.5, beta_r=0.3, unsafe_discrepancy=0.16, lazy_cede_discrepancy=0.04
+)
 # values just above / below each threshold (and exactly at it: strict comparisons)
 NOV = {"hi": 0.1001, "at": 0.1, "lo": 0.05}
 RISK_H = {"hi": 0.51, "at": 0.5, "lo": 0.4}
 
 
 def test_algorithm_names_and_unknown_name() -> None:
-    assert ALGORITHM_NAMES == ("thrifty", "thrifty-no-novelty", "thrifty-no-risk", "safedagger", "lazydagger",
-                               "hgdagger", "bc")
+    assert ALGORITHM_NAMES == (
+        "thrifty",
+        "thrifty-no-novelty",
+        "thrifty-no-risk",
+        "safedagger",
+        "lazydagger",
+        "hgdagger",
+        "bc",
+    )
     with pytest.raises(UnknownNameError) as exc:
         make_gate("thriftydagger")
     msg = str(exc.value)
@@ -41,7 +60,7 @@ def test_thrifty_robot_mode_truth_table(nov_key: str, risk_key: str) -> None:
     nov_hit, risk_hit = nov_key == "hi", risk_key == "hi"
     full = make_gate("thrifty").decide(ROBOT, s, TH)
     if nov_hit:
-        assert full == (HUMAN, "novelty")          # novelty is checked first
+        assert full == (HUMAN, "novelty")  # novelty is checked first
     elif risk_hit:
         assert full == (HUMAN, "risk")
     else:
@@ -58,8 +77,12 @@ def test_thrifty_human_mode_truth_table(disc: float, risk: float) -> None:
     disc_ok, risk_ok = disc < 0.2, risk < 0.3
     full = make_gate("thrifty").decide(HUMAN, s, TH)
     assert full == ((ROBOT, "cede") if disc_ok and risk_ok else (HUMAN, "hold"))
-    assert make_gate("thrifty-no-novelty").decide(HUMAN, s, TH) == ((ROBOT, "cede") if risk_ok else (HUMAN, "hold"))
-    assert make_gate("thrifty-no-risk").decide(HUMAN, s, TH) == ((ROBOT, "cede") if disc_ok else (HUMAN, "hold"))
+    assert make_gate("thrifty-no-novelty").decide(HUMAN, s, TH) == (
+        (ROBOT, "cede") if risk_ok else (HUMAN, "hold")
+    )
+    assert make_gate("thrifty-no-risk").decide(HUMAN, s, TH) == (
+        (ROBOT, "cede") if disc_ok else (HUMAN, "hold")
+    )
 
 
 def test_ablations_do_not_need_the_dropped_signal() -> None:
@@ -92,8 +115,9 @@ def test_safedagger_truth_table(unsafe: bool) -> None:
     s = GateSignals(unsafe=unsafe, discrepancy=0.0, novelty=99.0, risk=1.0)
     assert g.decide(ROBOT, s, TH) == ((HUMAN, "unsafe") if unsafe else (ROBOT, "ok"))
     # hands back as soon as the classifier says safe, whatever the true discrepancy
-    assert g.decide(HUMAN, GateSignals(unsafe=unsafe, discrepancy=99.0), TH) == \
-        ((HUMAN, "hold") if unsafe else (ROBOT, "safe"))
+    assert g.decide(HUMAN, GateSignals(unsafe=unsafe, discrepancy=99.0), TH) == (
+        (HUMAN, "hold") if unsafe else (ROBOT, "safe")
+    )
     with pytest.raises(LearningError, match="unsafe"):
         g.decide(ROBOT, GateSignals(novelty=1.0), TH)
 
@@ -103,8 +127,9 @@ def test_lazydagger_truth_table(unsafe: bool, disc: float) -> None:
     g = make_gate("lazydagger")
     assert g.decide(ROBOT, GateSignals(unsafe=unsafe), TH) == ((HUMAN, "unsafe") if unsafe else (ROBOT, "ok"))
     # in human mode only the TRUE discrepancy counts, not the classifier
-    assert g.decide(HUMAN, GateSignals(unsafe=unsafe, discrepancy=disc), TH) == \
-        ((ROBOT, "cede") if disc < 0.04 else (HUMAN, "hold"))
+    assert g.decide(HUMAN, GateSignals(unsafe=unsafe, discrepancy=disc), TH) == (
+        (ROBOT, "cede") if disc < 0.04 else (HUMAN, "hold")
+    )
 
 
 @pytest.mark.parametrize("wants", [True, False])
@@ -126,8 +151,14 @@ def test_bc_never_asks() -> None:
 
 def test_reasons_are_from_the_documented_set() -> None:
     seen = set()
-    sigs = [GateSignals(novelty=n, risk=r, unsafe=u, discrepancy=d, human_wants_control=w)
-            for n in (0.0, 1.0) for r in (0.0, 1.0) for u in (False, True) for d in (0.0, 1.0) for w in (False, True)]
+    sigs = [
+        GateSignals(novelty=n, risk=r, unsafe=u, discrepancy=d, human_wants_control=w)
+        for n in (0.0, 1.0)
+        for r in (0.0, 1.0)
+        for u in (False, True)
+        for d in (0.0, 1.0)
+        for w in (False, True)
+    ]
     for name in ALGORITHM_NAMES:
         g = make_gate(name)
         for mode in (ROBOT, HUMAN):
@@ -165,6 +196,7 @@ def test_thresholds_json_round_trip() -> None:
 
 # ---- simulated human -------------------------------------------------------------------
 
+
 def _run_sim(sim: SimulatedHuman, discrepancies: list[float]) -> list[str]:
     """Drive the simulated human + HG gate; return the mode before each step."""
     gate = make_gate("hgdagger")
@@ -180,9 +212,14 @@ def _run_sim(sim: SimulatedHuman, discrepancies: list[float]) -> list[str]:
 
 
 def test_simulated_human_takes_over_after_consecutive_disagreement() -> None:
-    sim = SimulatedHuman()   # takeover: > 0.5 for 3 steps; handback: < 0.2 for 5 steps
+    sim = SimulatedHuman()  # takeover: > 0.5 for 3 steps; handback: < 0.2 for 5 steps
     c = sim.config
-    assert (c.takeover_threshold, c.takeover_patience, c.handback_threshold, c.handback_patience) == (0.5, 3, 0.2, 5)
+    assert (c.takeover_threshold, c.takeover_patience, c.handback_threshold, c.handback_patience) == (
+        0.5,
+        3,
+        0.2,
+        5,
+    )
     # two bad steps, one good one, then three bad ones: takes over on the 3rd consecutive bad step
     seq = [1.0, 1.0, 0.0, 1.0, 1.0, 1.0] + [0.0] * 4 + [0.3] + [0.0] * 5 + [0.0]
     modes = _run_sim(sim, seq)
@@ -194,15 +231,18 @@ def test_simulated_human_takes_over_after_consecutive_disagreement() -> None:
 
 
 def test_simulated_human_boundaries_and_reset() -> None:
-    sim = SimulatedHuman(SimulatedHumanConfig(takeover_threshold=0.5, takeover_patience=2,
-                                              handback_threshold=0.2, handback_patience=1))
+    sim = SimulatedHuman(
+        SimulatedHumanConfig(
+            takeover_threshold=0.5, takeover_patience=2, handback_threshold=0.2, handback_patience=1
+        )
+    )
     z = np.zeros(5)
-    at = np.array([0.5, 0.5, 0, 0, 0])         # ||at||^2 == 0.5 exactly
+    at = np.array([0.5, 0.5, 0, 0, 0])  # ||at||^2 == 0.5 exactly
     # exactly at the threshold is not "strong disagreement"
     assert not sim.wants_control(at, z, False) and not sim.wants_control(at, z, False)
     big = np.ones(5)
     assert not sim.wants_control(big, z, False)
-    sim.reset()                                   # the streak is forgotten
+    sim.reset()  # the streak is forgotten
     assert not sim.wants_control(big, z, False)
     assert sim.wants_control(big, z, False)
     # in control: one agreeing step (patience 1) hands back; disagreement keeps control

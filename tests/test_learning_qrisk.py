@@ -45,14 +45,22 @@ def _chain_transitions(rng: np.random.Generator) -> Transitions:
             hit = j < n_goal
             obs.append(eye[i])
             if hit:
-                nxt.append(np.zeros(5, np.float32)); goal.append(True); done.append(True)
+                nxt.append(np.zeros(5, np.float32))
+                goal.append(True)
+                done.append(True)
             elif i < 4:
-                nxt.append(eye[i + 1]); goal.append(False); done.append(False)
+                nxt.append(eye[i + 1])
+                goal.append(False)
+                done.append(False)
             else:
-                nxt.append(np.zeros(5, np.float32)); goal.append(False); done.append(True)
+                nxt.append(np.zeros(5, np.float32))
+                goal.append(False)
+                done.append(True)
     perm = rng.permutation(len(obs))
     act = np.zeros((len(obs), 1), np.float32)
-    return Transitions(np.array(obs)[perm], act, np.array(nxt)[perm], np.array(goal)[perm], np.array(done)[perm])
+    return Transitions(
+        np.array(obs)[perm], act, np.array(nxt)[perm], np.array(goal)[perm], np.array(done)[perm]
+    )
 
 
 def test_q_learns_goal_probability_of_known_chain() -> None:
@@ -60,7 +68,7 @@ def test_q_learns_goal_probability_of_known_chain() -> None:
     data = _chain_transitions(rng)
     assert abs(data.goal.mean() - 0.1) < 1e-9
     q = QRisk(5, 1, QConfig(hidden=(64, 64), steps=3000, gamma=GAMMA), rng)
-    rep = q.fit(data, np.zeros((len(data), 1), np.float32), rng)   # pi_r(s') = 0
+    rep = q.fit(data, np.zeros((len(data), 1), np.float32), rng)  # pi_r(s') = 0
     assert rep.extra["balanced"] == 1.0
     learned = np.asarray(q.q(np.eye(5), np.zeros((5, 1))))
     expected = _analytic_q()
@@ -74,7 +82,7 @@ def test_q_learns_goal_probability_of_known_chain() -> None:
 def test_goal_balanced_batches() -> None:
     rng = np.random.default_rng(1)
     goal = np.zeros(1000, bool)
-    goal[:3] = True                      # 0.3% goal rows in the data
+    goal[:3] = True  # 0.3% goal rows in the data
     s = GoalBalancedSampler(goal, 50, 0.1)
     for _ in range(20):
         idx = s.sample(rng)
@@ -95,7 +103,7 @@ def test_terminal_masks_and_goal_reward() -> None:
     nxt = np.array([eye[0]] * 200 + [eye[1]] * 200)
     goal = np.array([False] * 200 + [True] * 200)
     data = Transitions(obs, np.zeros((400, 1)), nxt, goal, np.zeros(400))
-    assert data.done[200:].all() and not data.done[:200].any()   # done forced at the goal
+    assert data.done[200:].all() and not data.done[:200].any()  # done forced at the goal
     q = QRisk(2, 1, QConfig(hidden=(32, 32), steps=1500, gamma=0.5, goal_fraction=0.5), rng)
     q.fit(data, np.zeros((400, 1)), rng)
     v = np.asarray(q.q(eye, np.zeros((2, 1))))

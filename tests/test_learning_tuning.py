@@ -5,16 +5,24 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from thrifty_core.learning import (ROBOT, GateSignals, LearningError, ThresholdTuner, Thresholds,
-                                   initial_thresholds, make_gate, order_statistic)
+from thrifty_core.learning import (
+    ROBOT,
+    GateSignals,
+    LearningError,
+    Thresholds,
+    ThresholdTuner,
+    initial_thresholds,
+    make_gate,
+    order_statistic,
+)
 
 
 def test_order_statistic() -> None:
     x = [5.0, 1.0, 4.0, 2.0, 3.0]
     assert order_statistic(x, 0.0) == 1.0
-    assert order_statistic(x, 0.5) == 3.0          # sorted(x)[int(2.5)] = sorted(x)[2]
-    assert order_statistic(x, 0.99) == 5.0         # int(4.95) = 4
-    assert order_statistic(x, 1.0) == 5.0          # index 5 clamped to n - 1
+    assert order_statistic(x, 0.5) == 3.0  # sorted(x)[int(2.5)] = sorted(x)[2]
+    assert order_statistic(x, 0.99) == 5.0  # int(4.95) = 4
+    assert order_statistic(x, 1.0) == 5.0  # index 5 clamped to n - 1
     assert order_statistic([7.0], 0.99) == 7.0
     rng = np.random.default_rng(0)
     y = rng.standard_normal(1001)
@@ -41,7 +49,7 @@ def test_tuner_rules() -> None:
     risk = rng.uniform(size=25)
     for n, r in zip(nov, risk):
         t.observe_robot_state(n, r)
-    assert not t.end_episode()                     # 25 is not MORE than 25
+    assert not t.end_episode()  # 25 is not MORE than 25
     assert t.thresholds.delta_h == 1.0 and t.thresholds.beta_h == pytest.approx(0.52)
     t.observe_robot_state(0.5, 0.5)
     assert t.end_episode()
@@ -49,13 +57,13 @@ def test_tuner_rules() -> None:
     assert t.thresholds.delta_h == sorted(allnov)[int(0.9 * 26)]
     assert t.thresholds.beta_h == sorted(allrisk)[int(0.9 * 26)]
     assert t.thresholds.beta_r == float(np.median(allrisk))
-    assert t.thresholds.delta_r == 0.5             # never re-tuned
+    assert t.thresholds.delta_r == 0.5  # never re-tuned
     # a new iteration forgets the samples but keeps the thresholds
     before = t.thresholds
     t.new_iteration()
     assert t.n_novelty == 0 and t.thresholds == before
     for _ in range(30):
-        t.observe_robot_state(0.123, None)         # no risk (e.g. the -Risk ablation)
+        t.observe_robot_state(0.123, None)  # no risk (e.g. the -Risk ablation)
     assert t.end_episode()
     assert t.thresholds.delta_h == 0.123 and t.thresholds.beta_h == before.beta_h
     state = t.state_dict()
@@ -68,7 +76,7 @@ def test_tuner_rules() -> None:
 def _tune(stream_nov: np.ndarray, stream_risk: np.ndarray, alpha: float, episode: int = 1000) -> Thresholds:
     t = ThresholdTuner(Thresholds(delta_h=0.0, delta_r=0.1), alpha_h=alpha)
     for start in range(0, stream_nov.size, episode):
-        for n, r in zip(stream_nov[start:start + episode], stream_risk[start:start + episode]):
+        for n, r in zip(stream_nov[start : start + episode], stream_risk[start : start + episode]):
             t.observe_robot_state(n, r)
         t.end_episode()
     return t.thresholds
@@ -83,7 +91,7 @@ def _switch_rate(name: str, th: Thresholds, nov: np.ndarray, risk: np.ndarray) -
         ask |= nov > th.delta_h
     if use_risk:
         ask |= risk > th.beta_h
-    gate = make_gate(name)   # the vectorized rule must agree with the gate itself
+    gate = make_gate(name)  # the vectorized rule must agree with the gate itself
     for i in range(3000):
         d = gate.decide(ROBOT, GateSignals(novelty=float(nov[i]), risk=float(risk[i])), th)
         assert (d.mode != ROBOT) == ask[i]

@@ -54,8 +54,16 @@ def test_an_experiment_with_rollout_workers_matches_the_serial_run(tmp_path):
     write_demos(demos, "peg", 3, mode="continuous")
     d_r, summaries = {}, {}
     for workers in (1, 2):
-        cfg = ExperimentConfig(algo="thrifty", demos=2, q_rollouts=3, policy_steps=5, q_steps=5,
-                               demos_file=str(demos), horizon=10, rollout_workers=workers)
+        cfg = ExperimentConfig(
+            algo="thrifty",
+            demos=2,
+            q_rollouts=3,
+            policy_steps=5,
+            q_steps=5,
+            demos_file=str(demos),
+            horizon=10,
+            rollout_workers=workers,
+        )
         run = Experiment(cfg, tmp_path / f"thrifty{workers}", log=lambda m: None)
         run._check_out()
         run.task = make_task("peg", **run._task_options())
@@ -64,8 +72,15 @@ def test_an_experiment_with_rollout_workers_matches_the_serial_run(tmp_path):
         finally:
             run.task.close()
         d_r[workers] = run.dr
-        cfg = ExperimentConfig(algo="bc", demos=2, eval_episodes=3, policy_steps=5, demos_file=str(demos),
-                               horizon=10, rollout_workers=workers)
+        cfg = ExperimentConfig(
+            algo="bc",
+            demos=2,
+            eval_episodes=3,
+            policy_steps=5,
+            demos_file=str(demos),
+            horizon=10,
+            rollout_workers=workers,
+        )
         summaries[workers] = Experiment(cfg, tmp_path / f"bc{workers}", log=lambda m: None).run()
     assert len(d_r[1]["obs"]) == len(d_r[2]["obs"]) == 30
     assert np.array_equal(d_r[1]["done"], d_r[2]["done"]) and np.array_equal(d_r[1]["goal"], d_r[2]["goal"])

@@ -40,8 +40,14 @@ def test_the_plan_adds_up_parts_and_never_goes_back():
 def test_the_parts_follow_what_still_has_to_run():
     cfg = PrepareConfig(demos=30, workers=2, q_rollouts=10)
     names = [n for n, _ in plan_parts(cfg, True, ["lazydagger", "thrifty"])]
-    assert names == ["demos", "lazydagger:policy", "lazydagger:classifier",
-                     "thrifty:policy", "thrifty:rollouts", "thrifty:q"]
+    assert names == [
+        "demos",
+        "lazydagger:policy",
+        "lazydagger:classifier",
+        "thrifty:policy",
+        "thrifty:rollouts",
+        "thrifty:q",
+    ]
     assert [n for n, _ in plan_parts(cfg, False, ["hgdagger"])] == ["hgdagger:policy"]
     assert all(w > 0 for _, w in plan_parts(cfg, True, ["safedagger", "thrifty"]))
 
@@ -67,8 +73,15 @@ def test_a_first_preparation_reports_one_rising_bar(tmp_path):
     """A tiny real preparation (2 demos, a policy with a classifier, one with Q-risk)."""
     sink = Sink()
     # horizon 60: the supervisor's demos take ~50 steps; the (failing) Q-risk rollout stops sooner
-    cfg = PrepareConfig(demos=2, q_rollouts=1, policy_steps=60, q_steps=60, workers=1, horizon=60,
-                        algorithms=("lazydagger", "thrifty"))
+    cfg = PrepareConfig(
+        demos=2,
+        q_rollouts=1,
+        policy_steps=60,
+        q_steps=60,
+        workers=1,
+        horizon=60,
+        algorithms=("lazydagger", "thrifty"),
+    )
     prepared = prepare(cfg, tmp_path / "cache", sink)
     assert set(prepared.agents) == {"lazydagger", "thrifty"}
     v = sink.values

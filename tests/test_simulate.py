@@ -8,8 +8,6 @@ import os
 import tempfile
 from pathlib import Path
 
-import pytest
-
 from app.prepare import PrepareConfig
 from app.simulate import simulate_study
 from study.export import export_study

@@ -12,8 +12,7 @@ from thrifty_core.errors import ThriftyError
 def test_default_is_the_papers_design():
     c = load_config()
     assert c.source == str(DEFAULT_CONFIG_PATH)
-    assert [x.algorithm for x in c.conditions] == ["safedagger", "lazydagger", "thrifty",
-                                                   "hgdagger"]
+    assert [x.algorithm for x in c.conditions] == ["safedagger", "lazydagger", "thrifty", "hgdagger"]
     assert [x.gating for x in c.conditions] == ["robot", "robot", "robot", "human"]
     assert all(x.fleet_steps == 350 and x.robots == 3 for x in c.conditions)
     assert all(x.cards == 24 for x in c.conditions)
@@ -46,23 +45,26 @@ BASE = '[study]\nname = "t"\n'
     [
         ('[[conditions]]\nalgorithm = "thrify"\n', "conditions[0].algorithm"),
         ('[[conditions]]\nalgorithm = "thrifty"\nfleet_steps = 0\n', "conditions[0].fleet_steps"),
-        ('[[conditions]]\nalgorithm = "thrifty"\nfleet_steps = "350"\n',
-         "conditions[0].fleet_steps"),
+        ('[[conditions]]\nalgorithm = "thrifty"\nfleet_steps = "350"\n', "conditions[0].fleet_steps"),
         ('[[conditions]]\nalgorithm = "thrifty"\ngating = "human"\n', "conditions[0].gating"),
         ('[[conditions]]\nalgorithm = "hgdagger"\ngating = "robot"\n', "conditions[0].gating"),
-        ('[[conditions]]\nalgorithm = "thrifty"\n[[conditions]]\nalgorithm = "thrifty"\n',
-         "conditions[1].name"),
-        ('[[conditions]]\nalgorithm = "thrifty"\nonline_learning = 1\n',
-         "conditions[0].online_learning"),
+        (
+            '[[conditions]]\nalgorithm = "thrifty"\n[[conditions]]\nalgorithm = "thrifty"\n',
+            "conditions[1].name",
+        ),
+        ('[[conditions]]\nalgorithm = "thrifty"\nonline_learning = 1\n', "conditions[0].online_learning"),
         ('[[conditions]]\nalgorithm = "thrifty"\nrobtos = 3\n', "conditions[0].robtos"),
         ('[[conditions]]\nname = "x"\n', "conditions[0].algorithm"),
         ('[tlx]\nmode = "long"\n[[conditions]]\nalgorithm = "thrifty"\n', "tlx.mode"),
-        ('[tlx]\npairwise_weights = true\n[[conditions]]\nalgorithm = "thrifty"\n',
-         "tlx.pairwise_weights"),
-        ('[concentration]\nstudy_cards = 23\n[[conditions]]\nalgorithm = "thrifty"\n',
-         "concentration.study_cards"),
-        ('[practice]\nrobot_gated_algorithm = "hgdagger"\n[[conditions]]\nalgorithm = "bc"\n',
-         "practice.robot_gated_algorithm"),
+        ('[tlx]\npairwise_weights = true\n[[conditions]]\nalgorithm = "thrifty"\n', "tlx.pairwise_weights"),
+        (
+            '[concentration]\nstudy_cards = 23\n[[conditions]]\nalgorithm = "thrifty"\n',
+            "concentration.study_cards",
+        ),
+        (
+            '[practice]\nrobot_gated_algorithm = "hgdagger"\n[[conditions]]\nalgorithm = "bc"\n',
+            "practice.robot_gated_algorithm",
+        ),
         ("", "conditions"),
     ],
 )
@@ -91,11 +93,18 @@ def test_missing_file_and_bad_toml(tmp_path):
 
 def test_json_config_and_defaults(tmp_path):
     p = tmp_path / "s.json"
-    p.write_text(json.dumps({"study": {"name": "j", "ordering": "random", "seed": 7},
-                             "defaults": {"fleet_steps": 100, "robots": 2},
-                             "conditions": [{"algorithm": "thrifty-no-risk"},
-                                            {"name": "BC", "algorithm": "bc", "gating": "human",
-                                             "robots": 5}]}))
+    p.write_text(
+        json.dumps(
+            {
+                "study": {"name": "j", "ordering": "random", "seed": 7},
+                "defaults": {"fleet_steps": 100, "robots": 2},
+                "conditions": [
+                    {"algorithm": "thrifty-no-risk"},
+                    {"name": "BC", "algorithm": "bc", "gating": "human", "robots": 5},
+                ],
+            }
+        )
+    )
     c = load_config(p)
     assert c.ordering == "random" and c.seed == 7
     a, b = c.conditions

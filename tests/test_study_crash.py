@@ -58,8 +58,14 @@ def test_sigkill_mid_condition_keeps_acknowledged_events(tmp_path):
         before = s.store.event_count()
 
     env = dict(os.environ, PYTHONPATH=str(ROOT))
-    child = subprocess.Popen([sys.executable, "-c", CHILD, str(db), pid], cwd=ROOT, env=env,
-                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    child = subprocess.Popen(
+        [sys.executable, "-c", CHILD, str(db), pid],
+        cwd=ROOT,
+        env=env,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
     watchdog = threading.Timer(120, child.kill)
     watchdog.start()
     acked: list[int] = []
@@ -82,8 +88,7 @@ def test_sigkill_mid_condition_keeps_acknowledged_events(tmp_path):
     assert run_id is not None and len(acked) >= 150
 
     with Study.open(db, clock) as s:  # opens cleanly (quick_check) after the kill
-        rows = s.store.query("SELECT id, condition_run, type FROM events WHERE id > ?",
-                             [0])
+        rows = s.store.query("SELECT id, condition_run, type FROM events WHERE id > ?", [0])
         stored = {r["id"]: r for r in rows}
         missing = [i for i in acked if i not in stored]
         assert missing == []
@@ -93,8 +98,7 @@ def test_sigkill_mid_condition_keeps_acknowledged_events(tmp_path):
         in_run = s.store.event_count(run_id)
         assert len(acked) + 1 <= in_run <= len(acked) + 1 + 3
         assert s.store.event_count() == before + in_run
-        arrays = [e.arrays for e in s.store.iter_events(run_id, types=("robot_action",),
-                                                        arrays=True)]
+        arrays = [e.arrays for e in s.store.iter_events(run_id, types=("robot_action",), arrays=True)]
         assert all(a["obs"].shape == (51,) and a["action"].shape == (5,) for a in arrays)
 
         prog = s.progress(pid)

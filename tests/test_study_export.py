@@ -16,8 +16,8 @@ from study.errors import ExportError, ProtocolError
 from study.export import CSV_COLUMNS, export_study
 from study.fake_driver import drive_session, run_step, small_config
 from study.protocol import Study
-from study.store import SCHEMA_VERSION
 from study.report import FIGURES, write_report
+from study.store import SCHEMA_VERSION
 from thrifty_core.events import FakeClock
 
 DATA_MD = Path(__file__).resolve().parents[1] / "docs" / "DATA.md"
@@ -29,7 +29,7 @@ def doc_columns(filename: str) -> list[str]:
     start = text.index(f"### {filename}")
     cols = []
     in_table = False
-    for line in text[start + 1:]:
+    for line in text[start + 1 :]:
         if line.startswith("#"):
             break
         m = re.match(r"\| `([^`]+)` \|", line)
@@ -56,8 +56,12 @@ def study_db(tmp_path_factory):
     cond = s.next(pid)
     em = s.emitter(pid)
     em("condition_start", algorithm=cond.algorithm)
-    em("robot_action", robot=0, fleet_step=0,
-       arrays={"obs": np.zeros(51), "action": np.zeros(5), "state": np.zeros(12)})
+    em(
+        "robot_action",
+        robot=0,
+        fleet_step=0,
+        arrays={"obs": np.zeros(51), "action": np.zeros(5), "state": np.zeros(12)},
+    )
     s.close()
     s = Study.open(db, clock)
     with pytest.raises(ProtocolError, match="call resume"):
@@ -124,7 +128,10 @@ def test_conditions_csv(exported):
 def test_other_csvs(exported, study_db):
     _, parts = read_csv(exported / "participants.csv")
     assert [(p["participant_id"], p["state"], p["steps_done"]) for p in parts] == [
-        ("P0", "finished", "9"), ("P1", "finished", "9"), ("P2", "in_progress", "6")]
+        ("P0", "finished", "9"),
+        ("P1", "finished", "9"),
+        ("P2", "in_progress", "6"),
+    ]
     assert parts[2]["aborted_steps"] == "1"
     _, steps = read_csv(exported / "steps.csv")
     assert len(steps) == 9 * 3 + 1  # one extra attempt
@@ -147,8 +154,9 @@ def test_hdf5(exported):
     _, events = read_csv(exported / "events.csv")
     _, steps = read_csv(exported / "steps.csv")
     cond_runs = {s["run_id"] for s in steps if s["kind"] == "condition"}
-    actions = [e for e in events if e["type"] in ("robot_action", "human_action")
-               and e["run_id"] in cond_runs]
+    actions = [
+        e for e in events if e["type"] in ("robot_action", "human_action") and e["run_id"] in cond_runs
+    ]
     with h5py.File(exported / "transitions.hdf5") as f:
         data = f["data"]
         env = json.loads(data.attrs["env_args"])
@@ -230,8 +238,7 @@ def test_report(study_db, tmp_path):
     _, summary = read_csv(out / "summary.csv")
     _, conds = read_csv(export_study(study_db, tmp_path / "x") / "conditions.csv")
     for cname in ("SafeDAgger", "HG-DAgger"):
-        vals = [float(r["total_s"]) for r in conds
-                if r["condition"] == cname and r["status"] == "completed"]
+        vals = [float(r["total_s"]) for r in conds if r["condition"] == cname and r["status"] == "completed"]
         row = next(r for r in summary if r["condition"] == cname and r["metric"] == "total_s")
         assert int(row["n"]) == len(vals) and float(row["mean"]) == pytest.approx(np.mean(vals))
     with pytest.raises(ExportError, match="not empty"):

@@ -11,27 +11,48 @@ def _run():
     sink = ListSink()
     em = Emitter(sink, clock)
     at = lambda t: setattr(clock, "now", 100.0 + t)  # noqa: E731
-    at(0); em("condition_start", algorithm="thrifty")
-    at(1); em("robot_action", robot=0, fleet_step=0)
-    at(1); em("help_request", robot=0, fleet_step=0)
-    at(2); em("help_request", robot=1, fleet_step=1)
-    at(3); em("help_request", robot=0, fleet_step=1)  # duplicate while waiting: ignored
-    at(4); em("help_served", robot=0, fleet_step=2)   # wait 3
-    at(5); em("human_action", robot=0, fleet_step=2)
-    at(6); em("human_action", robot=0, fleet_step=3)
-    at(7); em("help_ended", robot=0, fleet_step=3)    # teleop 4..7
-    at(7); em("help_served", robot=1, fleet_step=3)   # wait 5
-    at(8); em("game_match", pairs=1)
-    at(9); em("success", robot=1, fleet_step=4)
-    at(9); em("episode_end", robot=1, fleet_step=4, success=True)
-    at(9); em("help_ended", robot=1, fleet_step=4, how="episode_end")  # teleop 7..9
-    at(10); em("help_request", robot=2, fleet_step=5)  # never served
-    at(11); em("takeover", robot=2, fleet_step=5)       # open until the end: 11..14
-    at(12); em("game_match", pairs=2)
-    at(12); em("robot_action", robot=1, fleet_step=6)
-    at(13); em("help_request", robot=1, fleet_step=7)
-    at(14); em("help_ended", robot=1, fleet_step=7, how="condition_end", served=False)
-    at(14); em("condition_end", reason="done", steps=350)
+    at(0)
+    em("condition_start", algorithm="thrifty")
+    at(1)
+    em("robot_action", robot=0, fleet_step=0)
+    at(1)
+    em("help_request", robot=0, fleet_step=0)
+    at(2)
+    em("help_request", robot=1, fleet_step=1)
+    at(3)
+    em("help_request", robot=0, fleet_step=1)  # duplicate while waiting: ignored
+    at(4)
+    em("help_served", robot=0, fleet_step=2)  # wait 3
+    at(5)
+    em("human_action", robot=0, fleet_step=2)
+    at(6)
+    em("human_action", robot=0, fleet_step=3)
+    at(7)
+    em("help_ended", robot=0, fleet_step=3)  # teleop 4..7
+    at(7)
+    em("help_served", robot=1, fleet_step=3)  # wait 5
+    at(8)
+    em("game_match", pairs=1)
+    at(9)
+    em("success", robot=1, fleet_step=4)
+    at(9)
+    em("episode_end", robot=1, fleet_step=4, success=True)
+    at(9)
+    em("help_ended", robot=1, fleet_step=4, how="episode_end")  # teleop 7..9
+    at(10)
+    em("help_request", robot=2, fleet_step=5)  # never served
+    at(11)
+    em("takeover", robot=2, fleet_step=5)  # open until the end: 11..14
+    at(12)
+    em("game_match", pairs=2)
+    at(12)
+    em("robot_action", robot=1, fleet_step=6)
+    at(13)
+    em("help_request", robot=1, fleet_step=7)
+    at(14)
+    em("help_ended", robot=1, fleet_step=7, how="condition_end", served=False)
+    at(14)
+    em("condition_end", reason="done", steps=350)
     return sink.events
 
 

@@ -21,8 +21,17 @@ def study(tmp_path):
     s.close()
 
 
-KINDS = ["practice_concentration", "practice_operator_demo", "practice_robot_gated",
-         "practice_human_gated", "condition", "condition", "condition", "condition", "tlx"]
+KINDS = [
+    "practice_concentration",
+    "practice_operator_demo",
+    "practice_robot_gated",
+    "practice_human_gated",
+    "condition",
+    "condition",
+    "condition",
+    "condition",
+    "tlx",
+]
 
 
 def test_session_plan_and_latin_orders(study):
@@ -45,13 +54,13 @@ def test_session_plan_and_latin_orders(study):
 
 
 def test_per_condition_and_practice_switches(tmp_path):
-    cfg = small_config(5, tlx_mode="full", pairwise=True, operator_demo=False,
-                       concentration=False, pairwise_when="each_part")
+    cfg = small_config(
+        5, tlx_mode="full", pairwise=True, operator_demo=False, concentration=False, pairwise_when="each_part"
+    )
     with Study.create(tmp_path / "s.sqlite", cfg, FakeClock()) as s:
         pid = s.add_participant("A")
         kinds = [x.kind for x in s.steps(pid)]
-        assert kinds == ["practice_robot_gated", "practice_human_gated"] + \
-            ["condition", "tlx"] * 4
+        assert kinds == ["practice_robot_gated", "practice_human_gated"] + ["condition", "tlx"] * 4
         tlx = s.steps(pid)[3]
         assert tlx.params["rates"] == [s.steps(pid)[2].condition]
         assert tlx.params["scales"][3] == "performance" and tlx.params["pairwise"]
@@ -173,8 +182,10 @@ def test_resume_refused_while_owner_alive(tmp_path):
     child = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(30)"])
     try:
         with Study.open(path) as s:
-            s.store._conn.execute("UPDATE condition_run SET owner = ? WHERE id = ?",
-                                  (f"{os.uname().nodename}:{child.pid}:abc", run))
+            s.store._conn.execute(
+                "UPDATE condition_run SET owner = ? WHERE id = ?",
+                (f"{os.uname().nodename}:{child.pid}:abc", run),
+            )
             with pytest.raises(ProtocolError, match="being run by another process"):
                 s.resume(pid)
             s.store._conn.execute("UPDATE condition_run SET owner = 'elsewhere:1:abc'")
@@ -229,24 +240,43 @@ def test_tlx_aborted_condition_optional_and_wrong_step(study):
 
 def test_full_tlx_with_weights(tmp_path):
     from study.tlx import PAIRS
-    cfg = small_config(5, tlx_mode="full", pairwise=True, pairwise_when="each_part", operator_demo=False,
-                       concentration=False, robot_gated_episode=False,
-                       human_gated_exploration=False)
+
+    cfg = small_config(
+        5,
+        tlx_mode="full",
+        pairwise=True,
+        pairwise_when="each_part",
+        operator_demo=False,
+        concentration=False,
+        robot_gated_episode=False,
+        human_gated_exploration=False,
+    )
     with Study.create(tmp_path / "s.sqlite", cfg, FakeClock()) as s:
         pid = s.add_participant("A")
         cond = s.start(pid)
         s.complete(pid)
         s.next(pid)
-        r = {"mental_demand": 50, "physical_demand": 5, "temporal_demand": 0,
-             "performance": 90, "effort": 60, "frustration": 100}
+        r = {
+            "mental_demand": 50,
+            "physical_demand": 5,
+            "temporal_demand": 0,
+            "performance": 90,
+            "effort": 60,
+            "frustration": 100,
+        }
         with pytest.raises(TLXError, match="pairwise comparisons are required"):
             s.submit_tlx(pid, {cond.condition: r})
         pw = {f"{a}|{b}": b for a, b in PAIRS}
         s.submit_tlx(pid, {cond.condition: r}, {cond.condition: pw})
         rows = s.store.query("SELECT scale, value, weight FROM tlx ORDER BY id")
         assert [(x["scale"], x["value"], x["weight"]) for x in rows] == [
-            ("mental_demand", 50, 0), ("physical_demand", 5, 1), ("temporal_demand", 0, 2),
-            ("performance", 90, 3), ("effort", 60, 4), ("frustration", 100, 5)]
+            ("mental_demand", 50, 0),
+            ("physical_demand", 5, 1),
+            ("temporal_demand", 0, 2),
+            ("performance", 90, 3),
+            ("effort", 60, 4),
+            ("frustration", 100, 5),
+        ]
         assert s.store.query("SELECT COUNT(*) AS n FROM tlx_pairwise")[0]["n"] == 15
 
 
@@ -260,11 +290,15 @@ def test_events_routed_to_active_step(study):
     em("note", text="between steps")
     rows = study.store.query("SELECT type, participant, condition_run FROM events ORDER BY id")
     assert [(r["type"], r["condition_run"]) for r in rows] == [
-        ("note", None), ("game_new", first.run_id), ("note", None)]
+        ("note", None),
+        ("game_new", first.run_id),
+        ("note", None),
+    ]
     assert all(r["participant"] is not None for r in rows)
     # the store's own sink refuses events for a step that has ended
     with pytest.raises(StoreError, match="after its step"):
         from thrifty_core.events import Event
+
         study.store.record(Event("note", 0.0, 0.0), run=first.run_id, use_current=False)
 
 

@@ -30,20 +30,36 @@ def test_pragmas_and_schema(path):
         versions = [r["version"] for r in st.query("SELECT version FROM schema_version")]
         assert versions == [1, 2, 3]
         cols = {r["name"] for r in st.query("PRAGMA table_info(events)")}
-        assert cols == {"id", "participant", "condition_run", "type", "robot", "fleet_step",
-                        "t_mono", "t_wall", "data", "arrays"}
+        assert cols == {
+            "id",
+            "participant",
+            "condition_run",
+            "type",
+            "robot",
+            "fleet_step",
+            "t_mono",
+            "t_wall",
+            "data",
+            "arrays",
+        }
 
 
 def test_event_round_trip_and_append_only(path):
     with StudyStore.open(path) as st:
         em = Emitter(st, FakeClock(3.5))
         obs = np.arange(51, dtype=np.float32)
-        em("human_action", robot=2, fleet_step=7, key="w", value=np.float64(np.nan),
-           n=np.int64(3), arrays={"obs": obs, "action": np.ones(5)})
+        em(
+            "human_action",
+            robot=2,
+            fleet_step=7,
+            key="w",
+            value=np.float64(np.nan),
+            n=np.int64(3),
+            arrays={"obs": obs, "action": np.ones(5)},
+        )
         eid = st.last_event_id
         (ev,) = list(st.iter_events(arrays=True))
-        assert (ev.id, ev.type, ev.robot, ev.fleet_step, ev.t_mono) == (eid, "human_action", 2,
-                                                                         7, 3.5)
+        assert (ev.id, ev.type, ev.robot, ev.fleet_step, ev.t_mono) == (eid, "human_action", 2, 7, 3.5)
         assert ev.t_wall == 3.5 + 1_700_000_000.0
         assert ev.data == {"key": "w", "value": None, "n": 3}
         assert ev.arrays["obs"].dtype == np.float32
@@ -97,8 +113,11 @@ def test_newer_schema_refused(path):
     c.execute("INSERT INTO schema_version VALUES (99, 'future', 0)")
     c.commit()
     c.close()
-    with pytest.raises(StoreError, match=r"newer thrifty-study \(schema version 99; this "
-                                         r"version reads up to 3\)"):
+    with pytest.raises(
+        StoreError,
+        match=r"newer thrifty-study \(schema version 99; this "
+        r"version reads up to 3\)",
+    ):
         Study.open(path)
 
 
@@ -117,13 +136,13 @@ def test_corrupt_and_foreign_files(tmp_path, path):
     # damage pages inside a real study file
     with Study.open(path) as s:
         em = s.emitter()
-        for i in range(300):
+        for _ in range(300):
             em("note", text="x" * 200)
         s.store._conn.execute("PRAGMA wal_checkpoint(TRUNCATE)")
     raw = bytearray(path.read_bytes())
     assert len(raw) > 8 * 4096
     for off in range(4096 * 2, len(raw), 4096):
-        raw[off:off + 64] = b"\xff" * 64
+        raw[off : off + 64] = b"\xff" * 64
     path.write_bytes(bytes(raw))
     with pytest.raises(StoreError) as ei:
         Study.open(path)
@@ -172,21 +191,29 @@ def test_migration_from_version_1(tmp_path):
     assert "weight" not in cols
     cfg = small_config(5)
     import json
-    c.execute("INSERT INTO study VALUES (1, 'old', 0, ?, 'x', 'v0')",
-              (json.dumps(cfg.to_dict()),))
-    c.execute("INSERT INTO participant (participant_id, idx, id_source, condition_order, "
-              "created_wall) VALUES ('P1', 0, 'typed', '[]', 0)")
-    c.execute("INSERT INTO condition_run (participant, step_index, kind, status) "
-              "VALUES (1, 0, 'tlx', 'completed')")
-    c.execute("INSERT INTO events (participant, condition_run, type, t_mono, t_wall, data) "
-              "VALUES (1, 1, 'note', 1.0, 2.0, '{\"text\": \"old\"}')")
-    c.execute("INSERT INTO tlx (participant, condition, condition_run, tlx_run, mode, scale, "
-              "value, t_wall) VALUES (1, 'SafeDAgger', NULL, 1, 'paper', 'frustration', 4, 0)")
+
+    c.execute("INSERT INTO study VALUES (1, 'old', 0, ?, 'x', 'v0')", (json.dumps(cfg.to_dict()),))
+    c.execute(
+        "INSERT INTO participant (participant_id, idx, id_source, condition_order, "
+        "created_wall) VALUES ('P1', 0, 'typed', '[]', 0)"
+    )
+    c.execute(
+        "INSERT INTO condition_run (participant, step_index, kind, status) VALUES (1, 0, 'tlx', 'completed')"
+    )
+    c.execute(
+        "INSERT INTO events (participant, condition_run, type, t_mono, t_wall, data) "
+        "VALUES (1, 1, 'note', 1.0, 2.0, '{\"text\": \"old\"}')"
+    )
+    c.execute(
+        "INSERT INTO tlx (participant, condition, condition_run, tlx_run, mode, scale, "
+        "value, t_wall) VALUES (1, 'SafeDAgger', NULL, 1, 'paper', 'frustration', 4, 0)"
+    )
     c.close()
     with StudyStore.open(p) as st:
         assert st.schema_version() == SCHEMA_VERSION
-        assert [r["version"] for r in st.query("SELECT version FROM schema_version")] == \
-            list(range(1, SCHEMA_VERSION + 1))
+        assert [r["version"] for r in st.query("SELECT version FROM schema_version")] == list(
+            range(1, SCHEMA_VERSION + 1)
+        )
         row = st.query("SELECT scale, value, weight FROM tlx")[0]
         assert row == {"scale": "frustration", "value": 4, "weight": None}
         assert st.query("SELECT COUNT(*) AS n FROM tlx_pairwise")[0]["n"] == 0

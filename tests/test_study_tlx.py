@@ -3,13 +3,21 @@
 import pytest
 
 from study.errors import TLXError
-from study.tlx import PAIRS, raw_tlx, validate_ratings, validate_weights, \
-    weighted_workload, weights_from_pairwise
+from study.tlx import (
+    PAIRS,
+    raw_tlx,
+    validate_ratings,
+    validate_weights,
+    weighted_workload,
+    weights_from_pairwise,
+)
 
 
 def test_paper_scale():
     assert validate_ratings("paper", {"mental_demand": 1, "frustration": 5}) == {
-        "mental_demand": 1, "frustration": 5}
+        "mental_demand": 1,
+        "frustration": 5,
+    }
     for bad in (0, 6, 2.5, "3", True, None):
         with pytest.raises(TLXError):
             validate_ratings("paper", {"mental_demand": bad, "frustration": 3})
@@ -20,8 +28,14 @@ def test_paper_scale():
 
 
 def test_full_scale_steps_of_five():
-    full = {"mental_demand": 0, "physical_demand": 5, "temporal_demand": 50,
-            "performance": 100, "effort": 35, "frustration": 95}
+    full = {
+        "mental_demand": 0,
+        "physical_demand": 5,
+        "temporal_demand": 50,
+        "performance": 100,
+        "effort": 35,
+        "frustration": 95,
+    }
     assert validate_ratings("full", full) == full
     for bad in (-5, 105, 7, 52):
         with pytest.raises(TLXError, match="0-100 in steps of 5"):
@@ -37,8 +51,14 @@ def test_pairwise_weights():
     assert list(w.values()) == [5, 4, 3, 2, 1, 0] and sum(w.values()) == 15
     rev = {(b, a): a for a, b in PAIRS}  # tuple keys, either order
     assert weights_from_pairwise(rev) == w
-    ratings = {"mental_demand": 100, "physical_demand": 0, "temporal_demand": 0,
-               "performance": 0, "effort": 0, "frustration": 0}
+    ratings = {
+        "mental_demand": 100,
+        "physical_demand": 0,
+        "temporal_demand": 0,
+        "performance": 0,
+        "effort": 0,
+        "frustration": 0,
+    }
     assert weighted_workload(ratings, w) == pytest.approx(500 / 15)
     missing = dict(list(choices.items())[:14])
     with pytest.raises(TLXError, match="need all 15 pairs"):
@@ -64,8 +84,14 @@ from study.protocol import Study  # noqa: E402
 from study.tlx import FULL_SCALE_KEYS, Part, Questionnaire, pair_order  # noqa: E402
 from thrifty_core.events import FakeClock  # noqa: E402
 
-R6 = {"mental_demand": 35, "physical_demand": 0, "temporal_demand": 100, "performance": 10,
-      "effort": 55, "frustration": 70}
+R6 = {
+    "mental_demand": 35,
+    "physical_demand": 0,
+    "temporal_demand": 100,
+    "performance": 10,
+    "effort": 55,
+    "frustration": 70,
+}
 
 
 def test_pair_order_is_seeded_per_participant_and_covers_every_pair():
@@ -90,14 +116,25 @@ def test_questionnaire_has_no_default_and_names_what_is_missing():
     for k in range(2):
         for s, v in R6.items():
             q.answer(f"r:{k}:{s}:{v}")
-    for bad in ("r:0:effort:52", "r:0:effort:-5", "r:2:effort:5", "r:0:nope:5", "p:15:effort", "x", "r:0:effort",
-                5, None, "r:0:effort:5.0", "p:0:" + "a" * 80):
+    for bad in (
+        "r:0:effort:52",
+        "r:0:effort:-5",
+        "r:2:effort:5",
+        "r:0:nope:5",
+        "p:15:effort",
+        "x",
+        "r:0:effort",
+        5,
+        None,
+        "r:0:effort:5.0",
+        "p:0:" + "a" * 80,
+    ):
         with pytest.raises(TLXError):
             q.answer(bad)
     first, second = q.pairs[0]
     with pytest.raises(TLXError, match="not one of its two"):
         q.choose(0, next(s for s in FULL_SCALE_KEYS if s not in (first, second)))
-    for i, (a, b) in enumerate(q.pairs[:14]):
+    for i, (a, _b) in enumerate(q.pairs[:14]):
         q.answer(f"p:{i}:{a}")
     assert q.missing() == ["comparison 15 of 15"]
     with pytest.raises(TLXError, match="comparison 15 of 15"):
@@ -107,14 +144,16 @@ def test_questionnaire_has_no_default_and_names_what_is_missing():
     assert ratings == {"Alpha": R6, "Beta": R6}
     assert set(pairwise) == {"Alpha", "Beta"} and len(pairwise["Alpha"]) == 15
     assert weights_from_pairwise(pairwise["Alpha"]) == weights_from_pairwise(
-        {p: c for p, c in pairwise["Alpha"].items()})
+        {p: c for p, c in pairwise["Alpha"].items()}
+    )
 
 
 def test_form_html_starts_unanswered_with_questions_and_anchors():
     from app.tlx_form import form_html
 
-    q = Questionnaire("full", [Part("ThriftyDAgger", "Part 1 of 4", "the robots called you")],
-                      pairs=pair_order(0, "P1"))
+    q = Questionnaire(
+        "full", [Part("ThriftyDAgger", "Part 1 of 4", "the robots called you")], pairs=pair_order(0, "P1")
+    )
     page = form_html(q)
     assert " checked" not in page  # nothing pre-set
     assert "dagger" not in page.lower()  # never the condition's or the algorithm's name
@@ -133,8 +172,15 @@ def test_form_html_starts_unanswered_with_questions_and_anchors():
 
 
 def _study(tmp_path, **tlx):
-    cfg = small_config(5, tlx_mode="full", operator_demo=False, concentration=False,
-                       robot_gated_episode=False, human_gated_exploration=False, **tlx)
+    cfg = small_config(
+        5,
+        tlx_mode="full",
+        operator_demo=False,
+        concentration=False,
+        robot_gated_episode=False,
+        human_gated_exploration=False,
+        **tlx,
+    )
     return Study.create(tmp_path / "s.sqlite", cfg, FakeClock())
 
 
@@ -205,7 +251,8 @@ def test_session_weights_step_stores_the_weights_for_every_part(tmp_path):
     vals = {r["scale"]: r["value"] for r in first}
     assert {r["scale"]: r["value"] for r in scores[:2]} == {
         "raw_tlx": pytest.approx(sum(vals.values()) / 6),
-        "weighted_tlx": pytest.approx(sum(w[k] * vals[k] for k in vals) / 15)}
+        "weighted_tlx": pytest.approx(sum(w[k] * vals[k] for k in vals) / 15),
+    }
     assert all(r["flagged"] == 0 and r["part_status"] == "completed" for r in rows)
 
 
@@ -238,8 +285,9 @@ def test_paper_form_leaves_out_incomplete_parts(tmp_path):
     import random
 
     rng = random.Random(2)
-    cfg = small_config(5, operator_demo=False, concentration=False, robot_gated_episode=False,
-                       human_gated_exploration=False)
+    cfg = small_config(
+        5, operator_demo=False, concentration=False, robot_gated_episode=False, human_gated_exploration=False
+    )
     with Study.create(tmp_path / "p.sqlite", cfg, FakeClock()) as s:
         pid = s.add_participant("Q1")
         names = [_run_condition(s, pid, rng, abort=(i == 1)).condition for i in range(4)]
@@ -293,9 +341,15 @@ def test_answers_about_incomplete_parts_are_flagged_when_asked(tmp_path):
     assert re.search(r"\| \S+ \| 35\.0 ± n/a \| 70\.0 ± n/a \| 45\.0 ± n/a \| \d+\.\d ± n/a \|", text)
 
 
-@pytest.mark.parametrize("mode,tlx", [("paper", {}), ("per_condition", {}),
-                                      ("full", {"pairwise": True, "pairwise_when": "each_part"}),
-                                      ("full", {"pairwise": True})])
+@pytest.mark.parametrize(
+    "mode,tlx",
+    [
+        ("paper", {}),
+        ("per_condition", {}),
+        ("full", {"pairwise": True, "pairwise_when": "each_part"}),
+        ("full", {"pairwise": True}),
+    ],
+)
 def test_session_controller_and_simulated_person_complete_every_mode(tmp_path, mode, tlx):
     """The app's controller (no robots needed for questionnaires) and the simulated person
     answer every questionnaire through the same marks the page sends; an aborted part is
@@ -306,8 +360,15 @@ def test_session_controller_and_simulated_person_complete_every_mode(tmp_path, m
     from app.session import SessionController
 
     rng = random.Random(4)
-    cfg = small_config(5, tlx_mode=mode, operator_demo=False, concentration=False, robot_gated_episode=False,
-                       human_gated_exploration=False, **tlx)
+    cfg = small_config(
+        5,
+        tlx_mode=mode,
+        operator_demo=False,
+        concentration=False,
+        robot_gated_episode=False,
+        human_gated_exploration=False,
+        **tlx,
+    )
     with Study.create(tmp_path / "c.sqlite", cfg, FakeClock()) as s:
         pid = s.add_participant("S1")
         ctrl = None
@@ -338,7 +399,9 @@ def test_session_controller_and_simulated_person_complete_every_mode(tmp_path, m
         assert set(answers) == {c for c in s.participant(pid).order if c != aborted}
         if tlx:
             assert set(s.tlx_weights(pid)) == set(answers)
-        assert asked == {"paper": 1, "per_condition": 3}.get(mode, 3 + (tlx.get("pairwise_when") != "each_part"))
+        assert asked == {"paper": 1, "per_condition": 3}.get(
+            mode, 3 + (tlx.get("pairwise_when") != "each_part")
+        )
 
 
 def test_config_pairwise_when_and_ask_incomplete():
@@ -348,8 +411,17 @@ def test_config_pairwise_when_and_ask_incomplete():
     base = {"study": {"name": "c"}, "conditions": [{"algorithm": "thrifty"}]}
     c = config_from_dict({**base, "tlx": {"mode": "full", "pairwise_weights": True}})
     assert (c.tlx.pairwise_when, c.tlx.ask_incomplete) == ("session", False)
-    c = config_from_dict({**base, "tlx": {"mode": "full", "pairwise_weights": True, "pairwise_when": "each_part",
-                                          "ask_incomplete": True}})
+    c = config_from_dict(
+        {
+            **base,
+            "tlx": {
+                "mode": "full",
+                "pairwise_weights": True,
+                "pairwise_when": "each_part",
+                "ask_incomplete": True,
+            },
+        }
+    )
     assert (c.tlx.pairwise_when, c.tlx.ask_incomplete) == ("each_part", True)
     assert config_from_dict(c.to_dict()).tlx == c.tlx  # stored and read back
     with pytest.raises(ConfigError, match="tlx.pairwise_when"):

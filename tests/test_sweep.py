@@ -15,15 +15,31 @@ import pytest
 from app.cli import main
 from thrifty_core.sweep import OVERRIDE_KEYS, load_sweep
 
-TINY = {"online_steps": 50, "iteration_steps": 25, "demos": 2, "eval_episodes": 2, "q_rollouts": 1,
-        "policy_steps": 20, "q_steps": 20, "horizon": 30}
+TINY = {
+    "online_steps": 50,
+    "iteration_steps": 25,
+    "demos": 2,
+    "eval_episodes": 2,
+    "q_rollouts": 1,
+    "policy_steps": 20,
+    "q_steps": 20,
+    "horizon": 30,
+}
 
 
-def write_config(path: Path, *, tasks=("peg",), algorithms=("thrifty",), seeds=(0,), out="grid",
-                 overrides=None, extra="") -> Path:
+def write_config(
+    path: Path, *, tasks=("peg",), algorithms=("thrifty",), seeds=(0,), out="grid", overrides=None, extra=""
+) -> Path:
     ov = TINY if overrides is None else overrides
-    lines = ["[sweep]", f"tasks = {json.dumps(list(tasks))}", f"algorithms = {json.dumps(list(algorithms))}",
-             f"seeds = {json.dumps(list(seeds))}", f"out = {json.dumps(out)}", "", "[overrides]"]
+    lines = [
+        "[sweep]",
+        f"tasks = {json.dumps(list(tasks))}",
+        f"algorithms = {json.dumps(list(algorithms))}",
+        f"seeds = {json.dumps(list(seeds))}",
+        f"out = {json.dumps(out)}",
+        "",
+        "[overrides]",
+    ]
     lines += [f"{k} = {json.dumps(v)}" for k, v in ov.items()]
     path.write_text("\n".join(lines) + "\n" + extra)
     return path
@@ -41,18 +57,21 @@ def refused(capsys, args: list[str]) -> str:
     return lines[0]
 
 
-@pytest.mark.parametrize("kwargs, expected", [
-    ({"algorithms": ["thrifty", "thrify"]}, "unknown algorithm 'thrify'"),
-    ({"tasks": ["peg", "nut"]}, "unknown task 'nut'"),
-    ({"overrides": {"online_step": 10}}, "unknown key 'online_step'"),
-    ({"overrides": {"online-steps": 10}}, "did you mean 'online_steps'"),
-    ({"overrides": {"eval_episodes": "ten"}}, "eval_episodes must be int"),
-    ({"overrides": {"eval_episodes": 0}}, "eval_episodes must be >= 1"),
-    ({"seeds": []}, "seeds is empty"),
-    ({"seeds": [0, 0]}, "lists a seed twice"),
-    ({"algorithms": []}, "algorithms is empty"),
-    ({"extra": "[sweeps]\nx = 1\n"}, "unknown table or key 'sweeps'"),
-])
+@pytest.mark.parametrize(
+    "kwargs, expected",
+    [
+        ({"algorithms": ["thrifty", "thrify"]}, "unknown algorithm 'thrify'"),
+        ({"tasks": ["peg", "nut"]}, "unknown task 'nut'"),
+        ({"overrides": {"online_step": 10}}, "unknown key 'online_step'"),
+        ({"overrides": {"online-steps": 10}}, "did you mean 'online_steps'"),
+        ({"overrides": {"eval_episodes": "ten"}}, "eval_episodes must be int"),
+        ({"overrides": {"eval_episodes": 0}}, "eval_episodes must be >= 1"),
+        ({"seeds": []}, "seeds is empty"),
+        ({"seeds": [0, 0]}, "lists a seed twice"),
+        ({"algorithms": []}, "algorithms is empty"),
+        ({"extra": "[sweeps]\nx = 1\n"}, "unknown table or key 'sweeps'"),
+    ],
+)
 def test_bad_configs_are_refused_with_one_line_and_nothing_made(tmp_path, capsys, kwargs, expected):
     cfg = write_config(tmp_path / "sweep.toml", **kwargs)
     before = snapshot(tmp_path)
@@ -81,7 +100,9 @@ def test_an_out_folder_with_runs_of_another_config_is_refused(tmp_path, capsys):
 
     from thrifty_core.experiment import ExperimentConfig
 
-    (run / "config.json").write_text(json.dumps(asdict(ExperimentConfig(algo="thrifty", **{**TINY, "demos": 3}))))
+    (run / "config.json").write_text(
+        json.dumps(asdict(ExperimentConfig(algo="thrifty", **{**TINY, "demos": 3})))
+    )
     before = snapshot(tmp_path)
     line = refused(capsys, ["sweep", str(cfg)])
     assert snapshot(tmp_path) == before
@@ -98,8 +119,14 @@ def test_an_out_folder_with_runs_of_another_config_is_refused(tmp_path, capsys):
 
 def test_paths_are_relative_to_the_config_and_overrides_are_experiment_options(tmp_path):
     (tmp_path / "demos.hdf5").write_bytes(b"\x89HDF\r\n\x1a\n")
-    cfg = load_sweep(write_config(tmp_path / "sweep.toml", algorithms=["thrifty", "bc"], seeds=[3, 4],
-                                  overrides={"demos_file": "demos.hdf5", "alpha_h": 0.02}))
+    cfg = load_sweep(
+        write_config(
+            tmp_path / "sweep.toml",
+            algorithms=["thrifty", "bc"],
+            seeds=[3, 4],
+            overrides={"demos_file": "demos.hdf5", "alpha_h": 0.02},
+        )
+    )
     assert cfg.out == tmp_path / "grid"
     names = [c.name for c in cfg.cells()]
     assert names == ["peg-thrifty-seed3", "peg-thrifty-seed4", "peg-bc-seed3", "peg-bc-seed4"]
@@ -109,13 +136,27 @@ def test_paths_are_relative_to_the_config_and_overrides_are_experiment_options(t
     assert not {"algo", "task", "seed"} & set(OVERRIDE_KEYS)
 
 
-QUICK = {"online_steps": 20, "iteration_steps": 20, "demos": 2, "eval_episodes": 1, "q_rollouts": 1,
-         "policy_steps": 5, "q_steps": 5, "horizon": 20}
+QUICK = {
+    "online_steps": 20,
+    "iteration_steps": 20,
+    "demos": 2,
+    "eval_episodes": 1,
+    "q_rollouts": 1,
+    "policy_steps": 5,
+    "q_steps": 5,
+    "horizon": 20,
+}
 
 
 def run_sweep_cli(cfg: Path, cwd: Path) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "app.cli", "sweep", str(cfg)], capture_output=True, text=True,
-                          env={**os.environ, "OMP_NUM_THREADS": "1"}, cwd=cwd, timeout=600)
+    return subprocess.run(
+        [sys.executable, "-m", "app.cli", "sweep", str(cfg)],
+        capture_output=True,
+        text=True,
+        env={**os.environ, "OMP_NUM_THREADS": "1"},
+        cwd=cwd,
+        timeout=600,
+    )
 
 
 def test_a_tiny_grid_on_local_ray_reports_a_failed_run_and_skips_finished_ones(tmp_path):
@@ -126,8 +167,9 @@ def test_a_tiny_grid_on_local_ray_reports_a_failed_run_and_skips_finished_ones(t
     from thrifty_core.demos import write_demos
 
     write_demos(tmp_path / "demos.hdf5", "peg", 2, mode="continuous")
-    cfg = write_config(tmp_path / "sweep.toml", algorithms=["thrifty", "bc"],
-                       overrides={**QUICK, "demos_file": "demos.hdf5"})
+    cfg = write_config(
+        tmp_path / "sweep.toml", algorithms=["thrifty", "bc"], overrides={**QUICK, "demos_file": "demos.hdf5"}
+    )
     first = run_sweep_cli(cfg, tmp_path)
     grid = tmp_path / "grid"
     assert first.returncode == 1, first.stderr
@@ -143,7 +185,9 @@ def test_a_tiny_grid_on_local_ray_reports_a_failed_run_and_skips_finished_ones(t
     state = (grid / "peg-thrifty-seed0" / "state.json").read_text()
 
     shutil.rmtree(grid / "peg-bc-seed0")
-    write_config(tmp_path / "sweep.toml", algorithms=["thrifty"], overrides={**QUICK, "demos_file": "demos.hdf5"})
+    write_config(
+        tmp_path / "sweep.toml", algorithms=["thrifty"], overrides={**QUICK, "demos_file": "demos.hdf5"}
+    )
     second = run_sweep_cli(cfg, tmp_path)
     assert second.returncode == 0, second.stderr
     assert f"skip {grid / 'peg-thrifty-seed0'} (finished)" in second.stderr and "on Ray" not in second.stderr
@@ -161,8 +205,9 @@ def test_a_failed_run_succeeds_on_a_re_run_while_the_finished_one_is_skipped(tmp
 
     demos = tmp_path / "demos.hdf5"
     write_demos(demos, "peg", 2, mode="continuous")
-    cfg = write_config(tmp_path / "sweep.toml", algorithms=["thrifty", "bc"],
-                       overrides={**TINY, "demos_file": "demos.hdf5"})
+    cfg = write_config(
+        tmp_path / "sweep.toml", algorithms=["thrifty", "bc"], overrides={**TINY, "demos_file": "demos.hdf5"}
+    )
     first = run_sweep_cli(cfg, tmp_path)
     grid = tmp_path / "grid"
     assert first.returncode == 1, first.stderr
@@ -197,15 +242,25 @@ def test_a_grid_runs_on_an_existing_ray_cluster(tmp_path):
     from thrifty_core.demos import write_demos
 
     write_demos(tmp_path / "demos.hdf5", "peg", 3, mode="continuous")
-    cfg = write_config(tmp_path / "sweep.toml", algorithms=["bc"], seeds=[0, 1],
-                       overrides={**QUICK, "demos_file": "demos.hdf5"})
-    head = subprocess.Popen([sys.executable, "-c", HEAD], stdout=subprocess.PIPE, stderr=subprocess.DEVNULL,
-                            text=True)
+    cfg = write_config(
+        tmp_path / "sweep.toml",
+        algorithms=["bc"],
+        seeds=[0, 1],
+        overrides={**QUICK, "demos_file": "demos.hdf5"},
+    )
+    head = subprocess.Popen(
+        [sys.executable, "-c", HEAD], stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True
+    )
     try:
         address = head.stdout.readline().strip()
         assert ":" in address, address
-        res = subprocess.run([sys.executable, "-m", "app.cli", "sweep", str(cfg), "--address", address],
-                             capture_output=True, text=True, cwd=tmp_path, timeout=600)
+        res = subprocess.run(
+            [sys.executable, "-m", "app.cli", "sweep", str(cfg), "--address", address],
+            capture_output=True,
+            text=True,
+            cwd=tmp_path,
+            timeout=600,
+        )
         assert res.returncode == 0, res.stderr
         assert "2 of 2 runs finished (0 before this sweep), 0 failed" in res.stdout
         for seed in (0, 1):

@@ -18,15 +18,20 @@ import time
 from pathlib import Path
 
 import pytest
-
-from waiting import free_port, running_app, policy_cache, tiny_prepare, wait_for  # noqa: E402
+from waiting import free_port, policy_cache, running_app, tiny_prepare, wait_for  # noqa: E402
 
 pytestmark = pytest.mark.browser
 
 CHROMIUM = shutil.which("chromium")
 SCALES6 = ["mental_demand", "physical_demand", "temporal_demand", "performance", "effort", "frustration"]
-MARKS = {"mental_demand": 35, "physical_demand": 0, "temporal_demand": 100, "performance": 10,
-         "effort": 55, "frustration": 70}
+MARKS = {
+    "mental_demand": 35,
+    "physical_demand": 0,
+    "temporal_demand": 100,
+    "performance": 10,
+    "effort": 55,
+    "frustration": 70,
+}
 FORM = "[data-testid=tlx-form]"
 
 
@@ -41,12 +46,22 @@ def app(tmp_path_factory):
     from thrifty_core.events import FakeClock
 
     db = tmp_path_factory.mktemp("tlx") / "study.db"
-    raw = {"study": {"name": "tlx-form", "seed": 7},
-           "defaults": {"fleet_steps": 4, "robots": 1},
-           "practice": {"concentration": False, "operator_demo": False, "robot_gated_episode": False,
-                        "human_gated_exploration": False, "robots": 1},
-           "tlx": {"mode": "full", "pairwise_weights": True},
-           "conditions": [{"name": "Kestrel", "algorithm": "hgdagger"}, {"name": "Osprey", "algorithm": "hgdagger"}]}
+    raw = {
+        "study": {"name": "tlx-form", "seed": 7},
+        "defaults": {"fleet_steps": 4, "robots": 1},
+        "practice": {
+            "concentration": False,
+            "operator_demo": False,
+            "robot_gated_episode": False,
+            "human_gated_exploration": False,
+            "robots": 1,
+        },
+        "tlx": {"mode": "full", "pairwise_weights": True},
+        "conditions": [
+            {"name": "Kestrel", "algorithm": "hgdagger"},
+            {"name": "Osprey", "algorithm": "hgdagger"},
+        ],
+    }
     rng = random.Random(0)
     with Study.create(db, config_from_dict(raw), FakeClock(wall_offset=time.time() - 600)) as st:
         for pid in ("M1", "K1", "B1"):
@@ -54,9 +69,17 @@ def app(tmp_path_factory):
             step = st.next(pid)  # the first condition, run by the fake driver
             run_step(st, pid, step, st.clock, rng)
             st.complete(pid)
-    cfg = ServeConfig(study=db, participant="M1", port=free_port(), experimenter_port=free_port(),
-                      bridge_port=free_port(), cache=policy_cache(), speed=2.0, robots=1,
-                      prepare=tiny_prepare())
+    cfg = ServeConfig(
+        study=db,
+        participant="M1",
+        port=free_port(),
+        experimenter_port=free_port(),
+        bridge_port=free_port(),
+        cache=policy_cache(),
+        speed=2.0,
+        robots=1,
+        prepare=tiny_prepare(),
+    )
     yield from running_app(cfg)
 
 
@@ -83,8 +106,15 @@ def rows(app, sql: str, args: tuple = ()) -> list[tuple]:
 def open_participant_page(app, browser):
     pg = browser.new_page(viewport={"width": 1400, "height": 850})
     pg.goto(f"http://127.0.0.1:{app.cfg.port}", timeout=60_000)
-    wait_for(lambda: app.participant is not None and app.bridge.page(app.participant)
-             and app.bridge.page(app.participant).connected, 30, "the bridge to connect")
+    wait_for(
+        lambda: (
+            app.participant is not None
+            and app.bridge.page(app.participant)
+            and app.bridge.page(app.participant).connected
+        ),
+        30,
+        "the bridge to connect",
+    )
     return pg
 
 
@@ -137,8 +167,10 @@ def test_full_tlx_with_weights_by_mouse_refuses_gaps_and_stores_exactly(app, bro
     assert perf.locator("input[value='0']").get_attribute("aria-label") == "Performance 0"
     md = form.locator("fieldset[data-scale=mental_demand]")
     assert "How mentally demanding was the task?" in md.inner_text()
-    assert (md.locator("[data-anchor=low]").inner_text(), md.locator("[data-anchor=high]").inner_text()) == \
-        ("Very low", "Very high")
+    assert (md.locator("[data-anchor=low]").inner_text(), md.locator("[data-anchor=high]").inner_text()) == (
+        "Very low",
+        "Very high",
+    )
     assert form.locator("input:checked").count() == 0  # no pre-set value
     # an untouched form is refused, and so is one with a single scale unanswered
     submit_and_expect_refusal(page, app, "Part 1 of 2: Mental demand")
@@ -152,8 +184,11 @@ def test_full_tlx_with_weights_by_mouse_refuses_gaps_and_stores_exactly(app, bro
     assert form.locator("input:checked").count() == 5  # the re-drawn form keeps the marks made
     shot_path = os.environ.get("THRIFTY_ARTIFACTS")
     effort.locator("input[value='55']").click()
-    wait_for(lambda: "Not answered yet" not in status(page) and "scales 6 of 6" in status(page), 10,
-             "the status to follow the marks")
+    wait_for(
+        lambda: "Not answered yet" not in status(page) and "scales 6 of 6" in status(page),
+        10,
+        "the status to follow the marks",
+    )
     if shot_path:  # docs/img/app_tlx_full.png: the full form, every scale marked, at 1400x850
         page.evaluate("document.querySelector('[data-testid=tlx-form]').scrollIntoView()")
         close = page.locator(".mantine-Notification-root button")  # viser's "software WebGL" note
@@ -169,8 +204,11 @@ def test_full_tlx_with_weights_by_mouse_refuses_gaps_and_stores_exactly(app, bro
     # the second part runs live (a few fleet steps of one real robot), then its questionnaire
     start_next(app, "condition")
     wait_for(lambda: app.controller.activity.kind == "waiting", 90, "the live part to finish")
-    assert rows(app, "SELECT status FROM condition_run WHERE condition = 'Osprey' AND kind = 'condition' "
-                "AND participant = (SELECT id FROM participant WHERE participant_id = 'M1')") == [("completed",)]
+    assert rows(
+        app,
+        "SELECT status FROM condition_run WHERE condition = 'Osprey' AND kind = 'condition' "
+        "AND participant = (SELECT id FROM participant WHERE participant_id = 'M1')",
+    ) == [("completed",)]
     a = start_next(app, "tlx")
     form = open_form(page, "Part 2 of 2")
     assert form.locator("input:checked").count() == 0
@@ -184,8 +222,10 @@ def test_full_tlx_with_weights_by_mouse_refuses_gaps_and_stores_exactly(app, bro
     a = start_next(app, "tlx")
     assert a.questionnaire.weights_step
     form = open_form(page, "Which of the two contributed more")
-    shown = page.evaluate("() => [...document.querySelectorAll('[data-testid=tlx-form] fieldset[data-pair]')]"
-                          ".map(f => [...f.querySelectorAll('input')].map(i => i.value))")
+    shown = page.evaluate(
+        "() => [...document.querySelectorAll('[data-testid=tlx-form] fieldset[data-pair]')]"
+        ".map(f => [...f.querySelectorAll('input')].map(i => i.value))"
+    )
     assert [tuple(x) for x in shown] == pair_order(7, "M1", "session")
     assert form.locator("input:checked").count() == 0
     assert page.inner_text("[data-testid=tlx-progress]") == "0 of 15"
@@ -209,10 +249,21 @@ def test_full_tlx_with_weights_by_mouse_refuses_gaps_and_stores_exactly(app, bro
     wait_for(lambda: app.controller.activity.kind == "done", 20, "the comparisons to be stored")
     w = weights_from_pairwise(choice)
     stored = rows(app, "SELECT scale_a, scale_b, chosen FROM tlx_pairwise WHERE condition = ''")
-    assert {frozenset((x, y)): c for x, y, c in stored} == {frozenset(k.split("|")): c for k, c in choice.items()}
+    assert {frozenset((x, y)): c for x, y, c in stored} == {
+        frozenset(k.split("|")): c for k, c in choice.items()
+    }
     for cond in ("Kestrel", "Osprey"):
-        assert dict(rows(app, "SELECT scale, weight FROM tlx WHERE condition = ? AND participant = "
-                         "(SELECT id FROM participant WHERE participant_id = 'M1')", (cond,))) == w
+        assert (
+            dict(
+                rows(
+                    app,
+                    "SELECT scale, weight FROM tlx WHERE condition = ? AND participant = "
+                    "(SELECT id FROM participant WHERE participant_id = 'M1')",
+                    (cond,),
+                )
+            )
+            == w
+        )
     page.close()
 
 
@@ -240,16 +291,27 @@ def test_keyboard_only_and_an_aborted_part_is_not_asked(app, browser):
     assert form.locator("input:checked").count() == 6
     page.keyboard.press("Enter")
     wait_for(lambda: app.controller.activity.kind == "waiting", 20, "the keyboard answers")
-    got = dict(rows(app, "SELECT t.scale, t.value FROM tlx t JOIN participant p ON p.id = t.participant "
-                    "WHERE p.participant_id = 'K1'"))
+    got = dict(
+        rows(
+            app,
+            "SELECT t.scale, t.value FROM tlx t JOIN participant p ON p.id = t.participant "
+            "WHERE p.participant_id = 'K1'",
+        )
+    )
     assert got == want
     # the second part is aborted: its questionnaire is not asked (the step completes at once)
     start_next(app, "condition")
     app.controller.abort("stopped by the test")
     wait_for(lambda: app.controller.activity.kind == "waiting", 30, "the abort")
     app.controller.next()
-    wait_for(lambda: app.controller.activity.kind == "waiting" and app.controller.study.steps("K1")[3].status
-             == "completed", 20, "the TLX step of the aborted part to complete unasked")
+    wait_for(
+        lambda: (
+            app.controller.activity.kind == "waiting"
+            and app.controller.study.steps("K1")[3].status == "completed"
+        ),
+        20,
+        "the TLX step of the aborted part to complete unasked",
+    )
     assert app.controller.study.steps("K1")[3].reason.startswith("not asked")
     # the comparisons by keyboard: Space picks the left one, ArrowRight the right one
     a = start_next(app, "tlx")
@@ -268,10 +330,21 @@ def test_keyboard_only_and_an_aborted_part_is_not_asked(app, browser):
     page.keyboard.press("Enter")
     wait_for(lambda: app.controller.activity.kind == "done", 20, "the keyboard comparisons")
     w = weights_from_pairwise(choice)
-    assert dict(rows(app, "SELECT t.scale, t.weight FROM tlx t JOIN participant p ON p.id = t.participant "
-                     "WHERE p.participant_id = 'K1'")) == w
-    assert rows(app, "SELECT COUNT(DISTINCT condition) FROM tlx t JOIN participant p ON p.id = t.participant "
-                "WHERE p.participant_id = 'K1'") == [(1,)]
+    assert (
+        dict(
+            rows(
+                app,
+                "SELECT t.scale, t.weight FROM tlx t JOIN participant p ON p.id = t.participant "
+                "WHERE p.participant_id = 'K1'",
+            )
+        )
+        == w
+    )
+    assert rows(
+        app,
+        "SELECT COUNT(DISTINCT condition) FROM tlx t JOIN participant p ON p.id = t.participant "
+        "WHERE p.participant_id = 'K1'",
+    ) == [(1,)]
     page.close()
 
 
@@ -298,9 +371,16 @@ def test_the_bot_completes_the_full_tlx_with_weights(app, browser):
     bot._tlx({"version": a.version}, 20.0)
     wait_for(lambda: app.controller.activity.kind == "done", 20, "the bot's comparisons")
     rep = bot.report
-    assert rep.tlx_submitted == 2 and len(rep.tlx_answers[0]["values"]) == 6 and rep.tlx_answers[1]["values"] == []
-    got = rows(app, "SELECT t.value, t.weight FROM tlx t JOIN participant p ON p.id = t.participant "
-               "WHERE p.participant_id = 'B1' ORDER BY t.id")
+    assert (
+        rep.tlx_submitted == 2
+        and len(rep.tlx_answers[0]["values"]) == 6
+        and rep.tlx_answers[1]["values"] == []
+    )
+    got = rows(
+        app,
+        "SELECT t.value, t.weight FROM tlx t JOIN participant p ON p.id = t.participant "
+        "WHERE p.participant_id = 'B1' ORDER BY t.id",
+    )
     assert [v for v, _ in got] == [int(v) for v in rep.tlx_answers[0]["values"]]
     choices = {f"{x}|{y}": c for (x, y), c in zip(pairs, rep.tlx_answers[1]["choices"])}
     assert [w for _, w in got] == list(weights_from_pairwise(choices).values())

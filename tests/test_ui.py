@@ -47,8 +47,19 @@ def test_keymap_lists_the_papers_keys():
 def test_robot_labels_and_counters():
     assert robot_label(0, "waiting", 2, 3) == "Robot 1 · needs help (#3 in queue) · ✓2"
     assert robot_label(2, "human", 0, None) == "Robot 3 · human control · ✓0"
-    md = counters_md({"help_requests": 4, "interventions": 3, "context_switches": 7, "human_actions": 9,
-                      "robot_actions": 20, "robot_successes": 1, "pairs_found": 2}, 12, 350)
+    md = counters_md(
+        {
+            "help_requests": 4,
+            "interventions": 3,
+            "context_switches": 7,
+            "human_actions": 9,
+            "robot_actions": 20,
+            "robot_successes": 1,
+            "pairs_found": 2,
+        },
+        12,
+        350,
+    )
     assert "Step 12 / 350" in md and "help requests 4" in md and "robot successes 1" in md
     assert "interventions 3" in md and "context switches 7" in md and "pairs found 2" in md
     assert re.search(r"\*\*Step 5\*\*", counters_md({}, 5, 10**9))  # endless demo: no total

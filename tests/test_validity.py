@@ -16,8 +16,8 @@ import time
 from pathlib import Path
 
 import pytest
-
 from fakes import ExpertResponder, FakeTask, NeverAsk, ScriptedController
+
 from study.config import config_from_dict
 from study.export import export_study
 from study.fake_driver import small_config
@@ -73,18 +73,30 @@ def test_queued_and_open_requests_at_the_end_are_not_switches():
     c = Counters()
     for typ, robot, data in [
         ("condition_start", None, {"planned_steps": 10, "speed": 1.0, "nominal_step_s": 0.55}),
-        ("help_request", 0, {}), ("help_request", 1, {}),  # robot 1 is never served
-        ("help_served", 0, {}), ("human_action", 0, {}), ("help_ended", 0, {"how": "cede"}),
+        ("help_request", 0, {}),
+        ("help_request", 1, {}),  # robot 1 is never served
+        ("help_served", 0, {}),
+        ("human_action", 0, {}),
+        ("help_ended", 0, {"how": "cede"}),
         ("help_served", 1, {}),
         ("help_ended", 1, {"how": "condition_end"}),  # cut off by the end: not a switch
-        ("help_request", 2, {}), ("help_ended", 2, {"how": "condition_end", "served": False}),
-        ("game_match", None, {}), ("condition_end", None, {"steps": 10}),
+        ("help_request", 2, {}),
+        ("help_ended", 2, {"how": "condition_end", "served": False}),
+        ("game_match", None, {}),
+        ("condition_end", None, {"steps": 10}),
     ]:
         clock.advance(0.5)
         c.apply(em(typ, robot=robot, **data))
-    assert c.as_dict() == {"help_requests": 3, "interventions": 2, "context_switches": 3,
-                           "human_actions": 1, "robot_actions": 0, "robot_successes": 0,
-                           "episodes": 0, "pairs_found": 1}
+    assert c.as_dict() == {
+        "help_requests": 3,
+        "interventions": 2,
+        "context_switches": 3,
+        "human_actions": 1,
+        "robot_actions": 0,
+        "robot_successes": 0,
+        "episodes": 0,
+        "pairs_found": 1,
+    }
     assert c.handed_back == 1
     assert Counters.fold(sink.events).as_dict() == c.as_dict()
     # pace: 10 steps of 0.55 s nominal in 5.5 s -> 1.0x
@@ -111,8 +123,7 @@ def _to_condition(s: Study, pid: str):
 
 def _run_condition(s: Study, pid: str, planned: int, ran: int, speed=1.0, secs_per_step=0.55):
     em = s.emitter(pid)
-    em("condition_start", planned_steps=planned, speed=speed,
-       nominal_step_s=0.55 / speed if speed else None)
+    em("condition_start", planned_steps=planned, speed=speed, nominal_step_s=0.55 / speed if speed else None)
     for t in range(ran):
         s.clock.advance(secs_per_step)
         em("robot_action", robot=0, fleet_step=t + 1)
@@ -125,7 +136,12 @@ def test_ended_early_status_and_the_session_goes_on(study):
     _run_condition(study, pid, 20, 7)
     done = study.complete(pid, note="fire alarm", by="experimenter")
     assert done.status == "ended_early" and "ended_early" in done.flags
-    assert (done.steps_planned, done.steps_run, done.ended_by, done.reason) == (20, 7, "experimenter", "fire alarm")
+    assert (done.steps_planned, done.steps_run, done.ended_by, done.reason) == (
+        20,
+        7,
+        "experimenter",
+        "fire alarm",
+    )
     prog = study.progress(pid)
     assert prog.done == step.index + 1  # counts as done
     assert "ran 7 of 20 fleet steps, ended by the experimenter" in prog.format()
@@ -152,8 +168,14 @@ def test_conditions_csv_flags_and_report_leaves_out(tmp_path):
     out = export_study(db, tmp_path / "export")
     rows = {(r["participant_id"], r["condition"]): r for r in rows_of(out / "conditions.csv")}
     r = rows[("P2", first)]
-    assert (r["status"], r["steps_planned"], r["steps_run"], r["fleet_steps"], r["ended_by"], r["end_reason"]) == \
-        ("ended_early", "20", "5", "5", "experimenter", "participant felt unwell")
+    assert (
+        r["status"],
+        r["steps_planned"],
+        r["steps_run"],
+        r["fleet_steps"],
+        r["ended_by"],
+        r["end_reason"],
+    ) == ("ended_early", "20", "5", "5", "experimenter", "participant felt unwell")
     assert "ended_early" in r["flags"]
     assert float(r["realtime_factor"]) == pytest.approx(0.5, abs=0.01) and r["pace"] == "slow"
     ok = rows[("P1", first)]
@@ -161,19 +183,28 @@ def test_conditions_csv_flags_and_report_leaves_out(tmp_path):
     assert float(ok["realtime_factor"]) == pytest.approx(1.0, abs=0.01) and ok["speed"] == "1.0"
 
     text = (write_report(db, tmp_path / "report") / "report.md").read_text()
-    assert "## Ended early" in text and "| P2 | " + first + " | 5 of 20 | experimenter | participant felt unwell |" in text
+    assert (
+        "## Ended early" in text
+        and "| P2 | " + first + " | 5 of 20 | experimenter | participant felt unwell |" in text
+    )
     table7 = text.split("appendix Table 7)")[1].split("![")[0]
     p1_total = float(ok["total_s"])
     assert f"| {first} (" in table7 and f"{p1_total:.1f} ± n/a" in table7  # P1 only: n = 1
     assert "†" not in table7 and "below 0.9x real time" in text
-    summ = [x for x in rows_of(tmp_path / "report" / "summary.csv")
-            if x["condition"] == first and x["metric"] == "total_s"][0]
+    summ = [
+        x
+        for x in rows_of(tmp_path / "report" / "summary.csv")
+        if x["condition"] == first and x["metric"] == "total_s"
+    ][0]
     assert summ["n"] == "1"
     text2 = (write_report(db, tmp_path / "report2", include_ended_early=True) / "report.md").read_text()
     table7b = text2.split("appendix Table 7)")[1].split("![")[0]
     assert f"{first} (" in table7b and "†" in table7b and "(counted)" in text2
-    summ2 = [x for x in rows_of(tmp_path / "report2" / "summary.csv")
-             if x["condition"] == first and x["metric"] == "total_s"][0]
+    summ2 = [
+        x
+        for x in rows_of(tmp_path / "report2" / "summary.csv")
+        if x["condition"] == first and x["metric"] == "total_s"
+    ][0]
     assert summ2["n"] == "2"
 
 
@@ -191,20 +222,31 @@ def test_migration_to_v3_keeps_runs_events_and_references(tmp_path):
     c = sqlite3.connect(p, isolation_level=None)
     c.execute("PRAGMA foreign_keys=ON")
     assert apply_migrations(c, target=2) == 2
-    c.execute("INSERT INTO study VALUES (1, 'old', 0, ?, 'x', 'v0')", (json.dumps(small_config(5).to_dict()),))
-    c.execute("INSERT INTO participant (participant_id, idx, id_source, condition_order, created_wall) "
-              "VALUES ('P1', 0, 'typed', '[]', 0)")
-    c.execute("INSERT INTO condition_run (participant, step_index, kind, status, reason) "
-              "VALUES (1, 0, 'condition', 'completed', 'kept')")
-    c.execute("INSERT INTO events (participant, condition_run, type, t_mono, t_wall, data) "
-              "VALUES (1, 1, 'note', 1.0, 2.0, '{}')")
-    c.execute("INSERT INTO tlx (participant, condition, condition_run, tlx_run, mode, scale, value, t_wall) "
-              "VALUES (1, 'A', 1, 1, 'paper', 'frustration', 4, 0)")
+    c.execute(
+        "INSERT INTO study VALUES (1, 'old', 0, ?, 'x', 'v0')", (json.dumps(small_config(5).to_dict()),)
+    )
+    c.execute(
+        "INSERT INTO participant (participant_id, idx, id_source, condition_order, created_wall) "
+        "VALUES ('P1', 0, 'typed', '[]', 0)"
+    )
+    c.execute(
+        "INSERT INTO condition_run (participant, step_index, kind, status, reason) "
+        "VALUES (1, 0, 'condition', 'completed', 'kept')"
+    )
+    c.execute(
+        "INSERT INTO events (participant, condition_run, type, t_mono, t_wall, data) "
+        "VALUES (1, 1, 'note', 1.0, 2.0, '{}')"
+    )
+    c.execute(
+        "INSERT INTO tlx (participant, condition, condition_run, tlx_run, mode, scale, value, t_wall) "
+        "VALUES (1, 'A', 1, 1, 'paper', 'frustration', 4, 0)"
+    )
     c.close()
     with StudyStore.open(p) as st:
         assert st.schema_version() == SCHEMA_VERSION >= 3
-        assert st.query("SELECT id, status, reason, steps_run FROM condition_run") == \
-            [{"id": 1, "status": "completed", "reason": "kept", "steps_run": None}]
+        assert st.query("SELECT id, status, reason, steps_run FROM condition_run") == [
+            {"id": 1, "status": "completed", "reason": "kept", "steps_run": None}
+        ]
         assert [e.run for e in st.iter_events()] == [1]
         assert st.query("PRAGMA foreign_key_check") == []
         assert st.query("PRAGMA foreign_keys")[0]["foreign_keys"] == 1  # switched back on
@@ -223,15 +265,29 @@ def test_practice_rule_config_default_and_plan():
     from study.config import PracticeConfig
     from study.protocol import build_plan
 
-    cfg = config_from_dict({"study": {"name": "x"}, "practice": {"robot_gated_min_human_actions": 4},
-                            "conditions": [{"name": "T", "algorithm": "thrifty"}]})
+    cfg = config_from_dict(
+        {
+            "study": {"name": "x"},
+            "practice": {"robot_gated_min_human_actions": 4},
+            "conditions": [{"name": "T", "algorithm": "thrifty"}],
+        }
+    )
     assert cfg.practice.robot_gated_min_human_actions == 4
-    assert small_config(5).practice.robot_gated_min_human_actions == PracticeConfig.robot_gated_min_human_actions == 1
+    assert (
+        small_config(5).practice.robot_gated_min_human_actions
+        == PracticeConfig.robot_gated_min_human_actions
+        == 1
+    )
     step = next(s for s in build_plan(cfg, [0]) if s["kind"] == "practice_robot_gated")
     assert step["params"]["min_interventions"] == 1 and step["params"]["min_human_actions"] == 4
     with pytest.raises(Exception, match="robot_gated_min_human_actions"):
-        config_from_dict({"study": {"name": "x"}, "practice": {"robot_gated_min_human_actions": -1},
-                          "conditions": [{"name": "T", "algorithm": "thrifty"}]})
+        config_from_dict(
+            {
+                "study": {"name": "x"},
+                "practice": {"robot_gated_min_human_actions": -1},
+                "conditions": [{"name": "T", "algorithm": "thrifty"}],
+            }
+        )
 
 
 # ------------------------------------------------------------------------------ a real condition
@@ -247,27 +303,50 @@ def test_live_snapshot_at_the_end_equals_the_exported_row(tmp_path):
     from app.session import SessionController
     from thrifty_core.fleet.workers import start_robots
 
-    raw = {"study": {"name": "live-vs-export"}, "defaults": {"fleet_steps": 10, "robots": 2},
-           "practice": {"concentration": False, "operator_demo": False, "robot_gated_episode": False,
-                        "human_gated_exploration": False, "robots": 2},
-           "concentration": {"study_cards": 12}, "tlx": {"mode": "paper"},
-           "conditions": [{"name": "ThriftyDAgger", "algorithm": "thrifty"},
-                          {"name": "HG-DAgger", "algorithm": "hgdagger", "fleet_steps": 16}]}
+    raw = {
+        "study": {"name": "live-vs-export"},
+        "defaults": {"fleet_steps": 10, "robots": 2},
+        "practice": {
+            "concentration": False,
+            "operator_demo": False,
+            "robot_gated_episode": False,
+            "human_gated_exploration": False,
+            "robots": 2,
+        },
+        "concentration": {"study_cards": 12},
+        "tlx": {"mode": "paper"},
+        "conditions": [
+            {"name": "ThriftyDAgger", "algorithm": "thrifty"},
+            {"name": "HG-DAgger", "algorithm": "hgdagger", "fleet_steps": 16},
+        ],
+    }
     db = tmp_path / "study.db"
     study = Study.create(db, config_from_dict(raw))
     pid = study.add_participant("L1")
     cfg = study.config
-    pcfg = PrepareConfig(demos=2, q_rollouts=1, policy_steps=60, q_steps=60, workers=1, task=cfg.task.name,
-                         action_scale=float(cfg.task.action_scale), noise_std=float(cfg.task.noise_std),
-                         horizon=cfg.task.horizon, algorithms=("hgdagger", "thrifty"))
+    pcfg = PrepareConfig(
+        demos=2,
+        q_rollouts=1,
+        policy_steps=60,
+        q_steps=60,
+        workers=1,
+        task=cfg.task.name,
+        action_scale=float(cfg.task.action_scale),
+        noise_std=float(cfg.task.noise_std),
+        horizon=cfg.task.horizon,
+        algorithms=("hgdagger", "thrifty"),
+    )
     prepared = prepare(pcfg, CACHE, lambda *a: None)
     workers = start_robots(pcfg.task, 2, pcfg.task_options())
     snaps = {}
     try:
-        ctrl = SessionController(study, pid, prepared, workers, speed=0.0,
-                                 threshold_overrides={"thrifty": ALWAYS_ASK_CEDE})
-        person = SimulatedPerson(lambda: ctrl, config=PersonConfig(reaction_s=0.0, key_interval_s=0.0,
-                                                                   flip_interval_s=0.05, seed=1)).start()
+        ctrl = SessionController(
+            study, pid, prepared, workers, speed=0.0, threshold_overrides={"thrifty": ALWAYS_ASK_CEDE}
+        )
+        person = SimulatedPerson(
+            lambda: ctrl,
+            config=PersonConfig(reaction_s=0.0, key_interval_s=0.0, flip_interval_s=0.05, seed=1),
+        ).start()
         try:
             end = time.monotonic() + 240
             while ctrl.activity.kind != "done" and time.monotonic() < end:
@@ -316,8 +395,13 @@ def test_practice_rule_needs_a_served_and_handed_back_request():
     for _ in range(3):  # episodes the robot finished alone
         c.apply(em("success", robot=0, fleet_step=1))
         c.apply(em("episode_end", robot=0, fleet_step=1, success=True))
-    assert practice_progress(cond, params) == {"interventions": 0, "min_interventions": 1, "human_actions": 0,
-                                               "min_human_actions": 2, "met": False}
+    assert practice_progress(cond, params) == {
+        "interventions": 0,
+        "min_interventions": 1,
+        "human_actions": 0,
+        "min_human_actions": 2,
+        "met": False,
+    }
     c.apply(em("help_request", robot=1, fleet_step=2))
     c.apply(em("help_served", robot=1, fleet_step=2))
     c.apply(em("human_action", robot=1, fleet_step=2))
@@ -358,13 +442,40 @@ def test_the_live_pace_warning_looks_at_the_latest_fleet_steps():
     for k in range(8, 40):  # the machine slows down: 1 s per step
         f = pace(k, 5.0 + (k - 7))
     assert f == pytest.approx(0.5)  # only the last ~10 s count
-    snap = Snapshot("c", "thrifty", False, 39, 350, False, None, [], [], {}, nominal_step_s=0.5,
-                    realtime_factor=0.95, recent_realtime_factor=f)
+    snap = Snapshot(
+        "c",
+        "thrifty",
+        False,
+        39,
+        350,
+        False,
+        None,
+        [],
+        [],
+        {},
+        nominal_step_s=0.5,
+        realtime_factor=0.95,
+        recent_realtime_factor=f,
+    )
     assert snap.slow
     from app.experimenter import pace_md
+
     assert "Running at 0.50x real time" in pace_md(snap)
-    done = Snapshot("c", "thrifty", False, 350, 350, True, None, [], [], {}, nominal_step_s=0.5,
-                    realtime_factor=0.95, recent_realtime_factor=0.5)
+    done = Snapshot(
+        "c",
+        "thrifty",
+        False,
+        350,
+        350,
+        True,
+        None,
+        [],
+        [],
+        {},
+        nominal_step_s=0.5,
+        realtime_factor=0.95,
+        recent_realtime_factor=0.5,
+    )
     assert not done.slow and "0.95x" in pace_md(done)  # finished: the condition's own factor
     unpaced = Snapshot("c", "thrifty", False, 5, 350, False, None, [], [], {}, speed=0.0)
     assert "unpaced" in pace_md(unpaced) and not unpaced.slow

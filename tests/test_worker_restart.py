@@ -15,8 +15,8 @@ import threading
 
 import numpy as np
 import pytest
-
 from fakes import NeverAsk
+
 from thrifty_core.events import Emitter, ListSink
 from thrifty_core.fleet import Fleet
 from thrifty_core.fleet.realtime import RealtimeDriver
@@ -159,8 +159,9 @@ def test_two_failures_in_a_row_stop_the_part_with_the_error(robot, how):
 
     if how == "respawn fails":
         robot._options = dict(OPTIONS, horizon=0)  # the new worker refuses to build its task
-    sink, ctrl, fleet, driver, errors = _run(robot, steps=6, at=2, speed=0.0, delay=0.0,
-                                             on_restart=again if how == "killed again" else None)
+    sink, ctrl, fleet, driver, errors = _run(
+        robot, steps=6, at=2, speed=0.0, delay=0.0, on_restart=again if how == "killed again" else None
+    )
     assert len(errors) == 1 and driver.stats.errors == errors
     msg = errors[0]
     assert msg.startswith("WorkerError: the simulator of robot 1 failed")  # "This part was stopped: ..."
@@ -195,8 +196,10 @@ def _rows(db) -> list[tuple]:
 
     con = sqlite3.connect(f"file:{db}?mode=ro", uri=True, timeout=30)
     try:
-        return con.execute("SELECT id, condition_run, type, robot, fleet_step, t_mono, t_wall, data, arrays "
-                           "FROM events ORDER BY id").fetchall()
+        return con.execute(
+            "SELECT id, condition_run, type, robot, fleet_step, t_mono, t_wall, data, arrays "
+            "FROM events ORDER BY id"
+        ).fetchall()
     finally:
         con.close()
 
@@ -217,18 +220,34 @@ def test_a_worker_killed_mid_condition_in_the_app_is_replaced_and_nothing_is_los
     from study.protocol import Study
 
     db = tmp_path / "study.db"
-    raw = {"study": {"name": "restart", "ordering": "latin"},
-           "defaults": {"fleet_steps": 12, "robots": 2},
-           "practice": {"concentration": False, "operator_demo": False, "robot_gated_episode": False,
-                        "human_gated_exploration": False, "robots": 2},
-           "tlx": {"mode": "paper"},
-           "conditions": [{"name": "HG-DAgger", "algorithm": "hgdagger"}]}
+    raw = {
+        "study": {"name": "restart", "ordering": "latin"},
+        "defaults": {"fleet_steps": 12, "robots": 2},
+        "practice": {
+            "concentration": False,
+            "operator_demo": False,
+            "robot_gated_episode": False,
+            "human_gated_exploration": False,
+            "robots": 2,
+        },
+        "tlx": {"mode": "paper"},
+        "conditions": [{"name": "HG-DAgger", "algorithm": "hgdagger"}],
+    }
     with Study.create(db, config_from_dict(raw)) as st:
         st.add_participant("P1")
     cache = Path(os.environ.get("THRIFTY_TEST_CACHE", Path(tempfile.gettempdir()) / "thrifty-test-cache"))
-    cfg = ServeConfig(host="127.0.0.1", study=db, participant="P1", port=free_port(),
-                      experimenter_port=free_port(), bridge_port=free_port(), cache=cache, speed=0.0, robots=2,
-                      prepare=PrepareConfig(demos=2, q_rollouts=1, policy_steps=60, q_steps=60, workers=1))
+    cfg = ServeConfig(
+        host="127.0.0.1",
+        study=db,
+        participant="P1",
+        port=free_port(),
+        experimenter_port=free_port(),
+        bridge_port=free_port(),
+        cache=cache,
+        speed=0.0,
+        robots=2,
+        prepare=PrepareConfig(demos=2, q_rollouts=1, policy_steps=60, q_steps=60, workers=1),
+    )
     app = ThriftyApp(cfg)
     acked: list[tuple] = []
     at_kill: dict = {}
@@ -276,7 +295,9 @@ def test_a_worker_killed_mid_condition_in_the_app_is_replaced_and_nothing_is_los
         (end,) = [r for r in in_run if r[2] == "condition_end"]
         assert json.loads(end[7])["reason"] == "done"
         assert not [r for r in in_run if r[2] == "error"]
-        print(f"worker SIGKILL in the app: replaced in {data['seconds']:.1f} s at fleet step {restart[4]}, "
-              f"{len(at_kill['rows'])} earlier events unchanged, {len(in_run)} events in the run, 0 lost")
+        print(
+            f"worker SIGKILL in the app: replaced in {data['seconds']:.1f} s at fleet step {restart[4]}, "
+            f"{len(at_kill['rows'])} earlier events unchanged, {len(in_run)} events in the run, 0 lost"
+        )
     finally:
         app.stop()

@@ -29,21 +29,36 @@ import threading
 from typing import Any, Protocol
 
 COUNTER_NAMES: tuple[str, ...] = (
-    "help_requests", "interventions", "context_switches", "human_actions", "robot_actions",
-    "robot_successes", "episodes", "pairs_found",
+    "help_requests",
+    "interventions",
+    "context_switches",
+    "human_actions",
+    "robot_actions",
+    "robot_successes",
+    "episodes",
+    "pairs_found",
 )
 # label of each counter on the pages (the same words as the export's column names)
 COUNTER_LABELS: dict[str, str] = {
-    "help_requests": "help requests", "interventions": "interventions",
-    "context_switches": "context switches", "human_actions": "human actions",
-    "robot_actions": "robot actions", "robot_successes": "robot successes",
-    "episodes": "episodes", "pairs_found": "pairs found",
+    "help_requests": "help requests",
+    "interventions": "interventions",
+    "context_switches": "context switches",
+    "human_actions": "human actions",
+    "robot_actions": "robot actions",
+    "robot_successes": "robot successes",
+    "episodes": "episodes",
+    "pairs_found": "pairs found",
 }
 CONTROL_START = ("help_served", "takeover")  # robot -> human
 CONTROL_END = ("help_ended", "handback")  # human -> robot
-_SIMPLE = {"human_action": "human_actions", "robot_action": "robot_actions",
-           "success": "robot_successes", "episode_end": "episodes", "game_match": "pairs_found",
-           "help_request": "help_requests"}
+_SIMPLE = {
+    "human_action": "human_actions",
+    "robot_action": "robot_actions",
+    "success": "robot_successes",
+    "episode_end": "episodes",
+    "game_match": "pairs_found",
+    "help_request": "help_requests",
+}
 SLOW_REALTIME_FACTOR = 0.9  # below this a paced condition is flagged (timing depends on the machine)
 
 
@@ -55,8 +70,7 @@ class EventLike(Protocol):
     data: dict[str, Any]
 
 
-def realtime_factor(fleet_steps: int, nominal_step_s: float | None,
-                    elapsed_s: float | None) -> float | None:
+def realtime_factor(fleet_steps: int, nominal_step_s: float | None, elapsed_s: float | None) -> float | None:
     """Achieved speed against nominal: ``fleet_steps * nominal_step_s / elapsed_s``.
 
     1.0 = the fleet clock kept its nominal pace (one fleet time step per speed-scaled env step);
@@ -132,7 +146,9 @@ class Counters:
                     self.start_t = t
                     self.planned_steps = _int(d.get("planned_steps", d.get("fleet_steps")))
                     sp = d.get("speed")
-                    self.speed = float(sp) if isinstance(sp, (int, float)) and not isinstance(sp, bool) else None
+                    self.speed = (
+                        float(sp) if isinstance(sp, (int, float)) and not isinstance(sp, bool) else None
+                    )
                     ns = d.get("nominal_step_s")
                     self.nominal_step_s = float(ns) if isinstance(ns, (int, float)) and ns else None
             elif e.type == "condition_end":
@@ -145,7 +161,7 @@ class Counters:
                         break
 
     @classmethod
-    def fold(cls, events: Any) -> "Counters":
+    def fold(cls, events: Any) -> Counters:
         c = cls()
         for e in events:
             c.apply(e)

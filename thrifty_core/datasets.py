@@ -27,9 +27,10 @@ from __future__ import annotations
 import json
 import os
 import tempfile
+from collections.abc import Iterable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Iterable, Iterator
+from typing import Any
 
 import numpy as np
 
@@ -67,7 +68,9 @@ class Episode:
         self.states = np.asarray(self.states, dtype=np.float64)
         if self.executed is not None:
             self.executed = np.asarray(self.executed, dtype=np.float64)
-        for name in ("actions", "next_obs", "action_mode", "states") + (("executed",) if self.executed is not None else ()):
+        for name in ("actions", "next_obs", "action_mode", "states") + (
+            ("executed",) if self.executed is not None else ()
+        ):
             if len(getattr(self, name)) != n:
                 raise DatasetError(
                     f"episode arrays disagree in length: obs has {n} rows, {name} has "
@@ -361,6 +364,11 @@ def convert_paper_demos(npz_path: str | os.PathLike[str], out_path: str | os.Pat
         "source_robosuite": "1.2",
         "note": "converted from the ThriftyDAgger authors' 30 keyboard demos; no sim states",
     }
-    write_dataset(out_path, episodes, env_args=env_args, obs_layout=layout + PROPRIO_LAYOUT,
-                  source=f"converted:{npz_path.name}")
+    write_dataset(
+        out_path,
+        episodes,
+        env_args=env_args,
+        obs_layout=layout + PROPRIO_LAYOUT,
+        source=f"converted:{npz_path.name}",
+    )
     return load_dataset(out_path)

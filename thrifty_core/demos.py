@@ -2,9 +2,9 @@
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable
 
 import numpy as np
 
@@ -25,8 +25,9 @@ class DemoStats:
     transitions: int
 
 
-def run_supervisor_episode(task: Task, supervisor, seed: int, robot: int = -1,
-                           on_step: Callable[[int], None] | None = None) -> Episode:
+def run_supervisor_episode(
+    task: Task, supervisor, seed: int, robot: int = -1, on_step: Callable[[int], None] | None = None
+) -> Episode:
     """One episode driven entirely by ``supervisor`` (every step labelled offline, -1).
     ``on_step(t)`` is called after each env step (progress)."""
     obs = task.reset(seed=seed)
@@ -113,12 +114,10 @@ def check_demo_args(
         raise ThriftyError(f"--episodes must be >= 1, got {episodes}")
     attempts = max(episodes * 3, episodes + 10)
     if isinstance(seed, bool) or not isinstance(seed, int) or not 0 <= seed <= SEED_MAX - attempts:
-        raise ThriftyError(f"--seed must be 0..{SEED_MAX - attempts} (attempt i uses seed + i), "
-                           f"got {seed}")
+        raise ThriftyError(f"--seed must be 0..{SEED_MAX - attempts} (attempt i uses seed + i), got {seed}")
     opts = dict(task_options or {})
     if "action_scale" in opts:
-        check_number(opts["action_scale"], "--action-scale", minimum=0, strict_min=True,
-                     maximum=100)
+        check_number(opts["action_scale"], "--action-scale", minimum=0, strict_min=True, maximum=100)
     if "noise_std" in opts:
         check_number(opts["noise_std"], "--noise-std", minimum=0, maximum=10)
     if opts.get("physics", "lite") not in ("lite", "classic"):
@@ -141,14 +140,14 @@ def write_demos(
     """Collect ``episodes`` successful demos and write them to ``out`` (HDF5, atomically:
     a temp file beside it, then a rename; missing folders are created). Everything is checked
     first, so a refused call collects nothing and writes nothing."""
-    check_demo_args(out, task_name, episodes, mode=mode, seed=seed, task_options=task_options,
-                    overwrite=overwrite)
+    check_demo_args(
+        out, task_name, episodes, mode=mode, seed=seed, task_options=task_options, overwrite=overwrite
+    )
     eps, stats, task = collect_demos(
         task_name, episodes, mode=mode, seed=seed, task_options=task_options, progress=progress
     )
     env_args = dict(task.spec.env_kwargs)
     env_args.update({"task": task_name, "supervisor_mode": mode, "seed_start": seed})
-    write_dataset(out, eps, env_args=env_args, obs_layout=task.spec.obs_layout,
-                  source=f"scripted:{mode}")
+    write_dataset(out, eps, env_args=env_args, obs_layout=task.spec.obs_layout, source=f"scripted:{mode}")
     task.close()
     return stats

@@ -15,8 +15,9 @@ from __future__ import annotations
 
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Any, Callable, Protocol
+from typing import Any, Protocol
 
 import numpy as np
 
@@ -33,7 +34,7 @@ EVENT_TYPES: dict[str, str] = {
     "human_action": "teleop step: key, action, mode=1; arrays obs, action, state",
     "key_press": "raw teleop key from the browser: key, accepted, why (if not)",
     "key_dropped": "teleop key not applied: the page showed another robot than the one served, "
-                   "or had not confirmed it yet / its lockout ran: key, shown, served, why, view",
+    "or had not confirmed it yet / its lockout ran: key, shown, served, why, view",
     "episode_end": "success, steps, human_actions, robot_actions",
     "reset": "a robot starts a new episode: seed",
     "success": "a robot completed the task",
@@ -46,7 +47,7 @@ EVENT_TYPES: dict[str, str] = {
     "note": "free text from the experimenter or the app",
     "error": "something went wrong that the user saw: message",
     "worker_restarted": "a robot's simulator worker died or failed and was replaced: cause, exit_code, seconds, "
-                        "pid, restarts, t, resumed (step|reset|None); the robot goes on from its last committed state",
+    "pid, restarts, t, resumed (step|reset|None); the robot goes on from its last committed state",
 }
 
 

@@ -28,13 +28,14 @@ import math
 import os
 import shutil
 import time
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 import numpy as np
 
-from thrifty_core.datasets import MODE_HUMAN, MODE_OFFLINE, MODE_ROBOT
+from thrifty_core.datasets import MODE_HUMAN, MODE_ROBOT
 from thrifty_core.demos import SEED_DEMOS, SEED_ONLINE, collect_demos
 from thrifty_core.errors import ThriftyError
 from thrifty_core.events import Emitter, Event, ListSink
@@ -92,15 +93,19 @@ class ExperimentConfig:
             v = getattr(self, name)
             if v is not None and v < 1:
                 raise ThriftyError(f"--{name.replace('_', '-')} must be >= 1, got {v}")
-        if isinstance(self.rollout_workers, bool) or not isinstance(self.rollout_workers, int) \
-                or not 1 <= self.rollout_workers <= 64:
+        if (
+            isinstance(self.rollout_workers, bool)
+            or not isinstance(self.rollout_workers, int)
+            or not 1 <= self.rollout_workers <= 64
+        ):
             raise ThriftyError(f"--rollout-workers must be 1..64, got {self.rollout_workers}")
         if self.physics not in ("lite", "classic"):
             raise ThriftyError(f"--physics must be lite or classic, got {self.physics!r}")
         for name in ("demo_mode", "supervisor_mode"):
             if getattr(self, name) not in ("keys", "continuous"):
-                raise ThriftyError(f"--{name.replace('_', '-')} must be keys or continuous, "
-                                   f"got {getattr(self, name)!r}")
+                raise ThriftyError(
+                    f"--{name.replace('_', '-')} must be keys or continuous, got {getattr(self, name)!r}"
+                )
         if self.bc_demo_factor is not None and not 0 < self.bc_demo_factor <= 100:
             raise ThriftyError(f"bc_demo_factor must be in (0, 100], got {self.bc_demo_factor}")
         if self.demos_file is not None:
@@ -113,8 +118,9 @@ class ExperimentConfig:
             except OSError as e:
                 raise ThriftyError(f"--demos-file {p}: cannot read it ({e.strerror})") from None
             if sig != b"\x89HDF\r\n\x1a\n":
-                raise ThriftyError(f"--demos-file {p}: not an HDF5 file (write one with "
-                                   "`thrifty-study demos`)")
+                raise ThriftyError(
+                    f"--demos-file {p}: not an HDF5 file (write one with `thrifty-study demos`)"
+                )
 
     @property
     def n_demos(self) -> int:
@@ -178,8 +184,20 @@ def _save_npz(path: Path, **arrays: np.ndarray) -> None:
 class StepLog:
     """Per-step decisions: a controller wrapper that records what the gate saw and said."""
 
-    FIELDS = ("iteration", "episode", "t", "mode", "ask_or_cede", "reason", "novelty", "risk",
-              "delta_h", "beta_h", "delta_r", "beta_r")
+    FIELDS = (
+        "iteration",
+        "episode",
+        "t",
+        "mode",
+        "ask_or_cede",
+        "reason",
+        "novelty",
+        "risk",
+        "delta_h",
+        "beta_h",
+        "delta_r",
+        "beta_r",
+    )
 
     def __init__(self, agent: Any, iteration: int) -> None:
         self.agent = agent
@@ -196,15 +214,37 @@ class StepLog:
     def decide_robot(self, obs: np.ndarray):
         # human-gated: the simulated human takes over through the fleet, not through the gate
         d = self.agent.decide_robot(obs, human_wants_control=None if self.robot_gated else False)
-        self.rows.append((self.iteration, self.episode, self.t, "robot", int(d.ask_help), d.reason,
-                          _f(d.novelty), _f(d.risk), *self._th()))
+        self.rows.append(
+            (
+                self.iteration,
+                self.episode,
+                self.t,
+                "robot",
+                int(d.ask_help),
+                d.reason,
+                _f(d.novelty),
+                _f(d.risk),
+                *self._th(),
+            )
+        )
         return d
 
     def decide_human(self, obs: np.ndarray, a_h: np.ndarray):
         d = self.agent.decide_human(obs, a_h)
         sig = getattr(self.agent, "last_signals", None)
-        self.rows.append((self.iteration, self.episode, self.t, "human", int(d.cede), d.reason,
-                          _f(getattr(sig, "novelty", None)), _f(getattr(sig, "risk", None)), *self._th()))
+        self.rows.append(
+            (
+                self.iteration,
+                self.episode,
+                self.t,
+                "human",
+                int(d.cede),
+                d.reason,
+                _f(getattr(sig, "novelty", None)),
+                _f(getattr(sig, "risk", None)),
+                *self._th(),
+            )
+        )
         return d
 
     def end_episode(self) -> None:
@@ -243,8 +283,13 @@ def stored_config_diff(out: str | os.PathLike[str], config: ExperimentConfig) ->
 class Experiment:
     """A resumable Algorithm-1 run; see the module docstring."""
 
-    def __init__(self, config: ExperimentConfig, out: str | os.PathLike[str],
-                 progress: Callable[[str, int, int], None] | None = None, log: Callable[[str], None] = print) -> None:
+    def __init__(
+        self,
+        config: ExperimentConfig,
+        out: str | os.PathLike[str],
+        progress: Callable[[str, int, int], None] | None = None,
+        log: Callable[[str], None] = print,
+    ) -> None:
         from thrifty_core.outpaths import check_output_dir
 
         config.validate()
@@ -266,8 +311,10 @@ class Experiment:
         if cfg_path.exists():
             diff = stored_config_diff(self.out, self.config)
             if diff:
-                raise ThriftyError(f"{self.out} holds a run with a different configuration "
-                                   f"({', '.join(diff)}); use another --out or the same flags to resume")
+                raise ThriftyError(
+                    f"{self.out} holds a run with a different configuration "
+                    f"({', '.join(diff)}); use another --out or the same flags to resume"
+                )
             return (self.out / "state.json").exists()
         if self.out.exists() and any(self.out.iterdir()):
             raise ThriftyError(f"{self.out} exists and is not an experiment folder; choose an empty --out")
@@ -293,8 +340,10 @@ class Experiment:
 
         raw = json.loads((self.out / "state.json").read_text())
         if raw.get("version") != STATE_VERSION:
-            raise ThriftyError(f"{self.out}/state.json has state version {raw.get('version')}, "
-                               f"this program reads {STATE_VERSION}")
+            raise ThriftyError(
+                f"{self.out}/state.json has state version {raw.get('version')}, "
+                f"this program reads {STATE_VERSION}"
+            )
         self.state = RunState(**raw)
         self.agent = load_agent(self.out / "checkpoints" / f"iter_{self.state.iteration}")
         with np.load(self.out / "data" / "D_h.npz", allow_pickle=False) as z:
@@ -321,9 +370,13 @@ class Experiment:
                 raise ThriftyError(f"{c.demos_file} has {len(eps)} successful demos; {c.n_demos} needed")
         else:
             eps, stats, task = collect_demos(
-                c.task, c.n_demos, mode=c.demo_mode, seed=SEED_DEMOS + 1000 * c.seed,
+                c.task,
+                c.n_demos,
+                mode=c.demo_mode,
+                seed=SEED_DEMOS + 1000 * c.seed,
                 task_options=self._task_options(),
-                progress=lambda ok, tried, n: self.progress("demos", ok, c.n_demos))
+                progress=lambda ok, tried, n: self.progress("demos", ok, c.n_demos),
+            )
             task.close()
         return eps
 
@@ -334,12 +387,20 @@ class Experiment:
             from thrifty_core.parallel_rollouts import parallel_rollouts
 
             trans, successes, _ = parallel_rollouts(
-                self.config.task, self._task_options(), lambda obs: self.agent.evaluate(obs).action,
-                range(seed0, seed0 + n), self.config.rollout_workers, lambda i: self.progress(stage, i, n))
+                self.config.task,
+                self._task_options(),
+                lambda obs: self.agent.evaluate(obs).action,
+                range(seed0, seed0 + n),
+                self.config.rollout_workers,
+                lambda i: self.progress(stage, i, n),
+            )
             return trans, successes
         trans, successes, _ = autonomous_rollouts(
-            self.task, lambda obs: self.agent.evaluate(obs).action, range(seed0, seed0 + n),
-            lambda i: self.progress(stage, i, n))
+            self.task,
+            lambda obs: self.agent.evaluate(obs).action,
+            range(seed0, seed0 + n),
+            lambda i: self.progress(stage, i, n),
+        )
         return trans, successes
 
     def _transitions(self):
@@ -351,8 +412,9 @@ class Experiment:
     def _fit_q(self) -> None:
         if self.agent.spec.uses_risk:
             t0 = time.time()
-            self.agent.fit_q(self._transitions(), lambda s, d, n: self.progress("fit Q", d, n),
-                             steps=self.config.q_steps)
+            self.agent.fit_q(
+                self._transitions(), lambda s, d, n: self.progress("fit Q", d, n), steps=self.config.q_steps
+            )
             self.state.timings["fit_q_s"] = self.state.timings.get("fit_q_s", 0.0) + time.time() - t0
 
     # ------------------------------------------------------------------ online
@@ -372,9 +434,18 @@ class Experiment:
                 episode_ints[0] += 1
             elif ev.type == "episode_end":
                 idx = first_episode + int(ev.data["episode"])
-                records.append(EpisodeRecord(it, idx, SEED_ONLINE + 10_000 * c.seed + idx, bool(ev.data["success"]),
-                                             int(ev.data["steps"]), int(ev.data["human_actions"]),
-                                             int(ev.data["robot_actions"]), episode_ints[0]))
+                records.append(
+                    EpisodeRecord(
+                        it,
+                        idx,
+                        SEED_ONLINE + 10_000 * c.seed + idx,
+                        bool(ev.data["success"]),
+                        int(ev.data["steps"]),
+                        int(ev.data["human_actions"]),
+                        int(ev.data["robot_actions"]),
+                        episode_ints[0],
+                    )
+                )
                 episode_ints[0] = 0
                 log.episode = idx + 1
                 log.t = 0
@@ -383,16 +454,24 @@ class Experiment:
 
         emitter.add_listener(on_event)
         spec = self.agent.spec
-        fleet = Fleet(1, log, emitter, steps=10**9, human_gated=not spec.robot_gated,
-                      seeds=lambda robot, ep: SEED_ONLINE + 10_000 * c.seed + first_episode + ep,
-                      human_noise_std=spec.supervisor_noise_std,
-                      rng=np.random.default_rng([c.seed, it]), on_label=labels.append)
+        fleet = Fleet(
+            1,
+            log,
+            emitter,
+            steps=10**9,
+            human_gated=not spec.robot_gated,
+            seeds=lambda robot, ep: SEED_ONLINE + 10_000 * c.seed + first_episode + ep,
+            human_noise_std=spec.supervisor_noise_std,
+            rng=np.random.default_rng([c.seed, it]),
+            on_label=labels.append,
+        )
         log.episode = first_episode
         from thrifty_core.learning.gating import SimulatedHuman
         from thrifty_core.supervisors import make_supervisor
 
         responder = ScriptedResponder(
-            lambda: make_supervisor(self.task.spec, mode=c.supervisor_mode), 1,
+            lambda: make_supervisor(self.task.spec, mode=c.supervisor_mode),
+            1,
             robot_action=(lambda obs: self.agent.evaluate(obs).action) if not spec.robot_gated else None,
             simulated_human=SimulatedHuman if not spec.robot_gated else None,
         )
@@ -427,12 +506,20 @@ class Experiment:
         os.replace(tmp, steps_dir / f"iter_{it}.csv")
         # retrain (Algorithm 1 lines 24-26)
         t0 = time.time()
-        self.agent.fit_policy(self.dh["obs"], self.dh["act"], lambda s, d, n: self.progress("fit policy", d, n),
-                              steps=c.policy_steps)
+        self.agent.fit_policy(
+            self.dh["obs"],
+            self.dh["act"],
+            lambda s, d, n: self.progress("fit policy", d, n),
+            steps=c.policy_steps,
+        )
         if self.agent.classifier is not None:
-            self.agent.fit_classifier(self.dh["obs"], self.dh["act"], lambda s, d, n: self.progress("fit classifier", d, n))
+            self.agent.fit_classifier(
+                self.dh["obs"], self.dh["act"], lambda s, d, n: self.progress("fit classifier", d, n)
+            )
         if spec.uses_risk:
-            part, _ = self._rollouts(c.q_rollouts, SEED_ROLLOUTS + 10_000 * c.seed + 100 * it, "rollouts for Q")
+            part, _ = self._rollouts(
+                c.q_rollouts, SEED_ROLLOUTS + 10_000 * c.seed + 100 * it, "rollouts for Q"
+            )
             self.dr = concat_transitions(self.dr, part)
             self._fit_q()
         self.agent.new_iteration()
@@ -451,8 +538,10 @@ class Experiment:
         try:
             if resuming:
                 self._load()
-                self.log(f"resuming {self.out} at iteration {self.state.iteration} "
-                         f"({self.state.env_steps} online steps, phase {self.state.phase})")
+                self.log(
+                    f"resuming {self.out} at iteration {self.state.iteration} "
+                    f"({self.state.env_steps} online steps, phase {self.state.phase})"
+                )
             else:
                 self._setup(self._demos())
             while self.state.phase == "online":
@@ -483,8 +572,10 @@ class Experiment:
         except OSError:
             self._lock_file.close()
             self._lock_file = None
-            raise ThriftyError(f"another process is running the experiment in {self.out}; "
-                               "wait for it (or stop it) and run this command again to resume") from None
+            raise ThriftyError(
+                f"another process is running the experiment in {self.out}; "
+                "wait for it (or stop it) and run this command again to resume"
+            ) from None
 
     def _unlock(self) -> None:
         f = getattr(self, "_lock_file", None)
@@ -499,11 +590,18 @@ class Experiment:
         c = self.config
         self.dh = episode_transitions(eps)
         self.state.offline_human_actions = int(len(self.dh["obs"]))
-        self.agent = Agent(AgentConfig(algorithm=c.algo, obs_dim=self.task.spec.obs_dim, act_dim=5,
-                                       alpha_h=c.alpha_h, seed=c.seed))
+        self.agent = Agent(
+            AgentConfig(
+                algorithm=c.algo, obs_dim=self.task.spec.obs_dim, act_dim=5, alpha_h=c.alpha_h, seed=c.seed
+            )
+        )
         t0 = time.time()
-        self.agent.fit_initial(self.dh["obs"], self.dh["act"], lambda s, d, n: self.progress(f"fit {s}", d, n),
-                               steps=c.policy_steps)
+        self.agent.fit_initial(
+            self.dh["obs"],
+            self.dh["act"],
+            lambda s, d, n: self.progress(f"fit {s}", d, n),
+            steps=c.policy_steps,
+        )
         self.state.timings["fit_initial_s"] = time.time() - t0
         if self.agent.spec.uses_risk:
             part, _ = self._rollouts(c.q_rollouts, SEED_ROLLOUTS + 10_000 * c.seed, "rollouts for Q")
@@ -526,9 +624,13 @@ class Experiment:
 
 
 def _label_transitions(labels: list[Label]) -> dict[str, np.ndarray]:
-    return {"obs": np.array([x.obs for x in labels]), "act": np.array([x.action for x in labels]),
-            "next_obs": np.array([x.next_obs for x in labels]), "goal": np.array([x.success for x in labels]),
-            "done": np.array([x.done for x in labels])}
+    return {
+        "obs": np.array([x.obs for x in labels]),
+        "act": np.array([x.action for x in labels]),
+        "next_obs": np.array([x.next_obs for x in labels]),
+        "goal": np.array([x.success for x in labels]),
+        "done": np.array([x.done for x in labels]),
+    }
 
 
 def _mean_std(xs: list[float]) -> tuple[float | None, float | None]:
@@ -556,9 +658,12 @@ def summarize(config: ExperimentConfig, state: RunState) -> dict[str, Any]:
         "online_steps": state.env_steps,
         "iterations": state.iteration,
         "episodes": len(eps),
-        "ints_mean": ints[0], "ints_std": ints[1],
-        "acts_h_mean": acts_h[0], "acts_h_std": acts_h[1],
-        "acts_r_mean": acts_r[0], "acts_r_std": acts_r[1],
+        "ints_mean": ints[0],
+        "ints_std": ints[1],
+        "acts_h_mean": acts_h[0],
+        "acts_h_std": acts_h[1],
+        "acts_r_mean": acts_r[0],
+        "acts_r_std": acts_r[1],
         "auto_success": state.auto_success,
         "auto_episodes": state.auto_episodes,
         "t_ints": t_ints,

@@ -48,9 +48,14 @@ def check_parent(path: Path, what: str) -> None:
     probe_writable(anc, what)
 
 
-def check_output_file(path: str | os.PathLike[str], *, flag: str, overwrite: bool = False,
-                      suffixes: Iterable[str] = (), inputs: Iterable[str | os.PathLike[str]] = ()
-                      ) -> Path:
+def check_output_file(
+    path: str | os.PathLike[str],
+    *,
+    flag: str,
+    overwrite: bool = False,
+    suffixes: Iterable[str] = (),
+    inputs: Iterable[str | os.PathLike[str]] = (),
+) -> Path:
     """An output file that may be written: absent (or ``overwrite``), not a folder, not one of
     ``inputs``, with one of ``suffixes`` (when given), in a writable (or creatable) folder."""
     p = Path(path)
@@ -132,8 +137,14 @@ def file_mode() -> int:
     return 0o666 & ~mask
 
 
-def check_number(value: float, flag: str, *, minimum: float | None = None,
-                 maximum: float | None = None, strict_min: bool = False) -> float:
+def check_number(
+    value: float,
+    flag: str,
+    *,
+    minimum: float | None = None,
+    maximum: float | None = None,
+    strict_min: bool = False,
+) -> float:
     """A finite number within bounds, or a one-line error naming the flag."""
     try:
         v = float(value)

@@ -12,7 +12,8 @@ torch ensemble on a batch can differ from single calls in the last bits).
 
 from __future__ import annotations
 
-from typing import Any, Callable, Iterable
+from collections.abc import Callable, Iterable
+from typing import Any
 
 import numpy as np
 
@@ -38,8 +39,9 @@ def parallel_rollouts(
         raise ThriftyError(f"rollout workers must be >= 1, got {workers}")
     if not seeds:
         return {}, 0, []
-    robots = [ProcessRobot(task_name, options, start_timeout=start_timeout)
-              for _ in range(min(workers, len(seeds)))]
+    robots = [
+        ProcessRobot(task_name, options, start_timeout=start_timeout) for _ in range(min(workers, len(seeds)))
+    ]
     episodes: list[tuple[dict[str, list], bool] | None] = [None] * len(seeds)
     finished = 0
     try:
@@ -66,7 +68,9 @@ def parallel_rollouts(
             obs = np.stack([active[i][1] for i in order])
             acts = np.clip(np.asarray(policy(obs), dtype=np.float64), -1.0, 1.0)
             if acts.shape != (len(order), 5):
-                raise ThriftyError(f"the policy gave actions of shape {acts.shape} for {len(order)} observations")
+                raise ThriftyError(
+                    f"the policy gave actions of shape {acts.shape} for {len(order)} observations"
+                )
             for i, a in zip(order, acts):
                 robots[i].send("step", a, 0.0)
             for i, a in zip(order, acts):

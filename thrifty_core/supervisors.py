@@ -35,8 +35,14 @@ from typing import Any, Protocol, runtime_checkable
 import numpy as np
 
 from thrifty_core.errors import ThriftyError, UnknownNameError
-from thrifty_core.keys import GRIPPER_CLOSED, GRIPPER_OPEN, KEY_MOTIONS, YAW_STEP
-from thrifty_core.keys import KeyboardTeleop, action_to_key
+from thrifty_core.keys import (
+    GRIPPER_CLOSED,
+    GRIPPER_OPEN,
+    KEY_MOTIONS,
+    YAW_STEP,
+    KeyboardTeleop,
+    action_to_key,
+)
 from thrifty_core.tasks.base import TaskSpec
 
 SUPERVISOR_MODES = ("continuous", "keys")
@@ -152,9 +158,7 @@ class RuleSupervisor:
     TASK_NAME = ""
     REQUIRED_KEYS: tuple[str, ...] = ("robot0_eef_pos", "robot0_eef_quat", "robot0_gripper_qpos")
 
-    def __init__(
-        self, spec: TaskSpec, mode: str = "continuous", action_scale: float | None = None
-    ) -> None:
+    def __init__(self, spec: TaskSpec, mode: str = "continuous", action_scale: float | None = None) -> None:
         if mode not in SUPERVISOR_MODES:
             raise UnknownNameError(
                 f"unknown supervisor mode {mode!r}; choose one of: {', '.join(SUPERVISOR_MODES)}"
@@ -259,9 +263,7 @@ class RuleSupervisor:
         want = np.zeros(5)
         want[4] = GRIPPER_CLOSED if d.gripper > 0 else GRIPPER_OPEN
         # Errors in units of one key press; only axes a press would improve are candidates.
-        presses = np.array(
-            [*(np.asarray(d.move) / self.pos_step), d.turn / (YAW_STEP * self.yaw_step)]
-        )
+        presses = np.array([*(np.asarray(d.move) / self.pos_step), d.turn / (YAW_STEP * self.yaw_step)])
         idx = int(np.argmax(np.abs(presses)))
         if d.priority is not None and abs(presses[d.priority]) > KEY_DEADBAND:
             idx = d.priority
@@ -362,9 +364,7 @@ class PegSupervisor(RuleSupervisor):
         grasp_z = handle[2] + PEG_GRASP_DZ
         hover_z = handle[2] + PEG_HOVER_DZ
         mx, my = float(to_handle[0]), float(to_handle[1])
-        if xy_err < self.pos_tol(PEG_APPROACH_XY_TOL) and abs(turn) < self.yaw_tol(
-            PEG_APPROACH_YAW_TOL
-        ):
+        if xy_err < self.pos_tol(PEG_APPROACH_XY_TOL) and abs(turn) < self.yaw_tol(PEG_APPROACH_YAW_TOL):
             dz = grasp_z - p[2]
             if (
                 xy_err < self.pos_tol(PEG_GRASP_XY_TOL)
@@ -415,9 +415,7 @@ class StackSupervisor(RuleSupervisor):
         "cubeB_pos",
     )
 
-    def _grasp_turn(
-        self, g_head: float, a_head: float, a_xy: np.ndarray, b_xy: np.ndarray
-    ) -> float:
+    def _grasp_turn(self, g_head: float, a_head: float, a_xy: np.ndarray, b_xy: np.ndarray) -> float:
         """Heading change that aligns the fingers with cube A's faces (cubes: modulo pi/2)."""
         ab = b_xy - a_xy
         if float(np.linalg.norm(ab)) < STACK_NEAR_B:
@@ -441,9 +439,7 @@ class StackSupervisor(RuleSupervisor):
         closed = self.gripper_closed(obs)
         to_a = a - p
         holding = (
-            closed
-            and float(np.linalg.norm(to_a[:2])) < STACK_HOLD_XY
-            and abs(float(to_a[2])) < STACK_HOLD_Z
+            closed and float(np.linalg.norm(to_a[:2])) < STACK_HOLD_XY and abs(float(to_a[2])) < STACK_HOLD_Z
         )
         rest_z = b[2] + STACK_B_HALF + STACK_A_HALF  # A's centre when resting on B
         a_to_b = b[:2] - a[:2]
@@ -484,13 +480,9 @@ class StackSupervisor(RuleSupervisor):
         grasp_z = a[2] + STACK_GRASP_DZ
         hover_z = a[2] + STACK_HOVER_DZ
         mx, my = float(to_a[0]), float(to_a[1])
-        if xy_err < self.pos_tol(STACK_APPROACH_XY_TOL) and abs(turn) < self.yaw_tol(
-            STACK_APPROACH_YAW_TOL
-        ):
+        if xy_err < self.pos_tol(STACK_APPROACH_XY_TOL) and abs(turn) < self.yaw_tol(STACK_APPROACH_YAW_TOL):
             dz = grasp_z - p[2]
-            if xy_err < self.pos_tol(STACK_GRASP_XY_TOL) and abs(dz) < self.pos_tol(
-                STACK_GRASP_Z_TOL
-            ):
+            if xy_err < self.pos_tol(STACK_GRASP_XY_TOL) and abs(dz) < self.pos_tol(STACK_GRASP_Z_TOL):
                 return Decision("grasp", (0.0, 0.0, 0.0), 0.0, GRIPPER_CLOSED)
             return Decision("descend", (mx, my, float(dz)), turn, GRIPPER_OPEN)
         if p[2] < hover_z - 0.02:
@@ -523,8 +515,7 @@ def make_supervisor(
     cls = _SUPERVISORS.get(spec.name)
     if cls is None:
         raise UnknownNameError(
-            f"no scripted supervisor for task {spec.name!r}; choose one of: "
-            f"{', '.join(_SUPERVISORS)}"
+            f"no scripted supervisor for task {spec.name!r}; choose one of: {', '.join(_SUPERVISORS)}"
         )
     unknown = set(opts) - {"action_scale"}
     if unknown:

@@ -35,9 +35,10 @@ import sys
 import time
 import tomllib
 import typing
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 from thrifty_core.errors import ThriftyError
 from thrifty_core.experiment import ExperimentConfig, stored_config_diff
@@ -88,8 +89,12 @@ class SweepConfig:
         return out
 
     def record(self) -> dict[str, Any]:
-        return {"tasks": self.tasks, "algorithms": self.algorithms, "seeds": self.seeds,
-                "overrides": self.overrides}
+        return {
+            "tasks": self.tasks,
+            "algorithms": self.algorithms,
+            "seeds": self.seeds,
+            "overrides": self.overrides,
+        }
 
 
 def _where(path: Path, key: str) -> str:
@@ -137,15 +142,17 @@ def load_sweep(path: str | os.PathLike[str]) -> SweepConfig:
         raise ThriftyError(f"{path}: not a text (UTF-8) file") from None
     extra = sorted(set(raw) - {"sweep", "overrides"})
     if extra:
-        raise ThriftyError(f"{path}: unknown table or key {extra[0]!r}; a sweep config has [sweep] "
-                           "and [overrides]")
+        raise ThriftyError(
+            f"{path}: unknown table or key {extra[0]!r}; a sweep config has [sweep] and [overrides]"
+        )
     sw = raw.get("sweep")
     if not isinstance(sw, dict):
         raise ThriftyError(f"{path}: no [sweep] table (with {', '.join(SWEEP_KEYS)})")
     unknown = sorted(set(sw) - set(SWEEP_KEYS))
     if unknown:
-        raise ThriftyError(f"{_where(path, '[sweep]')} unknown key {unknown[0]!r}; "
-                           f"the keys are {', '.join(SWEEP_KEYS)}")
+        raise ThriftyError(
+            f"{_where(path, '[sweep]')} unknown key {unknown[0]!r}; the keys are {', '.join(SWEEP_KEYS)}"
+        )
     missing = [k for k in SWEEP_KEYS if k not in sw]
     if missing:
         raise ThriftyError(f"{_where(path, '[sweep]')} needs {', '.join(missing)}")
@@ -155,13 +162,16 @@ def load_sweep(path: str | os.PathLike[str]) -> SweepConfig:
     tasks = _string_list(sw, "tasks", path)
     for t in tasks:
         if t not in TASK_NAMES:
-            raise ThriftyError(f"{_where(path, '[sweep] tasks')}: unknown task {t!r}; "
-                               f"choose from {', '.join(TASK_NAMES)}")
+            raise ThriftyError(
+                f"{_where(path, '[sweep] tasks')}: unknown task {t!r}; choose from {', '.join(TASK_NAMES)}"
+            )
     algos = _string_list(sw, "algorithms", path)
     for a in algos:
         if a not in ALGORITHM_NAMES:
-            raise ThriftyError(f"{_where(path, '[sweep] algorithms')}: unknown algorithm {a!r}; "
-                               f"choose from {', '.join(ALGORITHM_NAMES)}")
+            raise ThriftyError(
+                f"{_where(path, '[sweep] algorithms')}: unknown algorithm {a!r}; "
+                f"choose from {', '.join(ALGORITHM_NAMES)}"
+            )
     seeds = sw["seeds"]
     if not isinstance(seeds, list) or not all(isinstance(s, int) and not isinstance(s, bool) for s in seeds):
         raise ThriftyError(f"{_where(path, '[sweep] seeds')} must be a list of integers, got {seeds!r}")
@@ -180,9 +190,15 @@ def load_sweep(path: str | os.PathLike[str]) -> SweepConfig:
     overrides: dict[str, Any] = {}
     for key, value in ov.items():
         if key not in OVERRIDE_KEYS:
-            near = f" (did you mean {key.replace('-', '_')!r}?)" if key.replace("-", "_") in OVERRIDE_KEYS else ""
-            raise ThriftyError(f"{_where(path, '[overrides]')} unknown key {key!r}{near}; "
-                               f"the keys are {', '.join(OVERRIDE_KEYS)}")
+            near = (
+                f" (did you mean {key.replace('-', '_')!r}?)"
+                if key.replace("-", "_") in OVERRIDE_KEYS
+                else ""
+            )
+            raise ThriftyError(
+                f"{_where(path, '[overrides]')} unknown key {key!r}{near}; "
+                f"the keys are {', '.join(OVERRIDE_KEYS)}"
+            )
         overrides[key] = _check_override(path, key, value, hints[key])
     if "demos_file" in overrides:
         overrides["demos_file"] = os.path.normpath(base / overrides["demos_file"])
@@ -215,15 +231,19 @@ def check_out(cfg: SweepConfig) -> tuple[list[Cell], list[Cell]]:
             cell = by_name.get(entry.name)
             if cell is None:
                 what = "a run folder" if (entry / "config.json").exists() else "something"
-                raise ThriftyError(f"{out} holds {what} that is not part of this sweep ({entry.name}); "
-                                   "use another out folder, or the config that made it")
+                raise ThriftyError(
+                    f"{out} holds {what} that is not part of this sweep ({entry.name}); "
+                    "use another out folder, or the config that made it"
+                )
             if not entry.is_dir():
                 raise ThriftyError(f"{out}: {entry.name} is not a run folder; move it away")
             if (entry / "config.json").exists():
                 diff = stored_config_diff(entry, cell.config)
                 if diff:
-                    raise ThriftyError(f"{out} holds runs of another config: {entry.name} differs in "
-                                       f"{', '.join(diff)}; use another out folder or that config")
+                    raise ThriftyError(
+                        f"{out} holds runs of another config: {entry.name} differs in "
+                        f"{', '.join(diff)}; use another out folder or that config"
+                    )
             elif any(entry.iterdir()):
                 raise ThriftyError(f"{entry} is not an experiment folder; move it away")
     finished = [c for c in cells if c.finished]
@@ -237,8 +257,9 @@ def check_address(address: str, timeout: float = ADDRESS_TIMEOUT_S) -> None:
     hostport = address.removeprefix("ray://")
     host, sep, port = hostport.rpartition(":")
     if not sep or not host or not port.isdigit() or not 0 < int(port) < 65536:
-        raise ThriftyError(f"--address {address!r}: give HOST:PORT (e.g. 10.0.0.5:6379), "
-                           "ray://HOST:PORT or auto")
+        raise ThriftyError(
+            f"--address {address!r}: give HOST:PORT (e.g. 10.0.0.5:6379), ray://HOST:PORT or auto"
+        )
     try:
         with socket.create_connection((host.strip("[]"), int(port)), timeout=timeout):
             pass
@@ -256,6 +277,7 @@ def ray_available() -> None:
 
 # ---------------------------------------------------------------------------- Ray side
 
+
 class _Progress:
     """A Ray actor: the latest (stage, done, total) of every running cell."""
 
@@ -269,7 +291,9 @@ class _Progress:
         return dict(self.state)
 
 
-def run_cell(name: str, folder: str, config: dict[str, Any], log_path: str, progress: Any = None) -> dict[str, Any]:
+def run_cell(
+    name: str, folder: str, config: dict[str, Any], log_path: str, progress: Any = None
+) -> dict[str, Any]:
     """One cell (in a Ray worker): the experiment, its log in ``log_path``; never raises."""
     from thrifty_core.experiment import Experiment
 
@@ -288,6 +312,7 @@ def run_cell(name: str, folder: str, config: dict[str, Any], log_path: str, prog
 
         torch.set_num_threads(1)  # one run per core
         with open(log_path, "a", encoding="utf-8") as logf:
+
             def log(msg: str) -> None:
                 logf.write(f"{time.strftime('%H:%M:%S')} {msg}\n")
                 logf.flush()
@@ -324,20 +349,28 @@ def _init_ray(address: str | None, num_cpus: int | None) -> None:
     os.environ.setdefault("RAY_DEDUP_LOGS", "0")
     import ray
 
-    kw: dict[str, Any] = dict(include_dashboard=False, log_to_driver=False, configure_logging=True,
-                              logging_level=logging.ERROR)
+    kw: dict[str, Any] = dict(
+        include_dashboard=False, log_to_driver=False, configure_logging=True, logging_level=logging.ERROR
+    )
     try:
         if address is None:
             ray.init(num_cpus=num_cpus or os.cpu_count() or 1, **kw)
         else:
             ray.init(address=address, **kw)
     except ConnectionError as e:
-        raise ThriftyError(f"--address {address}: cannot connect to Ray ({' '.join(str(e).split())[:200]})") from None
+        raise ThriftyError(
+            f"--address {address}: cannot connect to Ray ({' '.join(str(e).split())[:200]})"
+        ) from None
 
 
-def run_sweep(cfg: SweepConfig, *, address: str | None = None, num_cpus: int | None = None,
-              log: Callable[[str], None] = lambda m: print(m, file=sys.stderr, flush=True),
-              bar: Any = None) -> SweepResult:
+def run_sweep(
+    cfg: SweepConfig,
+    *,
+    address: str | None = None,
+    num_cpus: int | None = None,
+    log: Callable[[str], None] = lambda m: print(m, file=sys.stderr, flush=True),
+    bar: Any = None,
+) -> SweepResult:
     """Run the grid's unfinished cells on Ray (local: one run per core); see the module docstring.
 
     ``bar``: an optional tqdm-like progress bar (``total``, ``n``, ``update``, ``set_postfix_str``)
@@ -369,11 +402,14 @@ def run_sweep(cfg: SweepConfig, *, address: str | None = None, num_cpus: int | N
             progress = ray.remote(num_cpus=0)(_Progress).remote()
             remote = ray.remote(num_cpus=1, max_calls=1, max_retries=0)(run_cell)
             for c in todo:
-                ref = remote.remote(c.name, str(c.folder), asdict(c.config),
-                                    str(cfg.out / "logs" / f"{c.name}.log"), progress)
+                ref = remote.remote(
+                    c.name, str(c.folder), asdict(c.config), str(cfg.out / "logs" / f"{c.name}.log"), progress
+                )
                 pending[ref] = c
-            log(f"sweep: {len(todo)} run(s) on Ray ({len(finished)} finished before), "
-                f"{int(ray.cluster_resources().get('CPU', 0))} CPU(s)")
+            log(
+                f"sweep: {len(todo)} run(s) on Ray ({len(finished)} finished before), "
+                f"{int(ray.cluster_resources().get('CPU', 0))} CPU(s)"
+            )
             while pending:
                 ready, _ = ray.wait(list(pending), num_returns=1, timeout=2.0)
                 for ref in ready:
@@ -389,7 +425,9 @@ def run_sweep(cfg: SweepConfig, *, address: str | None = None, num_cpus: int | N
                         log(f"done {cell.folder} ({auto}, {res['seconds']:.0f} s)")
                     else:
                         failed.append((str(cell.folder), res["error"]))
-                        log(f"FAILED {cell.folder}: {res['error']} (log: {cfg.out / 'logs' / (cell.name + '.log')})")
+                        log(
+                            f"FAILED {cell.folder}: {res['error']} (log: {cfg.out / 'logs' / (cell.name + '.log')})"
+                        )
                     if bar is not None:
                         bar.update(1)
                 if bar is not None and pending:
@@ -397,8 +435,11 @@ def run_sweep(cfg: SweepConfig, *, address: str | None = None, num_cpus: int | N
                         snap = ray.get(progress.snapshot.remote(), timeout=5)
                     except Exception:  # noqa: BLE001 - progress is best effort
                         snap = {}
-                    running = [f"{n} {s[0]} {s[1]}/{s[2]}" for n, s in snap.items()
-                               if n in {c.name for c in pending.values()}]
+                    running = [
+                        f"{n} {s[0]} {s[1]}/{s[2]}"
+                        for n, s in snap.items()
+                        if n in {c.name for c in pending.values()}
+                    ]
                     postfix = "; ".join(running)[:200]
                     if postfix != shown:
                         shown = postfix
@@ -419,5 +460,6 @@ def run_sweep(cfg: SweepConfig, *, address: str | None = None, num_cpus: int | N
         table = markdown(rows)
         (cfg.out / "table.md").write_text(table)
         (cfg.out / "table.csv").write_text(csv_text(rows))
-    return SweepResult([str(f) for f in ok_folders], [str(c.folder) for c in finished], failed, table,
-                       time.time() - t0)
+    return SweepResult(
+        [str(f) for f in ok_folders], [str(c.folder) for c in finished], failed, table, time.time() - t0
+    )

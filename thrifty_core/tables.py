@@ -23,9 +23,26 @@ NAMES = {
     "thrifty": "Ours: ThriftyDAgger",
 }
 CSV_FIELDS = [
-    "algo", "task", "seeds", "ints_mean", "ints_std", "acts_h_mean", "acts_h_std", "acts_r_mean",
-    "acts_r_std", "auto_success", "auto_episodes", "t_ints", "t_acts_h", "t_acts_r", "train_success",
-    "train_episodes", "switch_rate", "alpha_h", "online_steps", "wall_s",
+    "algo",
+    "task",
+    "seeds",
+    "ints_mean",
+    "ints_std",
+    "acts_h_mean",
+    "acts_h_std",
+    "acts_r_mean",
+    "acts_r_std",
+    "auto_success",
+    "auto_episodes",
+    "t_ints",
+    "t_acts_h",
+    "t_acts_r",
+    "train_success",
+    "train_episodes",
+    "switch_rate",
+    "alpha_h",
+    "online_steps",
+    "wall_s",
 ]
 
 
@@ -64,17 +81,39 @@ def aggregate(summaries: list[dict[str, Any]]) -> list[dict[str, Any]]:
     for s in summaries:
         groups.setdefault((s["task"], s["algo"]), []).append(s)
     rows = []
-    for (task, algo), rs in sorted(groups.items(), key=lambda kv: (kv[0][0], ORDER.index(kv[0][1])
-                                                                     if kv[0][1] in ORDER else 99)):
+    for (task, algo), rs in sorted(
+        groups.items(), key=lambda kv: (kv[0][0], ORDER.index(kv[0][1]) if kv[0][1] in ORDER else 99)
+    ):
         wall = [sum(v for k, v in r.get("timings", {}).items() if k.endswith("_s")) for r in rs]
-        rows.append({
-            "algo": algo, "task": task, "seeds": len(rs),
-            **{k: _avg(rs, k) for k in ("ints_mean", "ints_std", "acts_h_mean", "acts_h_std", "acts_r_mean",
-                                        "acts_r_std", "t_ints", "t_acts_h", "t_acts_r", "switch_rate",
-                                        "alpha_h", "online_steps")},
-            **{k: _sum(rs, k) for k in ("auto_success", "auto_episodes", "train_success", "train_episodes")},
-            "wall_s": float(np.mean(wall)) if wall else None,
-        })
+        rows.append(
+            {
+                "algo": algo,
+                "task": task,
+                "seeds": len(rs),
+                **{
+                    k: _avg(rs, k)
+                    for k in (
+                        "ints_mean",
+                        "ints_std",
+                        "acts_h_mean",
+                        "acts_h_std",
+                        "acts_r_mean",
+                        "acts_r_std",
+                        "t_ints",
+                        "t_acts_h",
+                        "t_acts_r",
+                        "switch_rate",
+                        "alpha_h",
+                        "online_steps",
+                    )
+                },
+                **{
+                    k: _sum(rs, k)
+                    for k in ("auto_success", "auto_episodes", "train_success", "train_episodes")
+                },
+                "wall_s": float(np.mean(wall)) if wall else None,
+            }
+        )
     return rows
 
 
@@ -93,8 +132,10 @@ def _frac(a: float | None, b: float | None) -> str:
 
 
 def markdown(rows: list[dict[str, Any]]) -> str:
-    head = ("| Algorithm | Ints | Acts (H) | Acts (R) | Auto Succ. | T Ints | T Acts (H) | T Acts (R) "
-            "| Train Succ. | switches / auto step (α_h) | seeds |")
+    head = (
+        "| Algorithm | Ints | Acts (H) | Acts (R) | Auto Succ. | T Ints | T Acts (H) | T Acts (R) "
+        "| Train Succ. | switches / auto step (α_h) | seeds |"
+    )
     lines = [head, "|" + "---|" * 11]
     for r in rows:
         online = r["algo"] != "bc"

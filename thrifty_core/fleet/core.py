@@ -26,12 +26,13 @@ from __future__ import annotations
 import enum
 import math
 from collections import deque
+from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Any, Callable, Protocol
+from typing import Any, Protocol
 
 import numpy as np
 
-from thrifty_core.counters import CountingEmitter, Counters
+from thrifty_core.counters import Counters, CountingEmitter
 from thrifty_core.datasets import MODE_HUMAN, MODE_ROBOT
 from thrifty_core.errors import ThriftyError
 from thrifty_core.events import Emitter
@@ -343,19 +344,32 @@ class Fleet:
         (the robot the page showed, see :meth:`shown_key`) goes into the ``key_press`` event."""
         r = self._robot(robot)
         if r.mode is not Mode.HUMAN:
-            self.emit("key_press", robot=robot, fleet_step=self.fleet_step, key=key, accepted=False,
-                      why="not under human control")
+            self.emit(
+                "key_press",
+                robot=robot,
+                fleet_step=self.fleet_step,
+                key=key,
+                accepted=False,
+                why="not under human control",
+            )
             return [], "not under human control"
         try:
             action = r.teleop.action(key)
         except UnknownKeyError as exc:
-            self.emit("key_press", robot=robot, fleet_step=self.fleet_step, key=str(key)[:16],
-                      accepted=False, why="unknown key")
+            self.emit(
+                "key_press",
+                robot=robot,
+                fleet_step=self.fleet_step,
+                key=str(key)[:16],
+                accepted=False,
+                why="unknown key",
+            )
             return [], str(exc)
         return self._human_act(r, action, key, {} if shown is None else {"shown": int(shown)})
 
-    def shown_key(self, shown: int | None, key: str, hold: str | None = None,
-                  view: int | None = None) -> tuple[list[Command], str]:
+    def shown_key(
+        self, shown: int | None, key: str, hold: str | None = None, view: int | None = None
+    ) -> tuple[list[Command], str]:
         """A teleop key from a page whose teleop view showed robot ``shown`` (None: none).
 
         It is applied only if ``shown`` is the robot under human control now and the app has
@@ -368,13 +382,26 @@ class Fleet:
         if hold is None and shown is not None and shown == served:
             return self.human_key(shown, key, shown=shown)
         if shown is None and served is None:
-            self.emit("key_press", fleet_step=self.fleet_step, key=str(key)[:16], accepted=False,
-                      why="no robot under human control")
+            self.emit(
+                "key_press",
+                fleet_step=self.fleet_step,
+                key=str(key)[:16],
+                accepted=False,
+                why="no robot under human control",
+            )
             return [], "no robot under human control"
         if hold is None:
             hold = "robot not shown" if shown != served else "held"
-        self.emit("key_dropped", robot=shown, fleet_step=self.fleet_step, key=str(key)[:16],
-                  shown=shown, served=served, why=str(hold)[:64], view=view)
+        self.emit(
+            "key_dropped",
+            robot=shown,
+            fleet_step=self.fleet_step,
+            key=str(key)[:16],
+            shown=shown,
+            served=served,
+            why=str(hold)[:64],
+            view=view,
+        )
         return [], "dropped"
 
     def human_action(self, robot: int, action: np.ndarray) -> tuple[list[Command], str]:
@@ -406,8 +433,10 @@ class Fleet:
     def hand_back(self, robot: int) -> list[Command]:
         """Human-gated: return ``robot`` to autonomous mode."""
         if not self.human_gated:
-            raise ThriftyError("hand-back is only available in human-gated mode (robot-gated "
-                               "robots are handed back by the algorithm's cede rule)")
+            raise ThriftyError(
+                "hand-back is only available in human-gated mode (robot-gated "
+                "robots are handed back by the algorithm's cede rule)"
+            )
         r = self._robot(robot)
         r.take_over_pending = None
         if r.mode is Mode.HUMAN:
@@ -425,15 +454,27 @@ class Fleet:
                 self._end_help(r, "condition_end", reason)
             elif r.mode is Mode.WAITING:
                 self.queue.remove(r.id)
-                self.emit("help_ended", robot=r.id, fleet_step=self.fleet_step, how="condition_end",
-                          duration_s=0.0, human_actions=0, served=False,
-                          wait_s=self.clock.monotonic() - (r.request.requested_at if r.request else 0.0))
+                self.emit(
+                    "help_ended",
+                    robot=r.id,
+                    fleet_step=self.fleet_step,
+                    how="condition_end",
+                    duration_s=0.0,
+                    human_actions=0,
+                    served=False,
+                    wait_s=self.clock.monotonic() - (r.request.requested_at if r.request else 0.0),
+                )
                 r.request = None
             r.mode = Mode.STOPPED if not r.busy else r.mode
             r.pending.clear()
         self.finished = True
-        self.emit("condition_end", fleet_step=self.fleet_step, reason=reason, steps=self.fleet_step,
-                  **{f"total_{k}": v for k, v in self.counters.as_dict().items()})
+        self.emit(
+            "condition_end",
+            fleet_step=self.fleet_step,
+            reason=reason,
+            steps=self.fleet_step,
+            **{f"total_{k}": v for k, v in self.counters.as_dict().items()},
+        )
         self._changed()
         return []
 
@@ -457,22 +498,38 @@ class Fleet:
         r.seed = int(self._seeds(r.id, r.episode))
         return Reset(r.id, r.seed)
 
-    def _human_act(self, r: RobotState, action: np.ndarray, key: str | None,
-                   extra: dict[str, Any] | None = None) -> tuple[list[Command], str]:
+    def _human_act(
+        self, r: RobotState, action: np.ndarray, key: str | None, extra: dict[str, Any] | None = None
+    ) -> tuple[list[Command], str]:
         extra = extra or {}
         if r.request is not None and r.request.first_action_at is None:
             r.request.first_action_at = self.clock.monotonic()
         if r.busy:
             if len(r.pending) >= MAX_PENDING_HUMAN:
-                self.emit("key_press", robot=r.id, fleet_step=self.fleet_step, key=key, accepted=False,
-                          why="busy: too many presses while the robot moves", **extra)
+                self.emit(
+                    "key_press",
+                    robot=r.id,
+                    fleet_step=self.fleet_step,
+                    key=key,
+                    accepted=False,
+                    why="busy: too many presses while the robot moves",
+                    **extra,
+                )
                 return [], "busy"
             r.pending.append((key, action))
-            self.emit("key_press", robot=r.id, fleet_step=self.fleet_step, key=key, accepted=True,
-                      queued=True, **extra)
+            self.emit(
+                "key_press",
+                robot=r.id,
+                fleet_step=self.fleet_step,
+                key=key,
+                accepted=True,
+                queued=True,
+                **extra,
+            )
             return [], "queued"
-        self.emit("key_press", robot=r.id, fleet_step=self.fleet_step, key=key, accepted=True,
-                  queued=False, **extra)
+        self.emit(
+            "key_press", robot=r.id, fleet_step=self.fleet_step, key=key, accepted=True, queued=False, **extra
+        )
         return [self._step_cmd(r, action, MODE_HUMAN, key=key)], "ok"
 
     def _request_help(self, r: RobotState, d: RobotDecision) -> None:
@@ -480,9 +537,16 @@ class Fleet:
         r.mode = Mode.WAITING
         r.request = HelpRequest(d.reason, now, self.fleet_step)
         pos = self.queue.push(QueueEntry(r.id, now, self.fleet_step, d.reason))
-        self.emit("help_request", robot=r.id, fleet_step=self.fleet_step, reason=d.reason,
-                  queue_position=pos, novelty=_num(d.novelty), risk=_num(d.risk),
-                  chime=self.serving is None and pos == 1)
+        self.emit(
+            "help_request",
+            robot=r.id,
+            fleet_step=self.fleet_step,
+            reason=d.reason,
+            queue_position=pos,
+            novelty=_num(d.novelty),
+            risk=_num(d.risk),
+            chime=self.serving is None and pos == 1,
+        )
 
     def _serve_next(self) -> list[Command]:
         if self.serving is not None or not len(self.queue) or self.finished:
@@ -495,8 +559,14 @@ class Fleet:
         if r.request is not None:
             r.request.served_at = now
         r.teleop.reset(r.gripper)
-        self.emit("help_served", robot=r.id, fleet_step=self.fleet_step, wait_s=now - entry.requested_at,
-                  reason=entry.reason, queue_left=len(self.queue))
+        self.emit(
+            "help_served",
+            robot=r.id,
+            fleet_step=self.fleet_step,
+            wait_s=now - entry.requested_at,
+            reason=entry.reason,
+            queue_left=len(self.queue),
+        )
         self.emit("chime", robot=r.id, fleet_step=self.fleet_step)
         return []
 
@@ -541,9 +611,16 @@ class Fleet:
         return cmds
 
     def _emit_episode_end(self, r: RobotState, success: bool) -> None:
-        self.emit("episode_end", robot=r.id, fleet_step=self.fleet_step, episode=r.episode,
-                  success=success, steps=r.t, human_actions=r.episode_human_actions,
-                  robot_actions=r.episode_robot_actions)
+        self.emit(
+            "episode_end",
+            robot=r.id,
+            fleet_step=self.fleet_step,
+            episode=r.episode,
+            success=success,
+            steps=r.t,
+            human_actions=r.episode_human_actions,
+            robot_actions=r.episode_robot_actions,
+        )
         r.episodes_done += 1
         r.episode += 1
 

@@ -9,7 +9,8 @@
 from __future__ import annotations
 
 from collections import deque
-from typing import Callable, Iterable, Protocol
+from collections.abc import Callable, Iterable
+from typing import Protocol
 
 import numpy as np
 

@@ -27,9 +27,10 @@ import logging
 import queue
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from multiprocessing.connection import Pipe, wait
-from typing import Any, Callable
+from typing import Any
 
 import numpy as np
 
@@ -99,7 +100,7 @@ class RealtimeDriver:
         self.lock = threading.RLock()  # held while the fleet changes (readers may take it)
 
     # ------------------------------------------------------------------ control
-    def start(self) -> "RealtimeDriver":
+    def start(self) -> RealtimeDriver:
         self._thread = threading.Thread(target=self._run, name="fleet-driver", daemon=True)
         self._thread.start()
         return self
@@ -238,14 +239,21 @@ class RealtimeDriver:
             try:
                 seconds = robot.restart()
             except WorkerError as again:
-                raise WorkerError(f"the simulator of robot {i + 1} failed ({exc}) and could not be "
-                                  f"restarted: {again}") from None
+                raise WorkerError(
+                    f"the simulator of robot {i + 1} failed ({exc}) and could not be restarted: {again}"
+                ) from None
             del self._failed[i]
             with self.fleet.emit.deferred(), self.lock:
                 committed_t = robot.committed[1] if robot.committed is not None else None
-                data = dict(cause=str(exc), exit_code=exit_code, seconds=round(seconds, 3), pid=robot.pid,
-                            restarts=robot.restarts, t=committed_t,
-                            resumed=None if entry is None else type(entry[0]).__name__.lower())
+                data = dict(
+                    cause=str(exc),
+                    exit_code=exit_code,
+                    seconds=round(seconds, 3),
+                    pid=robot.pid,
+                    restarts=robot.restarts,
+                    t=committed_t,
+                    resumed=None if entry is None else type(entry[0]).__name__.lower(),
+                )
                 self.stats.restarts.append(dict(data, robot=i, fleet_step=self.fleet.fleet_step))
                 self.fleet.emit("worker_restarted", robot=i, fleet_step=self.fleet.fleet_step, **data)
                 if entry is not None:  # the command that was running: run it again

@@ -114,7 +114,9 @@ class WorkerInfo:
     pid: int
 
 
-def _worker_main(conn, task_name: str, options: dict[str, Any], shm_name: str | None, send_model: bool) -> None:
+def _worker_main(
+    conn, task_name: str, options: dict[str, Any], shm_name: str | None, send_model: bool
+) -> None:
     """Child process: build the task, then serve commands until 'close' or EOF."""
     os.environ.setdefault("OMP_NUM_THREADS", "1")
     try:
@@ -180,8 +182,9 @@ def _worker_main(conn, task_name: str, options: dict[str, Any], shm_name: str | 
                     info["t_done"] = time.monotonic()
                     # the state before the step (recorded with it) and after it (the robot's
                     # committed state: a respawned worker is put back there)
-                    conn.send(("step_done", obs, bool(success), bool(done), info, state,
-                               (task.get_state(), task.t)))
+                    conn.send(
+                        ("step_done", obs, bool(success), bool(done), info, state, (task.get_state(), task.t))
+                    )
                 elif kind == "get_state":
                     conn.send(("state", task.get_state(), task.t))
                 elif kind == "set_state":
@@ -264,7 +267,7 @@ class ProcessRobot:
         self._started = (self._start_timeout, time.monotonic())
 
     # ---------------------------------------------------------------- start-up
-    def wait_ready(self, *, keep_poses: bool = False) -> "ProcessRobot":
+    def wait_ready(self, *, keep_poses: bool = False) -> ProcessRobot:
         timeout, t0 = self._started
         left = max(0.1, timeout - (time.monotonic() - t0))
         try:
@@ -349,7 +352,7 @@ class ProcessRobot:
             raise WorkerError("worker is busy: one command at a time")
         try:
             self._conn.send(msg)
-        except (BrokenPipeError, OSError) as exc:
+        except (BrokenPipeError, OSError):
             self._proc.join(timeout=2)
             raise WorkerError(f"simulator worker is gone ({self.exit_cause})") from None
         self._sent = msg

@@ -3,7 +3,8 @@
 from __future__ import annotations
 
 import dataclasses
-from typing import Any, Callable, Mapping, TypeVar
+from collections.abc import Callable, Mapping
+from typing import Any, TypeVar
 
 from thrifty_core.learning.errors import LearningError
 
@@ -32,7 +33,9 @@ def config_from_dict(cls: type[T], data: Mapping[str, Any], nested: Mapping[str,
     names = {f.name for f in dataclasses.fields(cls)}  # type: ignore[arg-type]
     unknown = sorted(set(data) - names)
     if unknown:
-        raise LearningError(f"unknown {cls.__name__} field(s): {', '.join(unknown)}; valid: {', '.join(sorted(names))}")
+        raise LearningError(
+            f"unknown {cls.__name__} field(s): {', '.join(unknown)}; valid: {', '.join(sorted(names))}"
+        )
     kw: dict[str, Any] = {}
     for k, v in data.items():
         if nested and k in nested and isinstance(v, Mapping):
@@ -51,7 +54,9 @@ def check_positive_int(name: str, value: Any) -> None:
         raise LearningError(f"{name} must be a positive integer, got {value!r}")
 
 
-def check_range(name: str, value: Any, lo: float, hi: float, lo_open: bool = False, hi_open: bool = False) -> None:
+def check_range(
+    name: str, value: Any, lo: float, hi: float, lo_open: bool = False, hi_open: bool = False
+) -> None:
     try:
         v = float(value)
     except (TypeError, ValueError) as exc:

@@ -10,7 +10,7 @@ torch's thread pool, which the simulator shares.
 from __future__ import annotations
 
 import contextlib
-from typing import Iterator, Sequence
+from collections.abc import Iterator, Sequence
 
 import numpy as np
 import torch
@@ -140,9 +140,11 @@ class BatchedMLP(nn.Module):
 
     def in_out_weights(self) -> list[torch.Tensor]:
         """The weights as (K, in, out) tensors whatever their storage layout (detached views)."""
-        return [w.detach().transpose(1, 2) if tr else w.detach() for w, tr in zip(self.weights, self.transposed)]
+        return [
+            w.detach().transpose(1, 2) if tr else w.detach() for w, tr in zip(self.weights, self.transposed)
+        ]
 
-    def snapshot(self) -> "NumpyMLP":
+    def snapshot(self) -> NumpyMLP:
         return NumpyMLP(
             [np.array(w.cpu().numpy(), order="C", copy=True) for w in self.in_out_weights()],
             [b.detach().cpu().numpy().copy() for b in self.biases],
@@ -170,7 +172,9 @@ class NumpyMLP:
         self._h0 = w0.shape[2]
         self._w0 = np.ascontiguousarray(w0.transpose(1, 0, 2).reshape(self.in_dim, self.k * self._h0))
         self._b0 = np.ascontiguousarray(biases[0].reshape(1, self.k * self._h0))
-        self._rest = [(np.ascontiguousarray(w), np.ascontiguousarray(b)) for w, b in zip(weights[1:], biases[1:])]
+        self._rest = [
+            (np.ascontiguousarray(w), np.ascontiguousarray(b)) for w, b in zip(weights[1:], biases[1:])
+        ]
 
     def __call__(self, x: np.ndarray) -> np.ndarray:
         """``x``: (B, in) float32 shared by all members -> (K, B, out) float32."""
@@ -203,7 +207,9 @@ def as_obs_batch(obs: object, dim: int, what: str = "obs") -> tuple[np.ndarray, 
     return arr, single
 
 
-def check_pairs(obs: object, act: object, obs_dim: int, act_dim: int, what: str) -> tuple[np.ndarray, np.ndarray]:
+def check_pairs(
+    obs: object, act: object, obs_dim: int, act_dim: int, what: str
+) -> tuple[np.ndarray, np.ndarray]:
     """Validate a supervised dataset: (N, obs_dim) and (N, act_dim), N >= 1, finite."""
     o, _ = as_obs_batch(obs, obs_dim, f"{what} observations")
     a, _ = as_obs_batch(act, act_dim, f"{what} actions")

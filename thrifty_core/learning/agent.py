@@ -30,21 +30,39 @@ from __future__ import annotations
 import io
 import json
 import math
+from collections.abc import Mapping
 from dataclasses import dataclass, field
-from typing import Any, Mapping, NamedTuple
+from typing import Any, NamedTuple
 
 import numpy as np
 import torch
 
-from thrifty_core.learning._config import (ProgressFn, check_positive_int, check_range, config_from_dict,
-                                           config_to_dict)
+from thrifty_core.learning._config import (
+    ProgressFn,
+    check_positive_int,
+    check_range,
+    config_from_dict,
+    config_to_dict,
+)
 from thrifty_core.learning._nets import as_obs_batch, check_pairs, torch_threads
-from thrifty_core.learning.classifier import (ClassifierConfig, DiscrepancyClassifier, discrepancy,
-                                              discrepancy_labels)
+from thrifty_core.learning.classifier import (
+    ClassifierConfig,
+    DiscrepancyClassifier,
+    discrepancy,
+    discrepancy_labels,
+)
 from thrifty_core.learning.ensemble import EnsembleConfig, EnsemblePolicy, FitReport
 from thrifty_core.learning.errors import LearningError
-from thrifty_core.learning.gating import (HUMAN, ROBOT, AlgorithmSpec, GateSignals, Thresholds, get_algorithm,
-                                          make_gate, scaled_discrepancy_threshold)
+from thrifty_core.learning.gating import (
+    HUMAN,
+    ROBOT,
+    AlgorithmSpec,
+    GateSignals,
+    Thresholds,
+    get_algorithm,
+    make_gate,
+    scaled_discrepancy_threshold,
+)
 from thrifty_core.learning.qrisk import QConfig, QRisk, Transitions
 from thrifty_core.learning.tuning import ThresholdTuner, initial_thresholds
 
@@ -60,13 +78,13 @@ class AgentConfig:
     action_range: float = 2.0
     alpha_h: float = 0.01
     min_tuning_samples: int = 25
-    q_switch_to_human: float = 0.48    # a priori: ask if Q < 0.48 (risk > 0.52)
-    q_switch_to_robot: float = 0.495   # a priori: back if Q > 0.495 (risk < 0.505)
-    discrepancy_beta_h: float | None = None   # None: the algorithm's (0.008 / 0.015)
-    lazy_beta_r_ratio: float | None = None    # None: the algorithm's (0.25)
+    q_switch_to_human: float = 0.48  # a priori: ask if Q < 0.48 (risk > 0.52)
+    q_switch_to_robot: float = 0.495  # a priori: back if Q > 0.495 (risk < 0.505)
+    discrepancy_beta_h: float | None = None  # None: the algorithm's (0.008 / 0.015)
+    lazy_beta_r_ratio: float | None = None  # None: the algorithm's (0.25)
     scale_discrepancy_by_action_range: bool = True
     unsafe_prob_threshold: float = 0.5
-    holdout_fraction: float | None = None     # None: the algorithm's initial hold-out
+    holdout_fraction: float | None = None  # None: the algorithm's initial hold-out
     seed: int = 0
     torch_threads: int | None = 1
     ensemble: EnsembleConfig = field(default_factory=EnsembleConfig)
@@ -99,15 +117,16 @@ class AgentConfig:
         return config_to_dict(self)
 
     @classmethod
-    def from_dict(cls, data: Mapping[str, Any]) -> "AgentConfig":
-        return config_from_dict(cls, data, nested={"ensemble": EnsembleConfig, "q": QConfig,
-                                                   "classifier": ClassifierConfig})
+    def from_dict(cls, data: Mapping[str, Any]) -> AgentConfig:
+        return config_from_dict(
+            cls, data, nested={"ensemble": EnsembleConfig, "q": QConfig, "classifier": ClassifierConfig}
+        )
 
 
 class Evaluation(NamedTuple):
-    action: np.ndarray          # pi_r(s), float64, (A,) or (B, A)
+    action: np.ndarray  # pi_r(s), float64, (A,) or (B, A)
     novelty: float | np.ndarray
-    risk: float | np.ndarray    # 1 - Q(s, pi_r(s)); NaN if Q is untrained
+    risk: float | np.ndarray  # 1 - Q(s, pi_r(s)); NaN if Q is untrained
     unsafe_prob: float | np.ndarray  # classifier P(unsafe); NaN if the algorithm has none / untrained
 
 
@@ -131,8 +150,8 @@ class InitialFit:
     n_holdout: int
     thresholds: Thresholds
     classifier: FitReport | None = None
-    train_index: np.ndarray | None = None     # rows of the demos used for the initial BC
-    holdout_index: np.ndarray | None = None   # rows held out (delta_h is computed on them)
+    train_index: np.ndarray | None = None  # rows of the demos used for the initial BC
+    holdout_index: np.ndarray | None = None  # rows held out (delta_h is computed on them)
 
 
 class Agent:
@@ -150,7 +169,10 @@ class Agent:
         self.policy = EnsemblePolicy(config.obs_dim, config.act_dim, config.ensemble, self._rng)
         self.q = QRisk(config.obs_dim, config.act_dim, config.q, self._rng)
         self.classifier: DiscrepancyClassifier | None = (
-            DiscrepancyClassifier(config.obs_dim, config.classifier, self._rng) if self.spec.uses_classifier else None)
+            DiscrepancyClassifier(config.obs_dim, config.classifier, self._rng)
+            if self.spec.uses_classifier
+            else None
+        )
         self.tuner = ThresholdTuner(self._default_thresholds(), config.alpha_h, config.min_tuning_samples)
         self.version = 0
         self.last_signals: GateSignals | None = None
@@ -160,13 +182,19 @@ class Agent:
         unsafe = lazy = math.nan
         beta = c.discrepancy_beta_h if c.discrepancy_beta_h is not None else s.discrepancy_beta_h
         if s.uses_classifier and beta is not None:
-            unsafe = scaled_discrepancy_threshold(beta, c.act_dim, c.action_range, c.scale_discrepancy_by_action_range)
+            unsafe = scaled_discrepancy_threshold(
+                beta, c.act_dim, c.action_range, c.scale_discrepancy_by_action_range
+            )
             ratio = c.lazy_beta_r_ratio if c.lazy_beta_r_ratio is not None else s.lazy_beta_r_ratio
             if ratio is not None:
                 lazy = ratio * unsafe
-        return Thresholds(beta_h=1.0 - c.q_switch_to_human, beta_r=1.0 - c.q_switch_to_robot,
-                          unsafe_discrepancy=unsafe, lazy_cede_discrepancy=lazy,
-                          unsafe_prob=c.unsafe_prob_threshold)
+        return Thresholds(
+            beta_h=1.0 - c.q_switch_to_human,
+            beta_r=1.0 - c.q_switch_to_robot,
+            unsafe_discrepancy=unsafe,
+            lazy_cede_discrepancy=lazy,
+            unsafe_prob=c.unsafe_prob_threshold,
+        )
 
     # ---- thresholds -----------------------------------------------------------------------
     @property
@@ -215,14 +243,21 @@ class Agent:
         if self.classifier is not None:
             self.classifier.require_fitted()
 
-    def _signals(self, nov: float, risk: float, up: float, disc: float | None,
-                 human_wants_control: bool | None) -> GateSignals:
+    def _signals(
+        self, nov: float, risk: float, up: float, disc: float | None, human_wants_control: bool | None
+    ) -> GateSignals:
         unsafe = None if self.classifier is None else bool(up > self.thresholds.unsafe_prob)
-        return GateSignals(novelty=nov, risk=None if math.isnan(risk) else risk, unsafe=unsafe,
-                           discrepancy=disc, human_wants_control=human_wants_control)
+        return GateSignals(
+            novelty=nov,
+            risk=None if math.isnan(risk) else risk,
+            unsafe=unsafe,
+            discrepancy=disc,
+            human_wants_control=human_wants_control,
+        )
 
-    def decide_robot(self, obs: np.ndarray, human_wants_control: bool | None = None,
-                     observe: bool = True) -> RobotDecision:
+    def decide_robot(
+        self, obs: np.ndarray, human_wants_control: bool | None = None, observe: bool = True
+    ) -> RobotDecision:
         """Robot mode at ``obs``: should the supervisor take over at this state?
 
         ``human_wants_control`` is HG-DAgger's signal (the person or :class:`SimulatedHuman`).
@@ -240,7 +275,9 @@ class Agent:
         d = self.gate.decide(ROBOT, sig, self.thresholds)
         return RobotDecision(d.mode == HUMAN, d.reason, action, n, r)
 
-    def decide_human(self, obs: np.ndarray, a_h: np.ndarray, human_wants_control: bool | None = None) -> HumanDecision:
+    def decide_human(
+        self, obs: np.ndarray, a_h: np.ndarray, human_wants_control: bool | None = None
+    ) -> HumanDecision:
         """Human mode: the supervisor chose ``a_h`` at ``obs``; does control return to the robot?"""
         self._require_models()
         x, single = as_obs_batch(obs, self.config.obs_dim)
@@ -268,17 +305,32 @@ class Agent:
         return np.clip(noisy, -half, half)
 
     # ---- training -----------------------------------------------------------------------------
-    def fit_policy(self, obs: np.ndarray, act: np.ndarray, progress: ProgressFn | None = None, *,
-                   steps: int | None = None, val_obs: np.ndarray | None = None,
-                   val_act: np.ndarray | None = None) -> FitReport:
+    def fit_policy(
+        self,
+        obs: np.ndarray,
+        act: np.ndarray,
+        progress: ProgressFn | None = None,
+        *,
+        steps: int | None = None,
+        val_obs: np.ndarray | None = None,
+        val_act: np.ndarray | None = None,
+    ) -> FitReport:
         """Retrain pi_r from scratch on D_h = (obs, act) (Algorithm 1 line 24)."""
         with torch_threads(self.config.torch_threads):
-            rep = self.policy.fit(obs, act, self._rng, steps=steps, progress=progress, val_obs=val_obs, val_act=val_act)
+            rep = self.policy.fit(
+                obs, act, self._rng, steps=steps, progress=progress, val_obs=val_obs, val_act=val_act
+            )
         self.version += 1
         return rep
 
-    def fit_q(self, transitions: Transitions, progress: ProgressFn | None = None, *, steps: int | None = None,
-              reinit: bool = False) -> FitReport:
+    def fit_q(
+        self,
+        transitions: Transitions,
+        progress: ProgressFn | None = None,
+        *,
+        steps: int | None = None,
+        reinit: bool = False,
+    ) -> FitReport:
         """Fit Q-risk on D_r U D_h transitions, with pi_r(s') from the current policy."""
         self.policy.require_fitted()
         if not isinstance(transitions, Transitions):
@@ -295,8 +347,14 @@ class Agent:
         o, a = check_pairs(obs, act, self.config.obs_dim, self.config.act_dim, "classifier data")
         return discrepancy_labels(self.policy.act(o), a, self.thresholds.unsafe_discrepancy)
 
-    def fit_classifier(self, obs: np.ndarray, act: np.ndarray, progress: ProgressFn | None = None, *,
-                       steps: int | None = None) -> FitReport:
+    def fit_classifier(
+        self,
+        obs: np.ndarray,
+        act: np.ndarray,
+        progress: ProgressFn | None = None,
+        *,
+        steps: int | None = None,
+    ) -> FitReport:
         """Fit the SafeDAgger/LazyDAgger classifier on D_h with labels from the current policy."""
         if self.classifier is None:
             raise LearningError(f"algorithm {self.spec.name!r} has no discrepancy classifier")
@@ -308,8 +366,15 @@ class Agent:
         self.version += 1
         return rep
 
-    def fit_initial(self, obs: np.ndarray, act: np.ndarray, progress: ProgressFn | None = None, *,
-                    holdout_fraction: float | None = None, steps: int | None = None) -> InitialFit:
+    def fit_initial(
+        self,
+        obs: np.ndarray,
+        act: np.ndarray,
+        progress: ProgressFn | None = None,
+        *,
+        holdout_fraction: float | None = None,
+        steps: int | None = None,
+    ) -> InitialFit:
         """Algorithm 1 lines 1-2 and 5: BC on the offline demos minus a random hold-out, then
         delta_h = q(held-out novelty, 1 - alpha_h) and delta_r = mean training discrepancy
         (Thrifty family), and the classifier on all demos (SafeDAgger/LazyDAgger). Like the
@@ -318,8 +383,11 @@ class Agent:
         o, a = check_pairs(obs, act, self.config.obs_dim, self.config.act_dim, "offline demos")
         frac = holdout_fraction
         if frac is None:
-            frac = self.config.holdout_fraction if self.config.holdout_fraction is not None \
+            frac = (
+                self.config.holdout_fraction
+                if self.config.holdout_fraction is not None
                 else self.spec.initial_holdout_fraction
+            )
         check_range("holdout_fraction", frac, 0.0, 1.0, hi_open=True)
         n = o.shape[0]
         n_train = int((1.0 - frac) * n) if frac > 0 else n
@@ -327,20 +395,37 @@ class Agent:
             raise LearningError(f"cannot hold out {frac:.0%} of {n} demo rows")
         perm = self._rng.permutation(n)
         tr, ho = perm[:n_train], perm[n_train:]
-        rep = self.fit_policy(o[tr], a[tr], progress, steps=steps,
-                              val_obs=o[ho] if ho.size else None, val_act=a[ho] if ho.size else None)
+        rep = self.fit_policy(
+            o[tr],
+            a[tr],
+            progress,
+            steps=steps,
+            val_obs=o[ho] if ho.size else None,
+            val_act=a[ho] if ho.size else None,
+        )
         if self.spec.tunes_thresholds:
             if ho.size == 0:
                 raise LearningError(f"{self.spec.name} needs a hold-out (> 0) to set delta_h")
-            th = initial_thresholds(np.asarray(self.policy.novelty(o[ho])).reshape(-1),
-                                    discrepancy(self.policy.act(o[tr]), a[tr]), self.config.alpha_h, self.thresholds)
+            th = initial_thresholds(
+                np.asarray(self.policy.novelty(o[ho])).reshape(-1),
+                discrepancy(self.policy.act(o[tr]), a[tr]),
+                self.config.alpha_h,
+                self.thresholds,
+            )
             self.tuner.thresholds = th
         clf = self.fit_classifier(o, a, progress, steps=None) if self.classifier is not None else None
         return InitialFit(rep, int(tr.size), int(ho.size), self.thresholds, clf, tr, ho)
 
-    def retrain(self, obs: np.ndarray, act: np.ndarray, transitions: Transitions | None = None,
-                progress: ProgressFn | None = None, *, policy_steps: int | None = None,
-                q_steps: int | None = None) -> dict[str, FitReport]:
+    def retrain(
+        self,
+        obs: np.ndarray,
+        act: np.ndarray,
+        transitions: Transitions | None = None,
+        progress: ProgressFn | None = None,
+        *,
+        policy_steps: int | None = None,
+        q_steps: int | None = None,
+    ) -> dict[str, FitReport]:
         """Algorithm 1 lines 24-26 for this algorithm: policy on D_h; classifier (labels from
         the new policy); Q on ``transitions`` if the algorithm uses risk. BC: no-op."""
         out: dict[str, FitReport] = {}
@@ -366,19 +451,24 @@ class Agent:
             "format": FORMAT_VERSION,
             "config": self.config.to_dict(),
             "tuner": self.tuner.state_dict(),
-            "fitted": {"policy": self.policy.fitted, "q": self.q.fitted,
-                       "classifier": bool(self.classifier is not None and self.classifier.fitted)},
+            "fitted": {
+                "policy": self.policy.fitted,
+                "q": self.q.fitted,
+                "classifier": bool(self.classifier is not None and self.classifier.fitted),
+            },
             "version": self.version,
             "rng": self._rng.bit_generator.state,
         }
 
     @classmethod
-    def from_parts(cls, meta: Mapping[str, Any], tensors: Mapping[str, torch.Tensor]) -> "Agent":
+    def from_parts(cls, meta: Mapping[str, Any], tensors: Mapping[str, torch.Tensor]) -> Agent:
         """Rebuild an agent from :meth:`meta` and :meth:`state_tensors` (raises LearningError)."""
         if not isinstance(meta, Mapping):
             raise LearningError("agent metadata must be a mapping")
         if meta.get("format") != FORMAT_VERSION:
-            raise LearningError(f"agent format {meta.get('format')!r} is not supported (expected {FORMAT_VERSION})")
+            raise LearningError(
+                f"agent format {meta.get('format')!r} is not supported (expected {FORMAT_VERSION})"
+            )
         try:
             agent = cls(AgentConfig.from_dict(meta["config"]))
             fitted = meta["fitted"]
@@ -410,7 +500,7 @@ class Agent:
         return buf.getvalue()
 
     @classmethod
-    def from_bytes(cls, data: bytes) -> "Agent":
+    def from_bytes(cls, data: bytes) -> Agent:
         try:
             blob = torch.load(io.BytesIO(data), weights_only=True, map_location="cpu")
             meta = json.loads(blob["meta"])
@@ -419,7 +509,7 @@ class Agent:
             raise LearningError(f"not a serialized agent: {exc}") from exc
         return cls.from_parts(meta, tensors)
 
-    def with_models_from(self, trained: "Agent") -> "Agent":
+    def with_models_from(self, trained: Agent) -> Agent:
         """A new agent with ``trained``'s networks (and version) and THIS agent's thresholds
         and tuner samples. For the app: train a clone in the background, then
         ``agent = agent.with_models_from(trained)`` in the fleet loop (one assignment)."""
@@ -429,7 +519,7 @@ class Agent:
         new.tuner = ThresholdTuner.from_state_dict(self.tuner.state_dict())
         return new
 
-    def clone(self) -> "Agent":
+    def clone(self) -> Agent:
         """An independent deep copy (same weights, thresholds, tuner samples, RNG state)."""
         return Agent.from_bytes(self.to_bytes())
 
@@ -437,5 +527,7 @@ class Agent:
         return (Agent.from_bytes, (self.to_bytes(),))
 
     def __repr__(self) -> str:
-        return (f"Agent({self.spec.name!r}, obs_dim={self.config.obs_dim}, act_dim={self.config.act_dim}, "
-                f"version={self.version}, fitted policy={self.policy.fitted} q={self.q.fitted})")
+        return (
+            f"Agent({self.spec.name!r}, obs_dim={self.config.obs_dim}, act_dim={self.config.act_dim}, "
+            f"version={self.version}, fitted policy={self.policy.fitted} q={self.q.fitted})"
+        )

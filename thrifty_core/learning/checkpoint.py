@@ -40,8 +40,12 @@ def _versions() -> dict[str, str]:
         own = version("thrifty-study")
     except Exception:  # not installed (running from a source tree)
         own = "unknown"
-    return {"thrifty-study": own, "torch": torch.__version__, "numpy": np.__version__,
-            "python": platform.python_version()}
+    return {
+        "thrifty-study": own,
+        "torch": torch.__version__,
+        "numpy": np.__version__,
+        "python": platform.python_version(),
+    }
 
 
 def _sha256(path: Path) -> str:
@@ -103,7 +107,9 @@ def read_checkpoint_meta(directory: str | os.PathLike[str]) -> dict[str, Any]:
     if not isinstance(meta, dict):
         raise CheckpointError(f"checkpoint {p} must hold a JSON object")
     if meta.get("format") != FORMAT_VERSION:
-        raise CheckpointError(f"checkpoint {p} has format {meta.get('format')!r}; this code reads format {FORMAT_VERSION}")
+        raise CheckpointError(
+            f"checkpoint {p} has format {meta.get('format')!r}; this code reads format {FORMAT_VERSION}"
+        )
     return meta
 
 
@@ -121,8 +127,9 @@ def load_agent(directory: str | os.PathLike[str]) -> Agent:
         tensors = torch.load(w, weights_only=True, map_location="cpu")
     except Exception as exc:  # torch raises many exception types on corrupt files
         raise CheckpointError(f"cannot read {w}: {exc}") from exc
-    if not isinstance(tensors, dict) or not all(isinstance(k, str) and isinstance(v, torch.Tensor)
-                                                 for k, v in tensors.items()):
+    if not isinstance(tensors, dict) or not all(
+        isinstance(k, str) and isinstance(v, torch.Tensor) for k, v in tensors.items()
+    ):
         raise CheckpointError(f"{w} must hold a dict of named tensors")
     meta = {k: v for k, v in meta.items() if k not in ("weights_sha256", "versions")}
     try:

@@ -24,7 +24,7 @@ import torch
 import torch.nn.functional as F
 
 from thrifty_core.learning._config import ProgressFn, call_progress, check_positive_int, check_range
-from thrifty_core.learning._nets import BatchedMLP, make_adam, NumpyMLP, _np_act, as_obs_batch
+from thrifty_core.learning._nets import BatchedMLP, NumpyMLP, _np_act, as_obs_batch, make_adam
 from thrifty_core.learning.ensemble import FitReport
 from thrifty_core.learning.errors import LearningError, NotFittedError
 
@@ -56,26 +56,39 @@ def discrepancy(a: np.ndarray, b: np.ndarray) -> np.ndarray | float:
     return float(d) if np.ndim(d) == 0 else d
 
 
-def discrepancy_labels(robot_actions: np.ndarray, supervisor_actions: np.ndarray, threshold: float) -> np.ndarray:
+def discrepancy_labels(
+    robot_actions: np.ndarray, supervisor_actions: np.ndarray, threshold: float
+) -> np.ndarray:
     """1 where ||pi_r(s) - a_h||^2 > threshold ("unsafe"), else 0."""
     return np.asarray(discrepancy(robot_actions, supervisor_actions) > threshold, dtype=bool)
 
 
 class DiscrepancyClassifier:
-    def __init__(self, obs_dim: int, config: ClassifierConfig | None = None,
-                 rng: np.random.Generator | None = None) -> None:
+    def __init__(
+        self, obs_dim: int, config: ClassifierConfig | None = None, rng: np.random.Generator | None = None
+    ) -> None:
         self.obs_dim = int(obs_dim)
         self.config = config or ClassifierConfig()
         self.net = BatchedMLP(1, (self.obs_dim, *self.config.hidden, 1), "relu", "identity", rng)
         self.fitted = False
         self._snap: NumpyMLP | None = None
 
-    def fit(self, obs: np.ndarray, labels: np.ndarray, rng: np.random.Generator, *, steps: int | None = None,
-            reinit: bool = True, progress: ProgressFn | None = None) -> FitReport:
+    def fit(
+        self,
+        obs: np.ndarray,
+        labels: np.ndarray,
+        rng: np.random.Generator,
+        *,
+        steps: int | None = None,
+        reinit: bool = True,
+        progress: ProgressFn | None = None,
+    ) -> FitReport:
         o, _ = as_obs_batch(obs, self.obs_dim, "classifier observations")
         y = np.asarray(labels, dtype=bool).reshape(-1)
         if y.shape[0] != o.shape[0] or o.shape[0] == 0:
-            raise LearningError(f"classifier needs one label per observation (>0 rows), got {o.shape[0]} obs, {y.shape[0]} labels")
+            raise LearningError(
+                f"classifier needs one label per observation (>0 rows), got {o.shape[0]} obs, {y.shape[0]} labels"
+            )
         cfg = self.config
         total = cfg.steps if steps is None else int(steps)
         check_positive_int("steps", total)
@@ -110,7 +123,9 @@ class DiscrepancyClassifier:
         self.fitted = True
         pred = self.unsafe_prob(o) > 0.5
         report.extra = {
-            "positives": float(n_pos), "rows": float(y.size), "pos_weight": pos_weight,
+            "positives": float(n_pos),
+            "rows": float(y.size),
+            "pos_weight": pos_weight,
             "train_accuracy": float(np.mean(pred == y)),
             "train_recall": float(np.mean(pred[y])) if n_pos else float("nan"),
             "train_false_alarm": float(np.mean(pred[~y])) if n_neg else float("nan"),
@@ -137,11 +152,15 @@ class DiscrepancyClassifier:
 
     def require_fitted(self) -> None:
         if not self.fitted:
-            raise NotFittedError("the discrepancy classifier has not been trained yet: call fit_classifier first")
+            raise NotFittedError(
+                "the discrepancy classifier has not been trained yet: call fit_classifier first"
+            )
 
     def state_tensors(self, prefix: str = "classifier.") -> dict[str, torch.Tensor]:
         return {prefix + k: v.detach().clone() for k, v in self.net.state_dict().items()}
 
     def load_state_tensors(self, tensors: dict[str, torch.Tensor], prefix: str = "classifier.") -> None:
-        self.net.load_state_dict({k[len(prefix):]: v for k, v in tensors.items() if k.startswith(prefix)}, strict=True)
+        self.net.load_state_dict(
+            {k[len(prefix) :]: v for k, v in tensors.items() if k.startswith(prefix)}, strict=True
+        )
         self._snap = None

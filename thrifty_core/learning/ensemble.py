@@ -22,7 +22,7 @@ import torch
 from torch import nn
 
 from thrifty_core.learning._config import ProgressFn, call_progress, check_positive_int, check_range
-from thrifty_core.learning._nets import BatchedMLP, make_adam, NumpyMLP, as_obs_batch, check_pairs
+from thrifty_core.learning._nets import BatchedMLP, NumpyMLP, as_obs_batch, check_pairs, make_adam
 from thrifty_core.learning.errors import NotFittedError
 
 
@@ -71,23 +71,38 @@ def bootstrap_indices(n: int, n_members: int, rng: np.random.Generator) -> np.nd
 class EnsemblePolicy:
     """K-member bootstrap ensemble trained as one batched network."""
 
-    def __init__(self, obs_dim: int, act_dim: int, config: EnsembleConfig | None = None,
-                 rng: np.random.Generator | None = None) -> None:
+    def __init__(
+        self,
+        obs_dim: int,
+        act_dim: int,
+        config: EnsembleConfig | None = None,
+        rng: np.random.Generator | None = None,
+    ) -> None:
         check_positive_int("obs_dim", obs_dim)
         check_positive_int("act_dim", act_dim)
         self.obs_dim = int(obs_dim)
         self.act_dim = int(act_dim)
         self.config = config or EnsembleConfig()
-        self.net = BatchedMLP(self.config.n_members, (self.obs_dim, *self.config.hidden, self.act_dim),
-                              "relu", "tanh", rng)
+        self.net = BatchedMLP(
+            self.config.n_members, (self.obs_dim, *self.config.hidden, self.act_dim), "relu", "tanh", rng
+        )
         self.fitted = False
         self.last_bootstrap: np.ndarray | None = None
         self._snap: NumpyMLP | None = None
 
     # ---- training -------------------------------------------------------------------------
-    def fit(self, obs: np.ndarray, act: np.ndarray, rng: np.random.Generator, *, steps: int | None = None,
-            reinit: bool = True, progress: ProgressFn | None = None,
-            val_obs: np.ndarray | None = None, val_act: np.ndarray | None = None) -> FitReport:
+    def fit(
+        self,
+        obs: np.ndarray,
+        act: np.ndarray,
+        rng: np.random.Generator,
+        *,
+        steps: int | None = None,
+        reinit: bool = True,
+        progress: ProgressFn | None = None,
+        val_obs: np.ndarray | None = None,
+        val_act: np.ndarray | None = None,
+    ) -> FitReport:
         """Train all members on (obs, act). ``reinit`` starts from fresh weights (the authors
         retrained from scratch every iteration). Returns per-epoch mean losses."""
         o, a = check_pairs(obs, act, self.obs_dim, self.act_dim, "policy training data")
@@ -99,7 +114,7 @@ class EnsemblePolicy:
         n, k, bsz = o.shape[0], cfg.n_members, cfg.batch_size
         boot = bootstrap_indices(n, k, rng) if cfg.bootstrap else np.tile(np.arange(n), (k, 1))
         self.last_bootstrap = boot
-        oa_t = torch.from_numpy(np.concatenate([o, a], axis=1))   # one gather per step for both
+        oa_t = torch.from_numpy(np.concatenate([o, a], axis=1))  # one gather per step for both
         d_obs = self.obs_dim
         opt = make_adam(self.net.parameters(), cfg.lr)
         report = FitReport(steps=total)
@@ -108,8 +123,8 @@ class EnsemblePolicy:
         self.net.train()
         for step in range(1, total + 1):
             pos = rng.integers(0, n, size=(k, bsz))
-            batch = oa_t[torch.from_numpy(np.take_along_axis(boot, pos, axis=1))]   # (K, B, D + A)
-            pred = self.net(batch[:, :, :d_obs])                                      # (K, B, A)
+            batch = oa_t[torch.from_numpy(np.take_along_axis(boot, pos, axis=1))]  # (K, B, D + A)
+            pred = self.net(batch[:, :, :d_obs])  # (K, B, A)
             loss = ((pred - batch[:, :, d_obs:]) ** 2).sum(-1).mean(-1).sum()
             opt.zero_grad(set_to_none=True)
             loss.backward()
@@ -158,7 +173,7 @@ class EnsemblePolicy:
 
     def stats_batch(self, x32: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(mean (B, A), novelty (B,)) float64 for validated float32 (B, D). No validation."""
-        m = self._snapshot()(x32).astype(np.float64)        # (K, B, A)
+        m = self._snapshot()(x32).astype(np.float64)  # (K, B, A)
         mean = m.mean(axis=0)
         nov = ((m - mean) ** 2).mean(axis=0).mean(axis=-1)  # population variance, then dim-mean
         return mean, nov
@@ -171,14 +186,16 @@ class EnsemblePolicy:
 
     def require_fitted(self) -> None:
         if not self.fitted:
-            raise NotFittedError("the robot policy has not been trained yet: call fit_policy/fit_initial first")
+            raise NotFittedError(
+                "the robot policy has not been trained yet: call fit_policy/fit_initial first"
+            )
 
     # ---- state --------------------------------------------------------------------------
     def state_tensors(self, prefix: str = "policy.") -> dict[str, torch.Tensor]:
         return {prefix + k: v.detach().clone() for k, v in self.net.state_dict().items()}
 
     def load_state_tensors(self, tensors: dict[str, torch.Tensor], prefix: str = "policy.") -> None:
-        sub = {k[len(prefix):]: v for k, v in tensors.items() if k.startswith(prefix)}
+        sub = {k[len(prefix) :]: v for k, v in tensors.items() if k.startswith(prefix)}
         self.net.load_state_dict(sub, strict=True)
         self._snap = None
 
@@ -190,8 +207,14 @@ class LoopEnsemble:
     step count per member). Benchmark/test comparison only; the app uses EnsemblePolicy.
     """
 
-    def __init__(self, obs_dim: int, act_dim: int, config: EnsembleConfig | None = None, seed: int = 0,
-                 fused_adam: bool = True) -> None:
+    def __init__(
+        self,
+        obs_dim: int,
+        act_dim: int,
+        config: EnsembleConfig | None = None,
+        seed: int = 0,
+        fused_adam: bool = True,
+    ) -> None:
         """``fused_adam=False`` uses torch's default Adam, as the authors' code did."""
         self.obs_dim, self.act_dim = obs_dim, act_dim
         self.fused_adam = fused_adam
@@ -206,7 +229,9 @@ class LoopEnsemble:
                 layers.append(nn.ReLU() if i < len(sizes) - 2 else nn.Tanh())
             self.nets.append(nn.Sequential(*layers))
 
-    def fit(self, obs: np.ndarray, act: np.ndarray, rng: np.random.Generator, steps: int | None = None) -> list[float]:
+    def fit(
+        self, obs: np.ndarray, act: np.ndarray, rng: np.random.Generator, steps: int | None = None
+    ) -> list[float]:
         o, a = check_pairs(obs, act, self.obs_dim, self.act_dim, "policy training data")
         total = self.config.total_steps if steps is None else int(steps)
         n, bsz = o.shape[0], self.config.batch_size
@@ -214,8 +239,11 @@ class LoopEnsemble:
         final: list[float] = []
         for net in self.nets:
             boot = rng.integers(0, n, size=n) if self.config.bootstrap else np.arange(n)
-            opt = (make_adam(net.parameters(), self.config.lr) if self.fused_adam
-                   else torch.optim.Adam(net.parameters(), lr=self.config.lr))
+            opt = (
+                make_adam(net.parameters(), self.config.lr)
+                if self.fused_adam
+                else torch.optim.Adam(net.parameters(), lr=self.config.lr)
+            )
             last = 0.0
             for _ in range(total):
                 idx = torch.from_numpy(boot[rng.integers(0, n, size=bsz)])

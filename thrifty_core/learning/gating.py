@@ -30,8 +30,9 @@ from __future__ import annotations
 
 import math
 from abc import ABC, abstractmethod
+from collections.abc import Mapping
 from dataclasses import dataclass, fields, replace
-from typing import Any, Mapping, NamedTuple
+from typing import Any, NamedTuple
 
 import numpy as np
 
@@ -57,8 +58,8 @@ class GateSignals:
 
     novelty: float | None = None
     risk: float | None = None
-    unsafe: bool | None = None          # classifier prediction (SafeDAgger/LazyDAgger)
-    discrepancy: float | None = None    # ||pi_r(s) - a_h||^2, when the supervisor acted
+    unsafe: bool | None = None  # classifier prediction (SafeDAgger/LazyDAgger)
+    discrepancy: float | None = None  # ||pi_r(s) - a_h||^2, when the supervisor acted
     human_wants_control: bool | None = None  # HG-DAgger
 
 
@@ -92,15 +93,19 @@ class Thresholds:
 
     def to_dict(self) -> dict[str, float | None]:
         # JSON has no NaN: unset thresholds are written as null
-        return {f.name: (None if math.isnan(getattr(self, f.name)) else float(getattr(self, f.name)))
-                for f in fields(self)}
+        return {
+            f.name: (None if math.isnan(getattr(self, f.name)) else float(getattr(self, f.name)))
+            for f in fields(self)
+        }
 
     @classmethod
-    def from_dict(cls, data: Mapping[str, Any]) -> "Thresholds":
+    def from_dict(cls, data: Mapping[str, Any]) -> Thresholds:
         names = {f.name for f in fields(cls)}
         unknown = sorted(set(data) - names)
         if unknown:
-            raise LearningError(f"unknown threshold(s): {', '.join(unknown)}; valid: {', '.join(sorted(names))}")
+            raise LearningError(
+                f"unknown threshold(s): {', '.join(unknown)}; valid: {', '.join(sorted(names))}"
+            )
         kw = {}
         for k, v in data.items():
             try:
@@ -109,7 +114,7 @@ class Thresholds:
                 raise LearningError(f"threshold {k} must be a number, got {v!r}") from exc
         return cls(**kw)
 
-    def with_values(self, **kw: float) -> "Thresholds":
+    def with_values(self, **kw: float) -> Thresholds:
         return replace(self, **{k: float(v) for k, v in kw.items()})
 
 
@@ -122,8 +127,10 @@ def _need_value(name: str, value: float | None, algo: str) -> float:
 def _need_threshold(th: Thresholds, name: str, algo: str) -> float:
     v = getattr(th, name)
     if not np.isfinite(v):
-        raise LearningError(f"{algo} gate needs threshold {name}, which is unset "
-                            "(fit_initial sets it, or pass it with set_thresholds)")
+        raise LearningError(
+            f"{algo} gate needs threshold {name}, which is unset "
+            "(fit_initial sets it, or pass it with set_thresholds)"
+        )
     return float(v)
 
 
@@ -250,6 +257,7 @@ class BCGate(Gate):
 
 # ---- algorithms ---------------------------------------------------------------------------
 
+
 @dataclass(frozen=True)
 class AlgorithmSpec:
     """Static facts about one algorithm that the agent and the runner need."""
@@ -260,8 +268,8 @@ class AlgorithmSpec:
     uses_novelty: bool
     uses_risk: bool
     uses_classifier: bool
-    tunes_thresholds: bool      # ThriftyDAgger's online tuning from alpha_h
-    learns_online: bool         # False for BC: trained on offline demos, then frozen
+    tunes_thresholds: bool  # ThriftyDAgger's online tuning from alpha_h
+    learns_online: bool  # False for BC: trained on offline demos, then frozen
     # SafeDAgger/LazyDAgger discrepancy threshold as in the paper, before action-range scaling
     discrepancy_beta_h: float | None = None
     lazy_beta_r_ratio: float | None = None
@@ -281,22 +289,78 @@ class AlgorithmSpec:
 
 
 ALGORITHMS: dict[str, AlgorithmSpec] = {
-    "thrifty": AlgorithmSpec("thrifty", "ThriftyDAgger: novelty or risk asks; low discrepancy and risk cede",
-                             True, True, True, False, True, True, initial_holdout_fraction=0.1),
-    "thrifty-no-novelty": AlgorithmSpec("thrifty-no-novelty", "ThriftyDAgger ablation without novelty/discrepancy",
-                                        True, False, True, False, True, True, initial_holdout_fraction=0.1),
-    "thrifty-no-risk": AlgorithmSpec("thrifty-no-risk", "ThriftyDAgger ablation without risk",
-                                     True, True, False, False, True, True, initial_holdout_fraction=0.1),
-    "safedagger": AlgorithmSpec("safedagger", "SafeDAgger: classifier asks, classifier hands back",
-                                True, False, False, True, False, True, discrepancy_beta_h=0.008,
-                                initial_holdout_fraction=0.3),
-    "lazydagger": AlgorithmSpec("lazydagger", "LazyDAgger: classifier asks, true discrepancy < beta_r cedes",
-                                True, False, False, True, False, True, discrepancy_beta_h=0.015,
-                                lazy_beta_r_ratio=0.25, supervisor_noise_var=0.02, initial_holdout_fraction=0.3),
-    "hgdagger": AlgorithmSpec("hgdagger", "HG-DAgger: the supervisor decides when to intervene",
-                              False, False, False, False, False, True),
-    "bc": AlgorithmSpec("bc", "Behavior cloning on offline demos, frozen; never asks",
-                        True, False, False, False, False, False),
+    "thrifty": AlgorithmSpec(
+        "thrifty",
+        "ThriftyDAgger: novelty or risk asks; low discrepancy and risk cede",
+        True,
+        True,
+        True,
+        False,
+        True,
+        True,
+        initial_holdout_fraction=0.1,
+    ),
+    "thrifty-no-novelty": AlgorithmSpec(
+        "thrifty-no-novelty",
+        "ThriftyDAgger ablation without novelty/discrepancy",
+        True,
+        False,
+        True,
+        False,
+        True,
+        True,
+        initial_holdout_fraction=0.1,
+    ),
+    "thrifty-no-risk": AlgorithmSpec(
+        "thrifty-no-risk",
+        "ThriftyDAgger ablation without risk",
+        True,
+        True,
+        False,
+        False,
+        True,
+        True,
+        initial_holdout_fraction=0.1,
+    ),
+    "safedagger": AlgorithmSpec(
+        "safedagger",
+        "SafeDAgger: classifier asks, classifier hands back",
+        True,
+        False,
+        False,
+        True,
+        False,
+        True,
+        discrepancy_beta_h=0.008,
+        initial_holdout_fraction=0.3,
+    ),
+    "lazydagger": AlgorithmSpec(
+        "lazydagger",
+        "LazyDAgger: classifier asks, true discrepancy < beta_r cedes",
+        True,
+        False,
+        False,
+        True,
+        False,
+        True,
+        discrepancy_beta_h=0.015,
+        lazy_beta_r_ratio=0.25,
+        supervisor_noise_var=0.02,
+        initial_holdout_fraction=0.3,
+    ),
+    "hgdagger": AlgorithmSpec(
+        "hgdagger",
+        "HG-DAgger: the supervisor decides when to intervene",
+        False,
+        False,
+        False,
+        False,
+        False,
+        True,
+    ),
+    "bc": AlgorithmSpec(
+        "bc", "Behavior cloning on offline demos, frozen; never asks", True, False, False, False, False, False
+    ),
 }
 ALGORITHM_NAMES: tuple[str, ...] = tuple(ALGORITHMS)
 
@@ -325,7 +389,9 @@ def make_gate(name: str) -> Gate:
     return BCGate()
 
 
-def scaled_discrepancy_threshold(beta: float, act_dim: int, action_range: float = 2.0, scale: bool = True) -> float:
+def scaled_discrepancy_threshold(
+    beta: float, act_dim: int, action_range: float = 2.0, scale: bool = True
+) -> float:
     """The SafeDAgger/LazyDAgger threshold in raw squared-action units.
 
     The authors' code compares ||pi_r(s) - a_h||^2 (raw units, summed over dims) with
@@ -342,6 +408,7 @@ def scaled_discrepancy_threshold(beta: float, act_dim: int, action_range: float 
 
 
 # ---- simulated human for headless HG-DAgger --------------------------------------------
+
 
 @dataclass(frozen=True)
 class SimulatedHumanConfig:
@@ -396,7 +463,9 @@ class SimulatedHuman:
         self._disagree = 0
         self._agree = 0
 
-    def wants_control(self, expert_action: np.ndarray, robot_action: np.ndarray, human_in_control: bool) -> bool:
+    def wants_control(
+        self, expert_action: np.ndarray, robot_action: np.ndarray, human_in_control: bool
+    ) -> bool:
         c = self.config
         d = float(np.sum((np.asarray(expert_action, float) - np.asarray(robot_action, float)) ** 2))
         if not np.isfinite(d):

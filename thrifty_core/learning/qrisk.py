@@ -21,14 +21,14 @@ following pi_r. ``risk(s) = 1 - Q(s, pi_r(s))``.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Sequence
 
 import numpy as np
 import torch
 
 from thrifty_core.learning._config import ProgressFn, call_progress, check_positive_int, check_range
-from thrifty_core.learning._nets import BatchedMLP, make_adam, NumpyMLP, as_obs_batch
+from thrifty_core.learning._nets import BatchedMLP, NumpyMLP, as_obs_batch, make_adam
 from thrifty_core.learning.ensemble import FitReport
 from thrifty_core.learning.errors import LearningError, NotFittedError
 
@@ -76,10 +76,13 @@ class Transitions:
         self.done = np.asarray(self.done, dtype=bool).reshape(-1) | self.goal
         n = self.obs.shape[0] if self.obs.ndim == 2 else -1
         if self.obs.ndim != 2 or self.next_obs.shape != self.obs.shape:
-            raise LearningError(f"transitions: obs {self.obs.shape} and next_obs {self.next_obs.shape} must both be (N, D)")
+            raise LearningError(
+                f"transitions: obs {self.obs.shape} and next_obs {self.next_obs.shape} must both be (N, D)"
+            )
         if self.act.ndim != 2 or self.act.shape[0] != n or self.goal.shape != (n,) or self.done.shape != (n,):
             raise LearningError(
-                f"transitions: lengths differ (obs {n}, act {self.act.shape}, goal {self.goal.shape}, done {self.done.shape})")
+                f"transitions: lengths differ (obs {n}, act {self.act.shape}, goal {self.goal.shape}, done {self.done.shape})"
+            )
         for name in ("obs", "act", "next_obs"):
             if not np.all(np.isfinite(getattr(self, name))):
                 raise LearningError(f"transitions: {name} contains NaN or infinity")
@@ -88,11 +91,15 @@ class Transitions:
         return int(self.obs.shape[0])
 
     @classmethod
-    def empty(cls, obs_dim: int, act_dim: int) -> "Transitions":
-        return cls(np.zeros((0, obs_dim)), np.zeros((0, act_dim)), np.zeros((0, obs_dim)), np.zeros(0), np.zeros(0))
+    def empty(cls, obs_dim: int, act_dim: int) -> Transitions:
+        return cls(
+            np.zeros((0, obs_dim)), np.zeros((0, act_dim)), np.zeros((0, obs_dim)), np.zeros(0), np.zeros(0)
+        )
 
     @classmethod
-    def from_trajectory(cls, obs: np.ndarray, act: np.ndarray, success: bool, ended: bool = True) -> "Transitions":
+    def from_trajectory(
+        cls, obs: np.ndarray, act: np.ndarray, success: bool, ended: bool = True
+    ) -> Transitions:
         """One episode: ``obs`` (T+1, D) including the final observation, ``act`` (T, A).
 
         The last transition is a goal transition if ``success``; it is terminal (d=1) if
@@ -112,14 +119,16 @@ class Transitions:
         return cls(o[:-1], a, o[1:], goal, done)
 
     @classmethod
-    def from_demo(cls, obs: np.ndarray, act: np.ndarray, success: bool = True) -> "Transitions":
+    def from_demo(cls, obs: np.ndarray, act: np.ndarray, success: bool = True) -> Transitions:
         """One offline demo episode with T observations and T actions (no final observation):
         the last transition is terminal (a goal one if ``success``); its next_obs is zeros,
         which the target never reads (d = 1)."""
         o = np.asarray(obs, dtype=np.float32)
         a = np.asarray(act, dtype=np.float32)
         if o.ndim != 2 or a.ndim != 2 or o.shape[0] != a.shape[0] or o.shape[0] == 0:
-            raise LearningError(f"demo needs obs (T, D) and act (T, A) with T >= 1, got {o.shape} and {a.shape}")
+            raise LearningError(
+                f"demo needs obs (T, D) and act (T, A) with T >= 1, got {o.shape} and {a.shape}"
+            )
         nxt = np.concatenate([o[1:], np.zeros((1, o.shape[1]), np.float32)])
         goal = np.zeros(o.shape[0], dtype=bool)
         goal[-1] = bool(success)
@@ -128,12 +137,16 @@ class Transitions:
         return cls(o, a, nxt, goal, done)
 
     @classmethod
-    def concat(cls, parts: Sequence["Transitions"]) -> "Transitions":
+    def concat(cls, parts: Sequence[Transitions]) -> Transitions:
         if not parts:
             raise LearningError("no transitions to concatenate")
-        return cls(np.concatenate([p.obs for p in parts]), np.concatenate([p.act for p in parts]),
-                   np.concatenate([p.next_obs for p in parts]), np.concatenate([p.goal for p in parts]),
-                   np.concatenate([p.done for p in parts]))
+        return cls(
+            np.concatenate([p.obs for p in parts]),
+            np.concatenate([p.act for p in parts]),
+            np.concatenate([p.next_obs for p in parts]),
+            np.concatenate([p.goal for p in parts]),
+            np.concatenate([p.done for p in parts]),
+        )
 
 
 class GoalBalancedSampler:
@@ -158,8 +171,13 @@ class GoalBalancedSampler:
 class QRisk:
     """Goal-reaching Q with ``n_heads`` heads (min) and Polyak target heads."""
 
-    def __init__(self, obs_dim: int, act_dim: int, config: QConfig | None = None,
-                 rng: np.random.Generator | None = None) -> None:
+    def __init__(
+        self,
+        obs_dim: int,
+        act_dim: int,
+        config: QConfig | None = None,
+        rng: np.random.Generator | None = None,
+    ) -> None:
         self.obs_dim, self.act_dim = int(obs_dim), int(act_dim)
         self.config = config or QConfig()
         sizes = (self.obs_dim + self.act_dim, *self.config.hidden, 1)
@@ -174,8 +192,16 @@ class QRisk:
         for p in self.target.parameters():
             p.requires_grad_(False)
 
-    def fit(self, data: Transitions, next_actions: np.ndarray, rng: np.random.Generator, *,
-            steps: int | None = None, reinit: bool = False, progress: ProgressFn | None = None) -> FitReport:
+    def fit(
+        self,
+        data: Transitions,
+        next_actions: np.ndarray,
+        rng: np.random.Generator,
+        *,
+        steps: int | None = None,
+        reinit: bool = False,
+        progress: ProgressFn | None = None,
+    ) -> FitReport:
         """Fit on ``data``; ``next_actions`` = pi_r(data.next_obs), shape (N, A)."""
         if not isinstance(data, Transitions):
             raise LearningError(f"fit_q needs Transitions, got {type(data).__name__}")
@@ -183,8 +209,10 @@ class QRisk:
         if n == 0:
             raise LearningError("Q training data is empty")
         if data.obs.shape[1] != self.obs_dim or data.act.shape[1] != self.act_dim:
-            raise LearningError(f"transitions have obs dim {data.obs.shape[1]} / act dim {data.act.shape[1]}, "
-                                f"expected {self.obs_dim} / {self.act_dim}")
+            raise LearningError(
+                f"transitions have obs dim {data.obs.shape[1]} / act dim {data.act.shape[1]}, "
+                f"expected {self.obs_dim} / {self.act_dim}"
+            )
         a2 = np.asarray(next_actions, dtype=np.float32)
         if a2.shape != (n, self.act_dim):
             raise LearningError(f"next_actions must have shape {(n, self.act_dim)}, got {a2.shape}")
@@ -202,16 +230,22 @@ class QRisk:
         opt = make_adam(self.net.parameters(), cfg.lr)
         params = list(self.net.parameters())
         tparams = list(self.target.parameters())
-        report = FitReport(steps=total, extra={"goal_transitions": float(data.goal.sum()), "transitions": float(n),
-                                               "balanced": float(sampler.balanced)})
+        report = FitReport(
+            steps=total,
+            extra={
+                "goal_transitions": float(data.goal.sum()),
+                "transitions": float(n),
+                "balanced": float(sampler.balanced),
+            },
+        )
         running: list[float] = []
         chunk = max(1, min(500, total))
         for step in range(1, total + 1):
             idx = torch.from_numpy(sampler.sample(rng))
             with torch.no_grad():
-                qt = self.target(x2[idx]).squeeze(-1).min(dim=0).values          # (B,)
+                qt = self.target(x2[idx]).squeeze(-1).min(dim=0).values  # (B,)
                 y = goal[idx] + cfg.gamma * notdone[idx] * qt
-            q = self.net(x[idx]).squeeze(-1)                                      # (H, B)
+            q = self.net(x[idx]).squeeze(-1)  # (H, B)
             loss = ((q - y) ** 2).mean(dim=1).sum()
             opt.zero_grad(set_to_none=True)
             loss.backward()
@@ -269,7 +303,9 @@ class QRisk:
     def load_state_tensors(self, tensors: dict[str, torch.Tensor], prefix: str = "q.") -> None:
         for name, module in (("net.", self.net), ("target.", self.target)):
             p = prefix + name
-            module.load_state_dict({k[len(p):]: v for k, v in tensors.items() if k.startswith(p)}, strict=True)
+            module.load_state_dict(
+                {k[len(p) :]: v for k, v in tensors.items() if k.startswith(p)}, strict=True
+            )
         for p in self.target.parameters():
             p.requires_grad_(False)
         self._snap = None

@@ -19,7 +19,8 @@ measures both ends.
 
 from __future__ import annotations
 
-from typing import Any, Iterable, Mapping
+from collections.abc import Iterable, Mapping
+from typing import Any
 
 import numpy as np
 
@@ -41,8 +42,9 @@ def order_statistic(x: Iterable[float] | np.ndarray, p: float) -> float:
     return float(np.partition(arr, k)[k])
 
 
-def initial_thresholds(heldout_novelty: np.ndarray, train_discrepancy: np.ndarray, alpha_h: float,
-                       base: Thresholds | None = None) -> Thresholds:
+def initial_thresholds(
+    heldout_novelty: np.ndarray, train_discrepancy: np.ndarray, alpha_h: float, base: Thresholds | None = None
+) -> Thresholds:
     """delta_h from held-out novelty, delta_r = mean training discrepancy; risk ones from base."""
     base = base or Thresholds()
     d = np.asarray(train_discrepancy, dtype=np.float64)
@@ -54,7 +56,9 @@ def initial_thresholds(heldout_novelty: np.ndarray, train_discrepancy: np.ndarra
 class ThresholdTuner:
     """Keeps the current :class:`Thresholds` and re-tunes them from robot-mode samples."""
 
-    def __init__(self, thresholds: Thresholds | None = None, alpha_h: float = 0.01, min_samples: int = 25) -> None:
+    def __init__(
+        self, thresholds: Thresholds | None = None, alpha_h: float = 0.01, min_samples: int = 25
+    ) -> None:
         check_range("alpha_h", alpha_h, 0.0, 1.0, lo_open=True, hi_open=True)
         check_positive_int("min_samples", min_samples)
         self.alpha_h = float(alpha_h)
@@ -106,13 +110,21 @@ class ThresholdTuner:
 
     # state -----------------------------------------------------------------------------
     def state_dict(self) -> dict[str, Any]:
-        return {"alpha_h": self.alpha_h, "min_samples": self.min_samples, "thresholds": self.thresholds.to_dict(),
-                "novelty": list(self._novelty), "risk": list(self._risk), "updates": self.updates}
+        return {
+            "alpha_h": self.alpha_h,
+            "min_samples": self.min_samples,
+            "thresholds": self.thresholds.to_dict(),
+            "novelty": list(self._novelty),
+            "risk": list(self._risk),
+            "updates": self.updates,
+        }
 
     @classmethod
-    def from_state_dict(cls, state: Mapping[str, Any]) -> "ThresholdTuner":
+    def from_state_dict(cls, state: Mapping[str, Any]) -> ThresholdTuner:
         try:
-            t = cls(Thresholds.from_dict(state["thresholds"]), float(state["alpha_h"]), int(state["min_samples"]))
+            t = cls(
+                Thresholds.from_dict(state["thresholds"]), float(state["alpha_h"]), int(state["min_samples"])
+            )
             t._novelty = [float(v) for v in state["novelty"]]
             t._risk = [float(v) for v in state["risk"]]
             t.updates = int(state.get("updates", 0))
