@@ -7,7 +7,7 @@ What it does, like a person at the page (every action goes through the browser):
   the key the scripted supervisor (``thrifty_core.supervisors``, "keys" mode) would press for the
   robot's state, one key per env step, ``key_interval_s`` after the previous step finished;
 * **human-gated** parts: watches every robot with the simulated HG-DAgger supervisor
-  (``thrifty_core.learning.gating.SimulatedHuman``: its action against the robot's), takes a
+  (``thrifty_core.simulated_human.SimulatedHuman``: its action against the robot's), takes a
   robot over with its number key, drives it with keys, and hands it back with the page's
   "Hand back" button (or after ``max_hold_steps`` steps);
 * **Concentration**: clicks cards, one flip every ``flip_interval_s``, remembering each face it
@@ -25,9 +25,9 @@ Everything the bot sees and does is counted in a :class:`BotReport` (``--report 
 It survives a server restart (the page reconnects by itself; the bot waits up to
 ``outage_timeout_s``).
 
-:class:`ServerProcess` runs the app in a child process for fault tests and the soak
-(``bench/soak.py``): a :class:`~app.server.ServeConfig` the CLI cannot express (tiny prepared
-policies, forced thresholds), which can be SIGKILLed and restarted.
+The server's state comes as :class:`app.snapshot.AppSnapshot` (the same typed snapshot the
+pages read). The command line (``thrifty-study bot``) is :mod:`app.bot_cli`; the fault tests'
+and the soak's server child process is ``tests/harness.py``.
 """
 
 from __future__ import annotations
@@ -36,21 +36,20 @@ import json
 import logging
 import os
 import shutil
-import signal
-import subprocess
-import sys
 import time
 import urllib.error
 import urllib.parse
 import urllib.request
 from collections.abc import Callable
-from dataclasses import asdict, dataclass, field, fields
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from app.snapshot import ActivityView, AppSnapshot, ConditionSnapshot, RobotView
 from study.concentration import memory_pick
+from study.person import DEFAULT_PARAMS as PERSON
 from thrifty_core.errors import ThriftyError
 
 log = logging.getLogger(__name__)
@@ -125,13 +124,14 @@ class BotConfig:
     """The experimenter page (e.g. http://127.0.0.1:8081): the bot starts each next part there."""
     participant: str | None = None
     """Start (or resume) this participant from the experimenter page if no session runs."""
-    reaction_s: float = 0.8
-    """Seconds from a robot being served to the first key press."""
-    key_interval_s: float = 0.15
+    reaction_s: float = round(PERSON.chime_reaction_s + PERSON.first_key_s, 3)
+    """Seconds from a robot being served to the first key press (defaults here: the person
+    model's, study/person.py: chime reaction + first key; docs/DATA.md lists their sources)."""
+    key_interval_s: float = PERSON.key_interval_s
     """Seconds between one step finishing and the next key press."""
-    flip_interval_s: float = 0.6
+    flip_interval_s: float = PERSON.flip_interval_s
     """Seconds between Concentration card flips."""
-    memory: float = 0.8
+    memory: float = PERSON.memory
     """Probability of remembering a seen card's face."""
     tlx_value: int | None = None
     """Answer every TLX scale with this value (clipped to the scale); default: random."""
@@ -143,7 +143,7 @@ class BotConfig:
     """The experimenter ends the human-gated exploration after this long."""
     max_hold_steps: int = 25
     """Human-gated: hand a robot back after this many steps at the latest."""
-    takeover_patience: int = 3
+    takeover_patience: int = PERSON.takeover_patience
     """Human-gated: take a robot over after this many steps in a row of strong disagreement."""
     max_minutes: float = 90.0
     """Give up (exit 1) if the session has not finished by then."""
@@ -312,9 +312,10 @@ class BrowserBot:
         self.rng = np.random.default_rng(cfg.seed)
         self.cards = CardPlayer(cfg.memory, self.rng)
         self.report = BotReport()
-        self.state: dict[str, Any] | None = None
+        self.state: AppSnapshot | None = None
         self.done = False
-        self._pw = self._browser = None
+        self._pw: Any = None
+        self._browser: Any = None
         self._t0 = time.monotonic()
         self._link: dict[str, Any] | None = None
         self._access = urllib.parse.parse_qs(urllib.parse.urlsplit(cfg.url).query).get("token", [None])[0]
@@ -331,7 +332,7 @@ class BrowserBot:
         self._next_key_at = 0.0
         self._none_since: float | None = None
         self._hold_steps = 0
-        self._last_t: dict[int, int] = {}
+        self._last_t: dict[int, tuple[int, int]] = {}  # robot -> the (episode, t) judged last
         self._hg_cooldown = 0.0
         self._next_flip = 0.0
         self._tlx_version: int | None = None
@@ -381,7 +382,7 @@ class BrowserBot:
                 continue
             try:
                 obj.close() if obj is self._browser else obj.stop()
-            except Exception:  # noqa: BLE001
+            except Exception:  # noqa: BLE001 - closing a browser that already went away
                 pass
         self._browser = self._pw = None
 
@@ -400,10 +401,8 @@ class BrowserBot:
             self.report.seconds = time.monotonic() - self._t0
         return self.report
 
-    def run_until(
-        self, pred: Callable[[dict[str, Any]], bool], timeout: float, what: str = ""
-    ) -> dict[str, Any]:
-        """Step until ``pred(debug_state)`` holds; returns that state."""
+    def run_until(self, pred: Callable[[AppSnapshot], bool], timeout: float, what: str = "") -> AppSnapshot:
+        """Step until ``pred(snapshot)`` holds; returns that snapshot."""
         end = time.monotonic() + timeout
         while time.monotonic() < end:
             self.step()
@@ -423,9 +422,9 @@ class BrowserBot:
             self._sound_on, self._sound_tries = False, 0
         return self._link
 
-    def fetch_state(self, fresh: bool = False) -> dict[str, Any] | None:
-        """The server's debug state, or None while it cannot be reached (``fresh``: read the
-        page's bridge link first, also to know whether teleop is armed right now)."""
+    def fetch_state(self, fresh: bool = False) -> AppSnapshot | None:
+        """The server's snapshot (``GET /debug/state``), or None while it cannot be reached
+        (``fresh``: read the page's bridge link first, also to know whether teleop is armed)."""
         link = self.relink() if fresh or self._link is None else self._link
         if not link or not link.get("origin"):
             return None
@@ -433,14 +432,14 @@ class BrowserBot:
         url = f"{link['origin']}/debug/state?token={urllib.parse.quote(tok)}"
         try:
             with urllib.request.urlopen(url, timeout=5) as resp:
-                return json.loads(resp.read())
+                return AppSnapshot.from_json(json.loads(resp.read()))
         except urllib.error.HTTPError as exc:
             exc.close()
             if exc.code == 404:
                 raise BotError("the server's debug endpoint is off: start it with --debug-endpoint") from None
             self._link = None  # 403: the page token expired (reload / restart); read it again
             return None
-        except (urllib.error.URLError, OSError, ValueError):
+        except (urllib.error.URLError, OSError, ValueError, KeyError, TypeError):
             self._link = None
             return None
 
@@ -453,13 +452,13 @@ class BrowserBot:
                     " && document.body.dataset.thriftyKeys === '1'"
                 )
             )
-        except Exception:  # noqa: BLE001
+        except Exception:  # noqa: BLE001 - a page mid-navigation: not there yet
             return False
 
     def denied(self) -> bool:
         try:
             return self.page.get_by_text("Access denied", exact=True).count() > 0
-        except Exception:  # noqa: BLE001
+        except Exception:  # noqa: BLE001 - a page mid-navigation: not denied (yet)
             return False
 
     # ------------------------------------------------------------------ one iteration
@@ -482,13 +481,13 @@ class BrowserBot:
             not self._sound_on
             and self._sound_tries < 3
             and (self._link or {}).get("connected")
-            and not ((st.get("condition") or {}).get("serving") is not None)
+            and (st.condition is None or st.condition.serving is None)
         ):
             self._sound_tries += 1
             self._enable_sound()
         self._sample(st, t)
-        a = st.get("activity") or {"kind": "none", "version": -1, "title": "", "step_kind": None}
-        kind = a["kind"]
+        a = st.activity or ActivityView("none", "", version=-1)
+        kind = a.kind
         self._track_part(st, a, t)
         self._check_press(st, t)
         try:
@@ -505,7 +504,7 @@ class BrowserBot:
                 self._tlx(a, t)
         except BotError:
             raise
-        except Exception as exc:  # noqa: BLE001 - a page that changed under us: note it, go on
+        except Exception as exc:  # a page that changed under us: note it, go on
             msg = f"{type(exc).__name__}: {_brief(exc)}"
             self.report.errors.append(msg)
             log.debug("bot step error", exc_info=True)
@@ -542,32 +541,32 @@ class BrowserBot:
         if t - self._down_since > self.cfg.outage_timeout_s:
             raise BotError(f"the server was unreachable for {self.cfg.outage_timeout_s:g} s")
 
-    def _sample(self, st: dict[str, Any], t: float) -> None:
+    def _sample(self, st: AppSnapshot, t: float) -> None:
         if t - self._last_sample < self.cfg.sample_s:
             return
         self._last_sample = t
-        c = st.get("condition") or {}
+        c = st.condition
         self.report.samples.append(
             {
                 "t": round(t - self._t0, 2),
                 "t_mono": t,
-                "server_pid": st.get("pid"),
-                "rss_kb": st.get("rss_kb"),
-                "stats": st.get("stats"),
-                "activity": (st.get("activity") or {}).get("kind"),
-                "fleet_step": c.get("fleet_step"),
-                "queue": c.get("queue"),
-                "serving": c.get("serving"),
+                "server_pid": st.pid,
+                "rss_kb": st.rss_kb,
+                "stats": st.stats,
+                "activity": st.activity.kind if st.activity is not None else None,
+                "fleet_step": c.fleet_step if c is not None else None,
+                "queue": c.queue if c is not None else None,
+                "serving": c.serving if c is not None else None,
                 "bridge": {
                     k: v
-                    for k, v in (st.get("bridge") or {}).items()
+                    for k, v in (st.bridge or {}).items()
                     if k in ("key_events", "ui_events", "dropped_rate", "dropped_invalid", "refused")
                 },
             }
         )
 
-    def _track_part(self, st: dict[str, Any], a: dict[str, Any], t: float) -> None:
-        key = (st.get("pid"), a["version"], a["kind"])
+    def _track_part(self, st: AppSnapshot, a: ActivityView, t: float) -> None:
+        key = (st.pid, a.version, a.kind)
         if key == self._activity:
             return
         if self.report.parts and self.report.parts[-1].get("t_end") is None:
@@ -581,15 +580,15 @@ class BrowserBot:
         self._hold_steps = 0
         self.report.parts.append(
             {
-                "kind": a["kind"],
-                "step_kind": a.get("step_kind"),
-                "title": a.get("title"),
+                "kind": a.kind,
+                "step_kind": a.step_kind,
+                "title": a.title,
                 "t_start": round(t - self._t0, 3),
                 "t_end": None,
-                "server_pid": st.get("pid"),
+                "server_pid": st.pid,
             }
         )
-        self.say(f"[bot {t - self._t0:6.1f}s] {a['kind']}: {a.get('title')} ({a.get('step_kind')})")
+        self.say(f"[bot {t - self._t0:6.1f}s] {a.kind}: {a.title} ({a.step_kind})")
 
     # ------------------------------------------------------------------ the experimenter
     def _exp_click(self, name: str, t: float, every: float = 5.0) -> bool:
@@ -604,10 +603,10 @@ class BrowserBot:
         self.report.experimenter_clicks[name] = self.report.experimenter_clicks.get(name, 0) + 1
         return True
 
-    def _waiting(self, st: dict[str, Any], a: dict[str, Any], t: float) -> None:
+    def _waiting(self, st: AppSnapshot, a: ActivityView, t: float) -> None:
         if self.experimenter is None or t - self._part_started < self.cfg.next_delay_s:
             return
-        if st.get("participant_id") is None:
+        if st.participant_id is None:
             if self.cfg.participant and t - self._exp_last.get("start", -1e9) > 10:
                 self._exp_last["start"] = t
                 self._start_participant(self.cfg.participant)
@@ -630,11 +629,11 @@ class BrowserBot:
             self.report.experimenter_clicks["start participant"] = (
                 self.report.experimenter_clicks.get("start participant", 0) + 1
             )
-        except Exception as exc:  # noqa: BLE001
+        except Exception as exc:  # noqa: BLE001 - recorded in the bot's report
             self.report.errors.append(f"experimenter start {pid}: {_brief(exc)}")
 
-    def _practice_timeout(self, a: dict[str, Any], t: float) -> None:
-        sk = a.get("step_kind")
+    def _practice_timeout(self, a: ActivityView, t: float) -> None:
+        sk = a.step_kind
         if sk in ("practice_operator_demo", "practice_robot_gated"):
             limit = self.cfg.practice_timeout_s
         elif sk == "practice_human_gated":
@@ -645,9 +644,8 @@ class BrowserBot:
             self._exp_click("Complete current part", t)
 
     # ------------------------------------------------------------------ robots
-    def _supervisor(self, st: dict[str, Any]) -> Any:
-        task = st.get("task") or {}
-        key = (task.get("name"), task.get("action_scale"))
+    def _supervisor(self, st: AppSnapshot) -> Any:
+        key = (st.task.name, st.task.action_scale)
         if self._sup is None or self._sup_task != key:
             from thrifty_core.supervisors import make_supervisor
 
@@ -655,45 +653,40 @@ class BrowserBot:
             self._sup_task = key
         return self._sup
 
-    def _check_press(self, st: dict[str, Any], t: float) -> None:
+    def _check_press(self, st: AppSnapshot, t: float) -> None:
         """Has the robot taken the step of the last key press?"""
         if self._await is None:
             return
         robot, before, t_press, press = self._await
-        c = st.get("condition")
+        c = st.condition
         if c is None:
             self._await = None
             return
-        r = c["robots"][robot] if robot < len(c["robots"]) else None
-        if r is not None and r["human_actions"] > before and not r["busy"]:
+        r = c.robots[robot] if robot < len(c.robots) else None
+        if r is not None and r.human_actions > before and not r.busy:
             press.acknowledged = True
             self._await = None
             self._next_key_at = t + self.cfg.key_interval_s
-        elif r is None or r["mode"] != "human" or t - t_press > 5.0:
+        elif r is None or r.mode != "human" or t - t_press > 5.0:
             self._await = None  # served elsewhere, or the press was refused: look again
 
-    def _press(self, robot: int, key: str, r: dict[str, Any], t: float) -> None:
+    def _press(self, robot: int, key: str, r: RobotView, t: float) -> None:
         press = KeyPress(time.monotonic(), robot, key, len(self.report.parts) - 1)
         self.page.keyboard.press(PLAYWRIGHT_KEYS.get(key, key))
         self.report.presses.append(press)
-        self._await = (robot, r["human_actions"], t, press)
+        self._await = (robot, r.human_actions, t, press)
         if not self._first_key_done:
             self._first_key_done = True
             self.report.reaction_s.append(round(t - self._req_seen, 3))
 
-    def _drive(self, st: dict[str, Any], robot: int, t: float) -> None:
+    def _drive(self, st: AppSnapshot, c: ConditionSnapshot, robot: int, t: float) -> None:
         """One teleop key for the robot under our control, when it is ready for one."""
-        c = st["condition"]
-        r = c["robots"][robot]
-        if self._await is not None or r["busy"] or r["pending"] or t < self._next_key_at:
+        r = c.robots[robot]
+        if self._await is not None or r.busy or r.pending or t < self._next_key_at:
             return
-        if (
-            t - self._req_seen < self.cfg.reaction_s
-            or r["obs"] is None
-            or not (self._link or {}).get("armed")
-        ):
+        if t - self._req_seen < self.cfg.reaction_s or r.obs is None or not (self._link or {}).get("armed"):
             return
-        key = self._supervisor(st).act_key(np.asarray(r["obs"], dtype=float))
+        key = self._supervisor(st).act_key(np.asarray(r.obs, dtype=float))
         if key is None:  # nothing to do at this state: a person would nudge it after a while
             self._none_since = self._none_since or t
             if t - self._none_since < 2.0:
@@ -702,16 +695,16 @@ class BrowserBot:
         self._none_since = None
         self._press(robot, key, r, t)
 
-    def _condition(self, st: dict[str, Any], a: dict[str, Any], t: float) -> None:
-        c = st.get("condition")
+    def _condition(self, st: AppSnapshot, a: ActivityView, t: float) -> None:
+        c = st.condition
         self._practice_timeout(a, t)
-        if c is None or c.get("finished"):
+        if c is None or c.finished:
             return
-        busy = self._human_gated(st, t) if c["human_gated"] else self._robot_gated(st, t)
-        if not busy and a.get("has_game"):
+        busy = self._human_gated(st, c, t) if c.human_gated else self._robot_gated(st, c, t)
+        if not busy and a.has_game:
             self._play_cards(t)
 
-    def _new_request(self, key: tuple, t: float, react: bool = True) -> None:
+    def _new_request(self, key: tuple[int, float | None], t: float, react: bool = True) -> None:
         if key != self._req:
             self._req = key
             self._req_seen = t if react else t - self.cfg.reaction_s  # a take-over: no reaction delay
@@ -720,71 +713,64 @@ class BrowserBot:
             self._hold_steps = 0
             self.report.requests_seen += 1
 
-    def _robot_gated(self, st: dict[str, Any], t: float) -> bool:
-        c = st["condition"]
-        serving = c["serving"]
+    def _robot_gated(self, st: AppSnapshot, c: ConditionSnapshot, t: float) -> bool:
+        serving = c.serving
         if serving is None:
             self._req = None
             return False
-        r = c["robots"][serving]
-        self._new_request((serving, r.get("served_at")), t)
-        if r["mode"] == "human":
-            self._drive(st, serving, t)
+        r = c.robots[serving]
+        self._new_request((serving, r.served_at), t)
+        if r.mode == "human":
+            self._drive(st, c, serving, t)
         return True
 
     def _gate(self, robot: int) -> Any:
         g = self._gates.get(robot)
         if g is None:
-            from thrifty_core.learning.gating import SimulatedHuman, SimulatedHumanConfig
+            from thrifty_core.simulated_human import SimulatedHuman, SimulatedHumanConfig
 
             g = self._gates[robot] = SimulatedHuman(
                 SimulatedHumanConfig(takeover_patience=self.cfg.takeover_patience)
             )
         return g
 
-    def _human_gated(self, st: dict[str, Any], t: float) -> bool:
-        c = st["condition"]
+    def _human_gated(self, st: AppSnapshot, c: ConditionSnapshot, t: float) -> bool:
         sup = self._supervisor(st)
-        serving = c["serving"]
+        serving = c.serving
         if serving is None:
             self._req = None
             if t < self._hg_cooldown:
                 return False
-            for r in c["robots"]:
-                if (
-                    r["mode"] != "autonomous"
-                    or r["busy"]
-                    or r["obs"] is None
-                    or r.get("policy_action") is None
-                ):
+            for r in c.robots:
+                if r.mode != "autonomous" or r.busy or r.obs is None or r.policy_action is None:
                     continue
-                if self._last_t.get(r["robot"]) == (r["episode"], r["t"]):
+                if self._last_t.get(r.robot) == (r.episode, r.t):
                     continue  # judged this state already
-                self._last_t[r["robot"]] = (r["episode"], r["t"])
-                expert = sup.act(np.asarray(r["obs"], dtype=float))
-                if self._gate(r["robot"]).wants_control(expert, np.asarray(r["policy_action"]), False):
-                    self.page.keyboard.press(str(r["robot"] + 1))
+                self._last_t[r.robot] = (r.episode, r.t)
+                expert = sup.act(np.asarray(r.obs, dtype=float))
+                if self._gate(r.robot).wants_control(expert, np.asarray(r.policy_action), False):
+                    self.page.keyboard.press(str(r.robot + 1))
                     self.report.takeovers += 1
                     self._hg_cooldown = t + 2.0  # the take-over shows up in the state
                     return True
             return False
-        r = c["robots"][serving]
-        self._new_request((serving, r.get("served_at")), t, react=False)
-        if r["mode"] != "human":
+        rs = c.robots[serving]
+        self._new_request((serving, rs.served_at), t, react=False)
+        if rs.mode != "human":
             return True
         if (
             self._await is None
-            and not r["busy"]
-            and not r["pending"]
-            and r["obs"] is not None
+            and not rs.busy
+            and not rs.pending
+            and rs.obs is not None
             and self._first_key_done
-            and self._last_t.get(serving) != (r["episode"], r["t"])
+            and self._last_t.get(serving) != (rs.episode, rs.t)
         ):
             # a step of ours finished: does the watching supervisor want to hand back?
-            self._last_t[serving] = (r["episode"], r["t"])
+            self._last_t[serving] = (rs.episode, rs.t)
             self._hold_steps += 1
-            expert = sup.act(np.asarray(r["obs"], dtype=float))
-            pa = r.get("policy_action")
+            expert = sup.act(np.asarray(rs.obs, dtype=float))
+            pa = rs.policy_action
             wants = True if pa is None else self._gate(serving).wants_control(expert, np.asarray(pa), True)
             if not wants or self._hold_steps >= self.cfg.max_hold_steps:
                 click(self.page, self.page.get_by_role("button", name=f"Hand back Robot {serving + 1}"))
@@ -792,7 +778,7 @@ class BrowserBot:
                 self._hg_cooldown = t + 1.0
                 self._gate(serving).reset()
                 return True
-        self._drive(st, serving, t)
+        self._drive(st, c, serving, t)
         return True
 
     # ------------------------------------------------------------------ Concentration
@@ -823,10 +809,10 @@ class BrowserBot:
             time.sleep(0.05)
 
     # ------------------------------------------------------------------ TLX
-    def _tlx(self, a: dict[str, Any], t: float) -> None:
+    def _tlx(self, a: ActivityView, t: float) -> None:
         """Mark every scale (a click on one of its radio marks) and every pairwise comparison
         on the page, then click "Submit answers" (the page refuses a form with a gap)."""
-        if self._tlx_version == a["version"] or t - self._part_started < 0.5:
+        if self._tlx_version == a.version or t - self._part_started < 0.5:
             return
         form = self.page.locator("[data-testid=tlx-form]")
         if form.count() == 0:
@@ -856,211 +842,18 @@ class BrowserBot:
             click(self.page, f"[data-testid=tlx-form] input[name='tlx-pair-{i}'][value='{side}']")
             choices.append(side)
         click(self.page, "[data-testid=tlx-submit]")
-        self._tlx_version = a["version"]
+        self._tlx_version = a.version
         self.report.tlx_submitted += 1
         self.report.tlx_answers.append({"t": round(t - self._t0, 2), "values": answers, "choices": choices})
 
 
-# --------------------------------------------------------------------------- the CLI
-@dataclass
-class Bot(BotConfig):
-    """A simulated participant in the real browser: practice, every condition, the TLX (a dry run).
-
-    Start the server with --debug-endpoint (the bot reads the robots' state there). Give
-    --experimenter-url and the bot also plays the experimenter (starts each next part)."""
-
-    report: Path | None = None
-    """Write what the bot saw and did here (JSON)."""
-
-    def config(self) -> BotConfig:
-        return BotConfig(**{f.name: getattr(self, f.name) for f in fields(BotConfig)})
-
-    def run(self) -> int:
-        cfg = self.config()
-        cfg.validate()
-        if self.report is not None:  # checked before the browser starts; missing folders are made
-            from thrifty_core.outpaths import check_output_file
-
-            check_output_file(self.report, flag="--report", overwrite=True)
-        bot = BrowserBot(cfg)
-        try:
-            bot.open()
-            rep = bot.run()
-        except BotError:
-            if self.report is not None:
-                bot.report.write(self.report)
-            raise
-        finally:
-            bot.close()
-        if self.report is not None:
-            rep.write(self.report)
-        print(
-            f"bot: {'finished' if rep.finished else 'stopped'} after {rep.seconds:.0f} s: "
-            f"{len(rep.parts)} parts, {len(rep.presses)} key presses ({rep.presses_acknowledged} stepped), "
-            f"{rep.requests_seen} requests, {rep.takeovers} take-overs, {rep.flips} card flips, "
-            f"{rep.tlx_submitted} TLX form(s), {len(rep.outages)} outage(s), {len(rep.errors)} page error(s)"
-        )
-        return 0 if rep.finished else 1
-
-
-# --------------------------------------------------------------------------- a server child
-def proc_tree_rss_kb(pid: int) -> dict[int, int]:
-    """RSS (kB) of ``pid`` and all its descendants, read from /proc."""
-    children: dict[int, list[int]] = {}
-    for d in Path("/proc").iterdir():
-        if not d.name.isdigit():
-            continue
-        try:
-            stat = (d / "stat").read_text()
-            ppid = int(stat[stat.rindex(")") + 2 :].split()[1])
-        except (OSError, ValueError, IndexError):
-            continue
-        children.setdefault(ppid, []).append(int(d.name))
-    out: dict[int, int] = {}
-    todo = [pid]
-    while todo:
-        p = todo.pop()
-        try:
-            for line in Path(f"/proc/{p}/status").read_text().splitlines():
-                if line.startswith("VmRSS:"):
-                    out[p] = int(line.split()[1])
-                    break
-        except OSError:
-            continue
-        todo.extend(children.get(p, []))
-    return out
-
-
-def _serve_config_to_json(cfg: Any) -> str:
-    d = asdict(cfg)
-    for k in ("study", "cache"):
-        if d[k] is not None:
-            d[k] = str(d[k])
-    d["prepare"]["algorithms"] = list(d["prepare"]["algorithms"])
-    return json.dumps(d)
-
-
-def _serve_config_from_json(text: str) -> Any:
-    from app.prepare import PrepareConfig
-    from app.server import ServeConfig
-
-    d = json.loads(text)
-    for k in ("study", "cache"):
-        if d[k] is not None:
-            d[k] = Path(d[k])
-    d["prepare"] = PrepareConfig(**{**d["prepare"], "algorithms": tuple(d["prepare"]["algorithms"])})
-    return ServeConfig(**d)
-
-
-def serve_child_main(config_json: str) -> int:
-    """Entry point of :class:`ServerProcess`'s child: ``ThriftyApp(cfg).run()``."""
-    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
-    for noisy in ("websockets", "viser", "httpx", "thrifty.bridge.ws"):
-        logging.getLogger(noisy).setLevel(logging.WARNING)
-    from app.server import ThriftyApp
-
-    def on_term(_sig: int, _frame: Any) -> None:
-        raise KeyboardInterrupt
-
-    import faulthandler
-
-    signal.signal(signal.SIGTERM, on_term)
-    faulthandler.register(signal.SIGUSR1, all_threads=True)  # ServerProcess.stop: where did it hang?
-    return ThriftyApp(_serve_config_from_json(config_json)).run()
-
-
-class ServerProcess:
-    """``ThriftyApp`` in a child process (its own session: :meth:`kill` takes the whole group
-    down only when asked). Output goes to ``log_path``."""
-
-    def __init__(self, cfg: Any, log_path: Path, *, nice: int = 0) -> None:
-        self.cfg = cfg
-        self.log_path = Path(log_path)
-        self.nice = nice
-        self.proc: subprocess.Popen | None = None
-
-    @property
-    def pid(self) -> int:
-        assert self.proc is not None
-        return self.proc.pid
-
-    def start(self) -> ServerProcess:
-        root = Path(__file__).resolve().parents[1]
-        env = dict(os.environ, PYTHONPATH=str(root) + os.pathsep + os.environ.get("PYTHONPATH", ""))
-        cmd = [
-            sys.executable,
-            "-c",
-            "import sys; from app.bot import serve_child_main; sys.exit(serve_child_main(sys.argv[1]))",
-            _serve_config_to_json(self.cfg),
-        ]
-        if self.nice:
-            cmd = ["nice", "-n", str(int(self.nice))] + cmd
-        self._log = open(self.log_path, "ab")
-        self.proc = subprocess.Popen(
-            cmd, cwd=root, env=env, stdout=self._log, stderr=subprocess.STDOUT, start_new_session=True
-        )
-        return self
-
-    def wait_ready(self, timeout: float = 600.0) -> None:
-        """Until the bridge answers (it starts once the policies and simulators are up)."""
-        url = f"http://127.0.0.1:{self.cfg.bridge_port}/bridge.js"
-        end = time.monotonic() + timeout
-        while time.monotonic() < end:
-            if self.proc.poll() is not None:
-                raise BotError(f"the server exited with {self.proc.returncode}; see {self.log_path}")
-            try:
-                with urllib.request.urlopen(url, timeout=2) as resp:
-                    if resp.status == 200:
-                        time.sleep(1.0)  # the controller comes right after the bridge
-                        return
-            except (urllib.error.URLError, OSError):
-                pass
-            time.sleep(0.5)
-        raise BotError(f"the server did not get ready within {timeout:g} s; see {self.log_path}")
-
-    def kill(self, sig: int = signal.SIGKILL) -> None:
-        """Send ``sig`` to the server process only (its workers must notice by themselves)."""
-        if self.proc is not None and self.proc.poll() is None:
-            os.kill(self.proc.pid, sig)
-            self.proc.wait(30)
-
-    def stop(self, timeout: float = 30.0) -> int | None:
-        """Ctrl-C the server, then make sure its whole process group is gone."""
-        if self.proc is None:
-            return None
-        if self.proc.poll() is None:
-            self.proc.send_signal(signal.SIGINT)
-            try:
-                self.proc.wait(timeout)
-            except subprocess.TimeoutExpired:
-                log.warning(
-                    "the server did not stop within %.0f s; its threads are in %s", timeout, self.log_path
-                )
-                try:
-                    os.kill(self.proc.pid, signal.SIGUSR1)  # faulthandler: every thread's stack
-                    time.sleep(2.0)
-                except ProcessLookupError:
-                    pass
-        try:
-            os.killpg(self.proc.pid, signal.SIGKILL)
-        except (ProcessLookupError, PermissionError):
-            pass
-        if self.proc.poll() is None:
-            self.proc.wait(10)
-        self._log.close()
-        return self.proc.returncode
-
-
 __all__ = [
-    "Bot",
+    "CHROMIUM_ARGS",
     "BotConfig",
     "BotError",
-    "click",
     "BotReport",
     "BrowserBot",
     "CardPlayer",
     "KeyPress",
-    "ServerProcess",
-    "proc_tree_rss_kb",
-    "serve_child_main",
+    "click",
 ]

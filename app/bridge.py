@@ -626,7 +626,7 @@ class KeyBridge:
         asyncio.set_event_loop(self._loop)
         try:
             self._loop.run_until_complete(self._serve(port))
-        except BaseException as exc:  # noqa: BLE001 - reported to the constructor
+        except BaseException as exc:  # reported to the constructor
             if not self._ready.is_set():
                 self._start_error = exc
                 self._ready.set()
@@ -703,7 +703,7 @@ class KeyBridge:
                 if cb is not None:
                     try:
                         cb(client_id)
-                    except Exception:  # noqa: BLE001
+                    except Exception:
                         with self._lock:
                             self.stats.callback_errors += 1
                         log.exception("on_denied callback raised")
@@ -767,7 +767,7 @@ class KeyBridge:
         try:
             state = await asyncio.get_running_loop().run_in_executor(None, fn)
             body = json.dumps(state, allow_nan=False, default=_json_default).encode()
-        except Exception as exc:  # noqa: BLE001 - report it, keep serving
+        except Exception as exc:  # report it, keep serving
             log.exception("debug_state failed")
             return connection.respond(500, f"debug state failed: {type(exc).__name__}: {exc}\n")
         with self._lock:
@@ -847,9 +847,9 @@ class KeyBridge:
             with self._lock:
                 if self._sockets.get(client_id) is ws:
                     del self._sockets[client_id]
-                    page = self._pages.get(client_id)
-                    if page is not None:
-                        page.connected = False
+                    gone = self._pages.get(client_id)
+                    if gone is not None:
+                        gone.connected = False
                     still = False
                 else:
                     still = client_id in self._sockets
@@ -914,7 +914,7 @@ class KeyBridge:
             if cb is not None:
                 try:
                     cb(client_id, name, value)
-                except Exception:  # noqa: BLE001 - a callback bug must not kill the bridge
+                except Exception:  # a callback bug must not kill the bridge
                     with self._lock:
                         self.stats.callback_errors += 1
                     log.exception("on_ui callback raised")
@@ -969,7 +969,7 @@ class KeyBridge:
             return
         try:
             cb(client_id, event)
-        except Exception:  # noqa: BLE001 - a callback bug must not kill the bridge
+        except Exception:  # a callback bug must not kill the bridge
             with self._lock:
                 self.stats.callback_errors += 1
                 first = self.stats.callback_errors == 1
@@ -982,7 +982,7 @@ class KeyBridge:
             return
         try:
             cb(client_id, connected)
-        except Exception:  # noqa: BLE001
+        except Exception:
             with self._lock:
                 self.stats.callback_errors += 1
             log.exception("on_page callback raised")

@@ -25,12 +25,13 @@ import tomllib
 import traceback
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Annotated, Literal
+from typing import TYPE_CHECKING, Annotated, Any, Literal
 
 import tyro
 
-from app.bot import Bot  # light (numpy); Playwright is imported when the bot runs
+from app.bot_cli import Bot  # light (numpy); Playwright is imported when the bot runs
 from thrifty_core.errors import ThriftyError
+from thrifty_core.learning.gating import ALGORITHM_NAMES
 
 PROG = "thrifty-study"
 TaskName = Literal["peg", "stack"]
@@ -42,7 +43,7 @@ ALIASES = {
 """Older flag names, still accepted (kept out of --help): the subcommand -> old -> new."""
 
 
-def _progress_bar(total: int, desc: str, unit: str = "it"):
+def _progress_bar(total: int, desc: str, unit: str = "it") -> Any:  # a tqdm bar
     from tqdm import tqdm
 
     return tqdm(total=total, desc=desc, unit=unit, dynamic_ncols=True, file=sys.stderr)
@@ -53,7 +54,7 @@ class Demos:
     """Collect successful demonstrations with the scripted supervisor into an HDF5 file."""
 
     out: Path
-    """Output HDF5 file, .hdf5 or .h5 (robomimic-style layout, see docs/DATA.md); missing folders are created."""
+    """Output HDF5 file, .hdf5 or .h5 (robomimic's layout, see docs/DATA.md); missing folders are created."""
     task: TaskName = "peg"
     """The task: peg insertion (Nut Assembly, one round nut) or block stacking."""
     episodes: int = 30
@@ -208,6 +209,24 @@ class StudyAbort:
 
 
 @dataclass
+class StudyWithdraw:
+    """Withdraw a participant: their remaining steps are aborted (flag withdrawn), the report leaves them out, the export marks them."""
+
+    study: Path
+    """The study's SQLite file."""
+    participant: str
+    """The participant who withdrew."""
+    reason: str
+    """Why (stored; must not be empty)."""
+
+    def run(self) -> int:
+        from study.withdrawal import withdraw
+
+        print(withdraw(self.study, self.participant, self.reason))
+        return 0
+
+
+@dataclass
 class StudyCmd:
     """Experimenter commands for a study database."""
 
@@ -215,7 +234,8 @@ class StudyCmd:
         Annotated[StudyCreate, tyro.conf.subcommand("create")]
         | Annotated[StudyAdd, tyro.conf.subcommand("add")]
         | Annotated[StudyProgress, tyro.conf.subcommand("progress")]
-        | Annotated[StudyAbort, tyro.conf.subcommand("abort")],
+        | Annotated[StudyAbort, tyro.conf.subcommand("abort")]
+        | Annotated[StudyWithdraw, tyro.conf.subcommand("withdraw")],
         tyro.conf.OmitSubcommandPrefixes,
         tyro.conf.OmitArgPrefixes,
     ]
@@ -226,7 +246,7 @@ class StudyCmd:
 
 @dataclass
 class Export:
-    """Export a study to CSV files and robomimic-style HDF5 (columns in docs/DATA.md)."""
+    """Export a study to CSV files, a codebook and robomimic-layout HDF5 (columns in docs/DATA.md)."""
 
     study: Path
     """The study's SQLite file."""
@@ -234,12 +254,37 @@ class Export:
     """A new or empty folder (missing parents are created); never the study's own folder."""
     overwrite: bool = False
     """Replace an earlier export in --out: only a folder thrifty-study wrote (its .thrifty-study-output.json lists every file) holding nothing else, and never one that holds the study file."""
+    participant: tuple[str, ...] = ()
+    """Export only these participants (one or more IDs; default: everyone)."""
 
     def run(self) -> int:
         from study.api import export
 
-        print(f"exported to {export(self.study, self.out, self.overwrite)}")
+        print(f"exported to {export(self.study, self.out, self.overwrite, self.participant)}")
         return 0
+
+
+@dataclass
+class Replay:
+    """Replay a logged condition in the browser (robots, timeline, help requests and interventions)."""
+
+    study: Path
+    """The study's SQLite file."""
+    participant: str | None = None
+    """Open this participant first (default: the first with a logged condition)."""
+    condition: str | None = None
+    """Open this condition first (its latest attempt; the page lists every attempt)."""
+    host: str = "127.0.0.1"
+    """Address to serve the page on."""
+    port: int = 8090
+    """Port of the replay page."""
+
+    def run(self) -> int:
+        from app.replay import serve_replay
+
+        return serve_replay(
+            self.study, participant=self.participant, condition=self.condition, host=self.host, port=self.port
+        )
 
 
 @dataclass
@@ -336,24 +381,54 @@ class Simulate:
     """Simulated participants to run, one after another."""
     steps: int | None = None
     """Fleet steps per condition instead of the config's (350): a quick dry run."""
-    speed: float = 0.0
-    """Simulation speed (0 = as fast as possible, 1 = real time with person-like timings)."""
+    speed: float | None = None
+    """Speed against the study's pace (real clock default 0 = unpaced, the person acts at once;
+    S > 0: S times the pace, person delays divided by S; virtual clock default 1)."""
+    clock: str = "real"
+    """real (the machine's clock) or virtual (fleet steps take the study's pace, the person's
+    delays are sampled, nothing sleeps; every time in the study file is virtual)."""
     cache: Path | None = None
     """Where prepared demos and base policies are cached (default ./cache or $THRIFTY_CACHE)."""
+    chime_reaction_s: float | None = None
+    """Person model: median chime -> hand on the keyboard, seconds (default 0.64)."""
+    first_key_s: float | None = None
+    """Person model: median teleop view -> first key, seconds (default 1.35)."""
+    key_interval_s: float | None = None
+    """Person model: median step finished -> next key, seconds (default 0.28)."""
+    flip_interval_s: float | None = None
+    """Person model: median card flip -> next flip, seconds (default 1.3)."""
+    memory: float | None = None
+    """Person model: probability a seen card face is remembered, 0..1 (default 0.8)."""
+    spread: float | None = None
+    """Person model: between-participant lognormal spread of the timings, 0..2 (default 0.3)."""
+
+    def person_model(self):
+        from dataclasses import replace
+
+        from study.person import DEFAULT_PARAMS, PersonModel
+
+        names = ("chime_reaction_s", "first_key_s", "key_interval_s", "flip_interval_s", "memory")
+        given = {n: getattr(self, n) for n in names if getattr(self, n) is not None}
+        median = replace(DEFAULT_PARAMS, **given)
+        return PersonModel(median=median, **({} if self.spread is None else {"spread": self.spread}))
 
     def run(self) -> int:
-        from app.simulate import simulate_study
+        from app.simulate import check_clock, simulate_study
 
+        check_clock(self.clock)
         res = simulate_study(
             self.study,
             self.participants,
             steps=self.steps,
             speed=self.speed,
+            clock=self.clock,
             cache=self.cache,
+            person_model=self.person_model(),
             log=lambda m: print(m, flush=True),
         )
+        extra = f" ({res.virtual_seconds:.0f} s virtual)" if res.virtual_seconds is not None else ""
         print(
-            f"simulated {len(res.participants)} participant(s) in {res.seconds:.0f} s: "
+            f"simulated {len(res.participants)} participant(s) in {res.seconds:.0f} s{extra}: "
             f"{', '.join(res.participants)}; data in {self.study}"
         )
         if res.person_errors:
@@ -364,9 +439,11 @@ class Simulate:
         return 0
 
 
-AlgoName = Literal[
-    "thrifty", "thrifty-no-novelty", "thrifty-no-risk", "safedagger", "lazydagger", "hgdagger", "bc"
-]
+# the CLI's algorithm choices are the registry's names (thrifty_core.learning.gating.ALGORITHMS)
+if TYPE_CHECKING:
+    AlgoName = str
+else:
+    AlgoName = Literal[ALGORITHM_NAMES]
 
 
 @dataclass
@@ -408,6 +485,8 @@ class Experiment:
 
     rollout_workers: int = 1
     """Run the evaluation and Q rollouts in this many simulator processes with one batched policy call per step (1: in this process, one after another)."""
+    exec_episodes: int = 20
+    """Execution-time episodes after training: the gate and the supervisor answering, learning off (Table 4's execution columns; 0: skip; BC: none)."""
 
     def run(self) -> int:
         from thrifty_core.experiment import Experiment as Run
@@ -430,8 +509,9 @@ class Experiment:
             horizon=self.horizon,
             physics=self.physics,
             rollout_workers=self.rollout_workers,
+            exec_episodes=self.exec_episodes,
         )
-        bars: dict[str, object] = {}
+        bars: dict[str, Any] = {}
 
         def progress(stage: str, done: int, total: int) -> None:
             bar = bars.get(stage)
@@ -537,6 +617,7 @@ Command = (
     | Annotated[StudyCmd, tyro.conf.subcommand("study")]
     | Annotated[Export, tyro.conf.subcommand("export")]
     | Annotated[Report, tyro.conf.subcommand("report")]
+    | Annotated[Replay, tyro.conf.subcommand("replay")]
     | Annotated[Simulate, tyro.conf.subcommand("simulate")]
     | Annotated[Bot, tyro.conf.subcommand("bot")]
 )
@@ -561,7 +642,8 @@ def tyro_one_line(text: str) -> str:
     """tyro's error box (title, message, the argument's help, a --help hint) as one line.
     tyro draws it with Unicode box characters, or in plain ASCII when stdout is not UTF-8."""
     text = _ANSI.sub("", text)
-    title, sections = "", [[]]
+    title = ""
+    sections: list[list[str]] = [[]]
     boxed = "\u256d" in text
     for raw in text.splitlines():
         s = raw.rstrip()

@@ -16,36 +16,57 @@ from __future__ import annotations
 
 import logging
 import time
+from collections.abc import Callable
 from pathlib import Path
-from typing import Any
+from typing import Any, Protocol
 
 from app.session import SessionController
+from app.snapshot import AppSnapshot, ConditionSnapshot, PracticeProgress
 from app.ui import counters_md
+from study.protocol import Study
 from thrifty_core.counters import SLOW_REALTIME_FACTOR
 from thrifty_core.errors import ThriftyError
 
 log = logging.getLogger(__name__)
 
 
+class SessionHost(Protocol):
+    """What the experimenter page needs of the app (app.server.ThriftyApp)."""
+
+    def session(self) -> SessionController | None:
+        """The participant session running now, if any."""
+        ...
+
+    def start_participant(self, pid: str) -> None:
+        """Start or resume ``pid``'s session on the participant page."""
+        ...
+
+
 class ExperimenterPage:
-    def __init__(self, app: Any, host: str, port: int) -> None:
+    """The page; :meth:`refresh` (the UI loop) shows an :class:`~app.snapshot.AppSnapshot`."""
+
+    def __init__(
+        self, host: SessionHost, study_path: Path, study: Study, addr: str, port: int, participant_port: int
+    ) -> None:
         import viser
 
-        self.app = app
+        self.host = host
+        self.study_path = Path(study_path)
+        self.study = study
         self.server = viser.ViserServer(
-            host=host, port=port, label="thrifty-study experimenter", verbose=False
+            host=addr, port=port, label="thrifty-study experimenter", verbose=False
         )
         self.server.gui.configure_theme(
             control_width="large", show_share_button=False, show_logo=False, dark_mode=True
         )
         g = self.server.gui
-        g.add_markdown(f"## Experimenter · {app.study.name}\n\nParticipant page: port {app.cfg.port}")
+        g.add_markdown(f"## Experimenter · {study.name}\n\nParticipant page: port {participant_port}")
         self.progress_md = g.add_markdown("")
         with g.add_folder("Participants"):
-            self.pid_input = g.add_text("New participant ID", "", hint="empty: a random ID")
+            self.pid_input: Any = g.add_text("New participant ID", "", hint="empty: a random ID")
             add = g.add_button("Add participant", icon=None)
             add.on_click(lambda _e: self._guard(self._add))
-            self.select = g.add_dropdown("Participant", self._pids() or ["(none)"])
+            self.select: Any = g.add_dropdown("Participant", self._pids() or ["(none)"])
             start = g.add_button("Start / resume on the participant page", color="blue")
             start.on_click(lambda _e: self._guard(self._start))
         with g.add_folder("Current session"):
@@ -54,28 +75,28 @@ class ExperimenterPage:
             self.next_btn.on_click(lambda _e: self._guard(lambda: self._session().next()))
             self.complete_btn = g.add_button("Complete current part", disabled=True)
             self.complete_btn.on_click(lambda e: self._guard(lambda: self._on_complete(e)))
-            self.reason = g.add_text("Abort reason", "", hint="required to abort; stored with the data")
+            self.reason: Any = g.add_text("Abort reason", "", hint="required to abort; stored with the data")
             self.abort_btn = g.add_button("Abort current part", color="red", disabled=True)
             self.abort_btn.on_click(lambda e: self._guard(lambda: self._on_abort(e)))
         with g.add_folder("Data"):
             exp = g.add_button("Export study (CSV + HDF5)")
             exp.on_click(lambda _e: self._guard(self._export))
         self.message = g.add_markdown("")
-        self._last = None
+        self._last: str | None = None
         self._last_progress_at = 0.0
         self._last_buttons_at = 0.0
         self._modal: Any = None
 
     def _pids(self) -> list[str]:
-        return [p.participant_id for p in self.app.study.participants()]
+        return [p.participant_id for p in self.study.participants()]
 
-    def _guard(self, fn) -> None:
+    def _guard(self, fn: Callable[[], Any]) -> None:
         try:
             fn()
             self.message.content = ""
         except ThriftyError as exc:
             self.message.content = f"⚠️ {exc}"
-        except Exception as exc:  # noqa: BLE001 - show it, keep the page
+        except Exception as exc:  # show it, keep the page
             log.exception("experimenter action failed")
             self.message.content = f"⚠️ {type(exc).__name__}: {exc}"
 
@@ -132,7 +153,7 @@ class ExperimenterPage:
         c.abort(reason)
         self.reason.value = ""
 
-    def _confirm(self, event: Any, title: str, text: str, label: str, action) -> None:
+    def _confirm(self, event: Any, title: str, text: str, label: str, action: Callable[[], Any]) -> None:
         """A modal on the clicking page: ``text``, then Confirm (runs ``action``) or Cancel."""
         client = getattr(event, "client", None)
         if client is None:  # pragma: no cover - viser always says who clicked
@@ -156,13 +177,13 @@ class ExperimenterPage:
         cancel.on_click(lambda _e: None if modal.closed else modal.close())
 
     def _session(self) -> SessionController:
-        c = self.app.controller
-        if not isinstance(c, SessionController):
+        c = self.host.session()
+        if c is None:
             raise ThriftyError("no participant session is running: start one first")
         return c
 
     def _add(self) -> None:
-        pid = self.app.study.add_participant(self.pid_input.value.strip() or None)
+        pid = self.study.add_participant(self.pid_input.value.strip() or None)
         self.pid_input.value = ""
         self.select.options = self._pids()
         self.select.value = pid
@@ -172,20 +193,20 @@ class ExperimenterPage:
         pid = self.select.value
         if pid not in self._pids():
             raise ThriftyError("add or select a participant first")
-        self.app.start_participant(pid)
+        self.host.start_participant(pid)
 
     def _export(self) -> None:
         from study.export import export_study
 
-        base = Path(self.app.cfg.study)
+        base = self.study_path
         out = base.with_name(f"{base.stem}-export-{time.strftime('%Y%m%d-%H%M%S')}")
         path = export_study(base, out)
         self.message.content = f"exported to `{path}`"
 
-    def _buttons(self, c: Any) -> None:
+    def _buttons(self, c: SessionController | None) -> None:
         """Enable only what can act now (checked a few times a second)."""
         nxt = done = abort = False
-        if isinstance(c, SessionController):
+        if c is not None:
             kind = c.activity.kind
             active = c.study.current_step(c.pid) is not None
             nxt = kind == "waiting" and not active and c.study.upcoming_step(c.pid) is not None
@@ -195,27 +216,26 @@ class ExperimenterPage:
             if btn.disabled == on:
                 btn.disabled = not on
 
-    def refresh(self, activity: Any, snap: Any) -> None:
+    def refresh(self, snap: AppSnapshot) -> None:
         now = time.monotonic()
-        c = self.app.controller
         if now - self._last_buttons_at > 0.25:
             self._last_buttons_at = now
             try:
-                self._buttons(c)
-            except Exception:  # noqa: BLE001 - the store may be failing: keep the page
+                self._buttons(self.host.session())
+            except Exception:  # the store may be failing: keep the page
                 log.debug("button refresh failed", exc_info=True)
-        if isinstance(c, SessionController):
-            text = f"**{c.pid}** · {activity.title} ({activity.kind})"
-            if snap is not None:
-                text += "\n\n" + counters_md(snap.counters, snap.fleet_step, snap.steps)
-                if snap.serving is not None:
-                    text += f"\n\nRobot {snap.serving + 1} under human control; queue: {[r + 1 for r in snap.queue]}"
-                text += "\n\n" + pace_md(snap)
-            prog = c.practice_status() if activity.kind == "condition" else None
-            if prog is not None:
-                text += "\n\n" + practice_md(prog)
-            if c.message:
-                text += f"\n\n⚠️ {c.message}"
+        a, cond = snap.activity, snap.condition
+        if snap.participant_id is not None and a is not None:
+            text = f"**{snap.participant_id}** · {a.title} ({a.kind})"
+            if cond is not None:
+                text += "\n\n" + counters_md(cond.counters, cond.fleet_step, cond.steps)
+                if cond.serving is not None:
+                    text += f"\n\nRobot {cond.serving + 1} under human control; queue: {[r + 1 for r in cond.queue]}"
+                text += "\n\n" + pace_md(cond)
+            if snap.practice is not None:
+                text += "\n\n" + practice_md(snap.practice)
+            if snap.controller_message:
+                text += f"\n\n⚠️ {snap.controller_message}"
         else:
             text = "No session running."
         if text != self._last:
@@ -224,18 +244,18 @@ class ExperimenterPage:
         if now - self._last_progress_at > 2.0:
             self._last_progress_at = now
             try:
-                lines = [p.format().splitlines()[0] for p in self.app.study.study_progress()]
+                lines = [p.format().splitlines()[0] for p in self.study.study_progress()]
                 self.progress_md.content = (
                     "\n\n".join(f"- {line}" for line in lines) or "No participants yet."
                 )
-            except Exception:  # noqa: BLE001
+            except Exception:
                 log.debug("progress refresh failed", exc_info=True)
 
     def close(self) -> None:
         self.server.stop()
 
 
-def pace_md(snap: Any) -> str:
+def pace_md(snap: ConditionSnapshot) -> str:
     """The condition's pace (thrifty_core.counters.realtime_factor), with a warning below 0.9x."""
     if snap.nominal_step_s is None:
         return "Pace: unpaced (speed 0): no real-time factor"
@@ -256,11 +276,11 @@ def pace_md(snap: Any) -> str:
     return text
 
 
-def practice_md(prog: dict[str, Any]) -> str:
+def practice_md(prog: PracticeProgress) -> str:
     """The robot-gated practice's progress against its rule."""
-    state = "✅ done" if prog["met"] else "goes on until both are met (or Complete current part)"
+    state = "✅ done" if prog.met else "goes on until both are met (or Complete current part)"
     return (
-        f"**Practice progress:** {prog['interventions']}/{prog['min_interventions']} help requests "
-        f"served and handed back · {prog['human_actions']}/{prog['min_human_actions']} human actions "
+        f"**Practice progress:** {prog.interventions}/{prog.min_interventions} help requests "
+        f"served and handed back · {prog.human_actions}/{prog.min_human_actions} human actions "
         f"· {state}"
     )

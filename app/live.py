@@ -11,20 +11,23 @@ from __future__ import annotations
 import logging
 import os
 import threading
-import time
 from collections import deque
 from collections.abc import Callable
 from concurrent.futures import Future, ProcessPoolExecutor
-from dataclasses import dataclass
+from dataclasses import replace
 from multiprocessing import get_context
 from typing import Any
 
 import numpy as np
 
+from app.snapshot import ConditionSnapshot, DriverStats, RobotView
+from thrifty_core import events
+from thrifty_core.agent_controller import AgentController
+from thrifty_core.control import Control
 from thrifty_core.counters import SLOW_REALTIME_FACTOR, realtime_factor
-from thrifty_core.datasets import MODE_HUMAN
 from thrifty_core.events import Emitter, Event
 from thrifty_core.fleet import Fleet, Label, Mode
+from thrifty_core.fleet.clock import RealClock, VirtualClock
 from thrifty_core.fleet.realtime import RealtimeDriver
 from thrifty_core.fleet.workers import ProcessRobot
 
@@ -33,46 +36,7 @@ RECENT_PACE_S = 10.0  # the live pace warning looks at about this many seconds o
 MIN_PACE_S = 3.0  # and says nothing before this much
 
 
-@dataclass
-class RobotView:
-    robot: int
-    mode: str
-    queue_position: int | None
-    successes: int
-    episode: int
-    t: int
-
-
-@dataclass
-class Snapshot:
-    name: str
-    algorithm: str
-    human_gated: bool
-    fleet_step: int
-    steps: int
-    finished: bool
-    serving: int | None
-    queue: list[int]
-    robots: list[RobotView]
-    counters: dict[str, int]  # thrifty_core.counters.Counters.as_dict(): the export's names
-    policy_version: int = 0
-    retraining: bool = False
-    error: str | None = None
-    # pace: achieved fleet steps per second against nominal (thrifty_core.counters.realtime_factor);
-    # None when unpaced (speed 0) or before the first steps
-    speed: float = 1.0
-    nominal_step_s: float | None = None
-    realtime_factor: float | None = None  # since condition_start (the export's, once finished)
-    elapsed_s: float = 0.0
-    # the same over the latest fleet steps (tick start to tick start, up to RECENT_PACE_S): what
-    # the warning uses while the condition runs, so the start-up resets do not raise it
-    recent_realtime_factor: float | None = None
-
-    @property
-    def slow(self) -> bool:
-        """Running below 0.9x real time: recently (while running), overall (once finished)."""
-        f = self.realtime_factor if self.finished else self.recent_realtime_factor
-        return f is not None and f < SLOW_REALTIME_FACTOR
+Snapshot = ConditionSnapshot  # the condition's part of app.snapshot.AppSnapshot
 
 
 def _retrain(
@@ -117,7 +81,7 @@ class OnlineLearner:
         self.errors: list[str] = []
 
     def add(self, label: Label) -> None:
-        if label.mode == MODE_HUMAN:
+        if label.mode is Control.HUMAN:
             self.obs.append(np.asarray(label.obs)[None])
             self.act.append(np.asarray(label.action)[None])
             self.new_labels += 1
@@ -145,7 +109,7 @@ class OnlineLearner:
             from thrifty_core.learning.agent import Agent
 
             return Agent.from_bytes(fut.result())
-        except Exception as exc:  # noqa: BLE001 - report, keep the old policy
+        except Exception as exc:  # report, keep the old policy
             self.errors.append(f"{type(exc).__name__}: {exc}")
             log.exception("background retraining failed")
             return None
@@ -154,24 +118,6 @@ class OnlineLearner:
         if self._pool is not None:
             self._pool.shutdown(wait=False, cancel_futures=True)
             self._pool = None
-
-
-class _Controller:
-    """The agent as the fleet's controller; the agent reference can be swapped."""
-
-    def __init__(self, agent) -> None:
-        self.agent = agent
-        self.robot_gated = agent.spec.robot_gated
-
-    def decide_robot(self, obs):
-        # human-gated: the person takes robots over through the fleet, never through the gate
-        return self.agent.decide_robot(obs, human_wants_control=False if not self.robot_gated else None)
-
-    def decide_human(self, obs, a_h):
-        return self.agent.decide_human(obs, a_h)
-
-    def end_episode(self):
-        self.agent.end_episode()
 
 
 class LiveCondition:
@@ -192,10 +138,12 @@ class LiveCondition:
         seed: int = 0,
         n_robots: int | None = None,
         on_error: Callable[[str], None] | None = None,
+        pace_s: float | None = None,
+        clock: RealClock | VirtualClock | None = None,
     ) -> None:
         self.name = name
         self.algorithm = algorithm
-        self.controller = _Controller(agent)
+        self.controller = AgentController(agent)
         self.online = online
         self.emitter = emitter
         n = n_robots or len(robots)
@@ -212,7 +160,11 @@ class LiveCondition:
             rng=np.random.default_rng(seed),
             on_label=online.add if online is not None else None,
         )
-        self.driver = RealtimeDriver(self.fleet, self.robots, speed=speed, on_error=self._error)
+        self.clock = clock if clock is not None else RealClock()
+        self.pace_s = pace_s  # the study's seconds per fleet step (None: real time)
+        self.driver = RealtimeDriver(
+            self.fleet, self.robots, speed=speed, on_error=self._error, step_s=pace_s, clock=self.clock
+        )
         self.error: str | None = None
         self._on_error = on_error
         self.started_at: float | None = None
@@ -226,19 +178,24 @@ class LiveCondition:
 
     # ------------------------------------------------------------------ lifecycle
     def start(self) -> LiveCondition:
-        self.started_at = time.monotonic()
+        self.started_at = self.clock.monotonic()
+        spec = self.robots[0].spec
+        assert spec is not None, "the workers are started (their task spec arrived)"
         # through the fleet's emitter: the counters' fold takes the planned steps and pace from it
         self.fleet.emit(
-            "condition_start",
-            algorithm=self.algorithm,
-            name=self.name,
-            planned_steps=self.fleet.steps,
-            robots=len(self.robots),
-            human_gated=self.fleet.human_gated,
-            speed=self.speed,
-            nominal_step_s=self.nominal_step_s,
-            env_kwargs=self.robots[0].spec.env_kwargs,
-            obs_layout=self.robots[0].spec.obs_layout,
+            events.ConditionStart(
+                algorithm=self.algorithm,
+                name=self.name,
+                planned_steps=self.fleet.steps,
+                robots=len(self.robots),
+                human_gated=self.fleet.human_gated,
+                speed=self.speed,
+                nominal_step_s=self.nominal_step_s,
+                pace_s=self.pace_s,
+                clock="virtual" if self.clock.virtual else "real",
+                env_kwargs=spec.env_kwargs,
+                obs_layout=spec.obs_layout,
+            )
         )
         self.driver.start()
         return self
@@ -264,7 +221,7 @@ class LiveCondition:
             if r.busy and r.alive:  # a dead worker never answers; the next part replaces it
                 try:
                     r.wait(15)
-                except Exception:  # noqa: BLE001 - a dead worker: the next condition reports it
+                except Exception:  # a dead worker: the next condition reports it
                     log.warning("worker did not answer after the driver stopped", exc_info=True)
         self.error = msg
         if self._on_error is not None:
@@ -278,11 +235,12 @@ class LiveCondition:
             target = fleet.serving if robot is None else robot
             if target is None:
                 fleet.emit(
-                    "key_press",
-                    fleet_step=fleet.fleet_step,
-                    key=str(key)[:16],
-                    accepted=False,
-                    why="no robot under human control",
+                    events.KeyPress(
+                        fleet_step=fleet.fleet_step,
+                        key=str(key)[:16],
+                        accepted=False,
+                        why="no robot under human control",
+                    )
                 )
                 return []
             return fleet.human_key(target, key)[0]
@@ -308,7 +266,7 @@ class LiveCondition:
             if outcome == "dropped" and on_dropped is not None:
                 try:
                     on_dropped(served, shown)
-                except Exception:  # noqa: BLE001 - telling the page must not stop the fleet
+                except Exception:  # telling the page must not stop the fleet
                     log.warning("on_dropped failed", exc_info=True)
             return cmds
 
@@ -327,14 +285,15 @@ class LiveCondition:
         # runs on the driver thread, right after the event is durable
         if self.online is None:
             return
-        if ev.type == "episode_end":
+        if isinstance(ev, events.EpisodeEnd):
             self.online.maybe_start(self.controller.agent)
 
     def poll_learning(self) -> None:
         """Called by the UI loop: swap in a retrained agent when one is ready."""
-        if self.online is None:
+        online = self.online
+        if online is None:
             return
-        new = self.online.poll()
+        new = online.poll()
         if new is not None:
 
             def swap(fleet: Fleet):
@@ -343,20 +302,42 @@ class LiveCondition:
                     **{k: v for k, v in self.controller.agent.thresholds.to_dict().items() if v is not None}
                 )
                 self.controller.agent = new
-                self.online.swaps += 1
-                fleet.emit("policy_swap", version=int(new.version), swaps=self.online.swaps)
+                online.swaps += 1
+                fleet.emit(events.PolicySwap(version=int(new.version), swaps=online.swaps))
                 return []
 
             self.driver.submit(swap)
 
     # ------------------------------------------------------------------ view
-    def snapshot(self) -> Snapshot:
+    def snapshot(self, detail: bool = False) -> ConditionSnapshot:
+        """The condition now (under the driver lock). ``detail`` (the debug endpoint's): each
+        robot's observation, the policy's action for it in a human-gated part (what a watching
+        person compares with their own, as study.person does) and the latest human-step latencies."""
         with self.driver.lock:
             f = self.fleet
             robots = [
-                RobotView(r.id, r.mode.value, f.queue.position(r.id), r.successes, r.episode, r.t)
+                RobotView(
+                    r.id,
+                    r.mode.value,
+                    f.queue.position(r.id),
+                    int(r.successes),
+                    int(r.episode),
+                    int(r.t),
+                    busy=bool(r.busy),
+                    pending=len(r.pending),
+                    human_actions=int(r.human_actions),
+                    served_at=r.request.served_at if r.request is not None else None,
+                    obs=None if not detail or r.obs is None else np.asarray(r.obs, dtype=float).tolist(),
+                )
                 for r in f.robots
             ]
+            stats = self.driver.stats
+            driver = DriverStats(ticks=stats.ticks, control_steps=stats.control_steps)
+            latency = (
+                [round(1000 * (x.t_done - x.t_submit), 2) for x in stats.human_latency[-20:]]
+                if detail
+                else []
+            )
             c = f.counters
             if f.finished and c.total_s is not None:  # the condition's own numbers, as exported
                 elapsed, rtf = c.total_s, c.realtime_factor()
@@ -365,7 +346,7 @@ class LiveCondition:
                 elapsed = 0.0 if start is None else max(0.0, f.clock.monotonic() - start)
                 rtf = realtime_factor(f.fleet_step, self.nominal_step_s, elapsed)
             recent = self._recent_pace(f.fleet_step, self.driver.last_tick_at)
-            snap = Snapshot(
+            snap = ConditionSnapshot(
                 name=self.name,
                 algorithm=self.algorithm,
                 human_gated=f.human_gated,
@@ -384,7 +365,21 @@ class LiveCondition:
                 realtime_factor=rtf,
                 elapsed_s=elapsed,
                 recent_realtime_factor=recent,
+                driver=driver,
+                human_step_latency_ms=latency,
             )
+        if detail and snap.human_gated:
+            agent = self.controller.agent
+            robots = [
+                replace(
+                    rv,
+                    policy_action=np.asarray(agent.evaluate(np.asarray(rv.obs)).action, dtype=float).tolist(),
+                )
+                if rv.obs is not None and rv.mode in ("autonomous", "human")
+                else rv
+                for rv in snap.robots
+            ]
+            snap = replace(snap, robots=robots)
         if snap.slow and not snap.finished and not self._slow_logged:
             self._slow_logged = True
             log.warning(

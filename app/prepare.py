@@ -31,9 +31,10 @@ from pathlib import Path
 from typing import Any
 
 from thrifty_core.errors import ThriftyError
+from thrifty_core.learning.gating import USER_STUDY_ALGORITHMS
 
 CACHE_VERSION = 1
-DEFAULT_ALGORITHMS = ("thrifty", "lazydagger", "safedagger", "hgdagger")
+DEFAULT_ALGORITHMS = USER_STUDY_ALGORITHMS  # the paper's user study conditions (the registry says which)
 Progress = Callable[[str, float, str], None]  # (stage, fraction 0..1, detail)
 
 
@@ -385,7 +386,7 @@ def prepare(
 
             n_halves = len(halves)
 
-            def show(_algo=algo, _counts=counts, _n=n_halves) -> None:
+            def show_rollouts(_algo=algo, _counts=counts, _n=n_halves) -> None:
                 if not _counts:
                     return
                 done_steps = sum(c[0] for c in _counts.values())
@@ -405,7 +406,7 @@ def prepare(
                     pool.submit(_rollout_chunk, config.task, config.task_options(), blob, h, i)
                     for i, h in enumerate(halves)
                 ]
-                _wait_reporting(futs, reports, rollout_report, show)
+                _wait_reporting(futs, reports, rollout_report, show_rollouts)
                 parts = [f.result() for f in futs]
             reports.close()
             plan(f"{algo}:rollouts", 1.0, "policies", f"{algo}: rollouts done")

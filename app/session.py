@@ -4,7 +4,7 @@
 condition, a TLX form, or waiting). :class:`SessionController` turns the study protocol's steps
 into activities and records everything through the study store; :class:`DemoController` runs
 one condition forever with a switchable algorithm (``serve --demo``). The browser UI
-(``app.server``) and the simulated participant (``app.person``) both drive these objects: the
+(``app.server``) and the simulated participant (``study.person``) both drive these objects: the
 same code runs a study with a person or with a bot.
 """
 
@@ -12,9 +12,9 @@ from __future__ import annotations
 
 import logging
 import threading
-import time
 from collections.abc import Callable
 from dataclasses import dataclass
+from enum import StrEnum
 from typing import Any
 
 import numpy as np
@@ -22,25 +22,34 @@ import numpy as np
 from app.live import LiveCondition, OnlineLearner
 from app.prepare import Prepared
 from study.concentration import Concentration, FlipResult
+from thrifty_core import events
 from thrifty_core.counters import SLOW_REALTIME_FACTOR
 from thrifty_core.errors import ThriftyError
 from thrifty_core.events import Emitter, ListSink
+from thrifty_core.fleet.clock import RealClock, VirtualClock
+from thrifty_core.learning.gating import ALGORITHMS, USER_STUDY_ALGORITHMS
 
 log = logging.getLogger(__name__)
 
-DEMO_ALGORITHMS = {
-    "ThriftyDAgger (robot-gated)": "thrifty",
-    "LazyDAgger (robot-gated)": "lazydagger",
-    "SafeDAgger (robot-gated)": "safedagger",
-    "HG-DAgger (human-gated)": "hgdagger",
-}
+# the demo's algorithm menu: the user study's algorithms, labelled from the registry
+DEMO_ALGORITHMS = {f"{ALGORITHMS[a].label} ({ALGORITHMS[a].gating}-gated)": a for a in USER_STUDY_ALGORITHMS}
+
+
+class ActivityKind(StrEnum):
+    """What the participant page shows (equal to its string value, as the pages compare it)."""
+
+    WAITING = "waiting"
+    CONCENTRATION = "concentration"
+    CONDITION = "condition"
+    TLX = "tlx"
+    DONE = "done"
 
 
 @dataclass
 class Activity:
     """What the participant page should show."""
 
-    kind: str  # waiting | concentration | condition | tlx | done
+    kind: ActivityKind
     title: str
     instructions: str = ""
     game: Concentration | None = None
@@ -57,28 +66,29 @@ class GameRecorder:
     def __init__(self, game: Concentration, emit: Callable[..., Any]) -> None:
         self.game = game
         self.emit = emit
-        emit("game_new", cards=game.n_cards, game=game.game)
+        emit(events.GameNew(cards=game.n_cards, game=game.game))
 
     def flip(self, card: Any) -> FlipResult:
         r = self.game.flip(card)
         if r.kind == "ignored":
             return r
-        self.emit("game_flip", card=r.card, face=r.face, game=self.game.game)
+        self.emit(events.GameFlip(card=r.card, face=r.face, game=self.game.game))
         if r.kind == "match":
             self.emit(
-                "game_match",
-                face=r.face,
-                pairs=self.game.pairs,
-                total_pairs=self.game.stats.total_pairs,
-                game=self.game.game,
+                events.GameMatch(
+                    face=r.face,
+                    pairs=self.game.pairs,
+                    total_pairs=self.game.stats.total_pairs,
+                    game=self.game.game,
+                )
             )
         elif r.kind == "miss":
-            self.emit("game_miss", cards=[r.other, r.card], game=self.game.game)
+            self.emit(events.GameMiss(cards=[r.other, r.card], game=self.game.game))
         return r
 
     def new_game_if_finished(self) -> bool:
         if self.game.new_game_if_finished():
-            self.emit("game_new", cards=self.game.n_cards, game=self.game.game)
+            self.emit(events.GameNew(cards=self.game.n_cards, game=self.game.game))
             return True
         return False
 
@@ -95,7 +105,13 @@ class _Base:
         seed: int = 0,
         threshold_overrides: dict[str, dict[str, float]] | None = None,
         event_hooks: list[Callable[[Any], None]] | None = None,
+        pace_s: float | None = None,
+        clock: RealClock | VirtualClock | None = None,
     ) -> None:
+        # the clock every live condition keeps time on (a virtual one for `simulate --clock
+        # virtual`; it must be the one the events are stamped with) and the study's pace
+        self.clock = clock if clock is not None else RealClock()
+        self.pace_s = pace_s
         self.prepared = prepared
         self.threshold_overrides = dict(threshold_overrides or {})
         # called (on the fleet thread) with every event of every live condition, after it is
@@ -105,8 +121,9 @@ class _Base:
         self.speed = speed
         self.seed = seed
         self.lock = threading.RLock()
-        self.activity = Activity("waiting", "Please wait")
+        self.activity = Activity(ActivityKind.WAITING, "Please wait")
         self.recorder: GameRecorder | None = None
+        self._new_game_at: float | None = None  # when a finished Concentration game is replaced
         self.message = ""
         self._version = 0
         self._rng = np.random.default_rng(seed)
@@ -143,15 +160,15 @@ class _Base:
 
     def _game_finished(self) -> None:
         """A Concentration game was finished: a new one replaces it (after a short pause)."""
-        self._new_game_at = time.monotonic() + 1.0
+        self._new_game_at = self.clock.monotonic() + 1.0
 
     def tick(self) -> None:
         """Called ~20x a second by the UI loop (or the simulated participant)."""
         with self.lock:
             if self.recorder is not None:
                 self.recorder.game.tick()
-                due = getattr(self, "_new_game_at", None)
-                if due is not None and time.monotonic() >= due:
+                due = self._new_game_at
+                if due is not None and self.clock.monotonic() >= due:
                     self._new_game_at = None
                     self.recorder.new_game_if_finished()
             cond = self.activity.condition
@@ -160,7 +177,7 @@ class _Base:
 
     def _new_game(self, cards: int, emit) -> Concentration:
         game = Concentration(
-            int(cards), rng=np.random.default_rng(self._rng.integers(2**31)), clock=time.monotonic
+            int(cards), rng=np.random.default_rng(self._rng.integers(2**31)), clock=self.clock.monotonic
         )
         self.recorder = GameRecorder(game, emit)
         return game
@@ -177,6 +194,8 @@ class _Base:
 
             from thrifty_core.datasets import load_dataset
 
+            if self.prepared.demos is None:
+                raise ThriftyError("online learning needs the prepared demos file; none was prepared")
             ds = load_dataset(self.prepared.demos)
             obs, act = ds.stacked()
             learner = OnlineLearner(obs, act)
@@ -195,6 +214,8 @@ class _Base:
             online=learner,
             seed=seed,
             n_robots=robots,
+            pace_s=self.pace_s,
+            clock=self.clock,
         ).start()
 
     def close(self) -> None:
@@ -255,7 +276,13 @@ class SessionController(_Base):
         practice_max_steps: int | None = None,
     ) -> None:
         super().__init__(
-            prepared, robots, speed=speed, threshold_overrides=threshold_overrides, event_hooks=event_hooks
+            prepared,
+            robots,
+            speed=speed,
+            threshold_overrides=threshold_overrides,
+            event_hooks=event_hooks,
+            pace_s=study.config.pace_s,
+            clock=study.clock if isinstance(study.clock, VirtualClock) else None,
         )
         # dry runs: the robot-gated practice also ends after this many fleet steps (flagged
         # practice_rule_not_met if its rule was not met); None: only its rule or the experimenter
@@ -268,7 +295,7 @@ class SessionController(_Base):
         self._seed_counter = 0
         prog = study.progress(participant_id)
         if prog.state == "finished":
-            self._set(Activity("done", "Thank you!", "The session is complete."))
+            self._set(Activity(ActivityKind.DONE, "Thank you!", "The session is complete."))
             return
         if prog.current is not None:
             if not resume:
@@ -281,7 +308,9 @@ class SessionController(_Base):
             study.start(participant_id)
         else:
             # between steps: the next one starts when the experimenter says so
-            self._set(Activity("waiting", "Please wait", "The experimenter will start the next part."))
+            self._set(
+                Activity(ActivityKind.WAITING, "Please wait", "The experimenter will start the next part.")
+            )
             return
         self.start_current()
 
@@ -291,7 +320,11 @@ class SessionController(_Base):
         with self.lock:
             step = self.study.current_step(self.pid)
             if step is None:
-                self._set(Activity("waiting", "Please wait", "The experimenter will start the next part."))
+                self._set(
+                    Activity(
+                        ActivityKind.WAITING, "Please wait", "The experimenter will start the next part."
+                    )
+                )
                 return
             emitter = self.study.emitter(self.pid)
             self.recorder = None
@@ -302,7 +335,7 @@ class SessionController(_Base):
                 game = self._new_game(p.get("cards", 12), emitter)
                 self._set(
                     Activity(
-                        "concentration",
+                        ActivityKind.CONCENTRATION,
                         "Practice: Concentration",
                         "Find the matching pairs: click two cards. A match stays face up.",
                         game=game,
@@ -352,7 +385,9 @@ class SessionController(_Base):
                     else "Play Concentration. When you hear the chime, help the robot shown with the keys."
                 )
                 self._set(
-                    Activity("condition", title, instr, game=game, condition=cond, step_index=step.index)
+                    Activity(
+                        ActivityKind.CONDITION, title, instr, game=game, condition=cond, step_index=step.index
+                    )
                 )
             elif step.kind == "tlx":
                 # participants know the conditions as "Part 2 of 4" with a neutral reminder,
@@ -372,7 +407,7 @@ class SessionController(_Base):
                 labels = {x.condition: x.label for x in q.parts}
                 self._set(
                     Activity(
-                        "tlx",
+                        ActivityKind.TLX,
                         title,
                         instr,
                         tlx=dict(p, labels=labels),
@@ -449,7 +484,7 @@ class SessionController(_Base):
             )
             self._set(
                 Activity(
-                    "waiting",
+                    ActivityKind.WAITING,
                     "This part was stopped",
                     f"⚠️ A problem stopped this part: {what}\n\nPlease tell the experimenter.",
                 )
@@ -457,10 +492,18 @@ class SessionController(_Base):
             self._changed()
             return
         if self.study.progress(self.pid).state == "finished":
-            self._set(Activity("done", "Thank you!", "The session is complete. Thank you for taking part."))
+            self._set(
+                Activity(
+                    ActivityKind.DONE, "Thank you!", "The session is complete. Thank you for taking part."
+                )
+            )
         else:
             self._set(
-                Activity("waiting", "Well done", "Please wait: the experimenter will start the next part.")
+                Activity(
+                    ActivityKind.WAITING,
+                    "Well done",
+                    "Please wait: the experimenter will start the next part.",
+                )
             )
         self._changed()
 
@@ -613,4 +656,4 @@ class DemoController(_Base):
                 game = self._new_game(self.cards, cond.fleet.emit)
                 instr = "Play Concentration; when the chime rings, help the robot with the keys."
             name = next((k for k, v in DEMO_ALGORITHMS.items() if v == algorithm), algorithm)
-            self._set(Activity("condition", f"Demo: {name}", instr, game=game, condition=cond))
+            self._set(Activity(ActivityKind.CONDITION, f"Demo: {name}", instr, game=game, condition=cond))

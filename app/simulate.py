@@ -1,9 +1,18 @@
 """``thrifty-study simulate``: a dry run of a study with simulated participants, no browser.
 
 Each participant goes through the real protocol (``study.protocol``) and the real live
-conditions (worker processes, realtime fleet driver, the study store), exactly as with the
-browser, except that :class:`app.person.SimulatedPerson` presses the keys, flips the cards and
+conditions (worker processes, the realtime fleet driver, the study store), exactly as with the
+browser, except that :class:`study.person.SimulatedPerson` (the one person model, drawn per
+participant from :class:`study.person.PersonModel`) presses the keys, flips the cards and
 answers the questionnaire, and a simulated experimenter starts each next part.
+
+Clocks (``clock``): ``real`` keeps time on the machine's clock (``speed`` 0, the default, runs
+unpaced with a person who acts at once; ``speed`` S > 0 runs the study's pace S times faster
+with the person's delays divided by S). ``virtual`` runs the same code on a
+:class:`thrifty_core.fleet.clock.VirtualClock`: each fleet step lasts the study's pace (divided
+by ``speed``, default 1), the person's delays last what was drawn, and nothing sleeps, so a
+condition takes only the simulators' compute time; every time in the study file (event times,
+step start/end) is virtual time.
 """
 
 from __future__ import annotations
@@ -11,20 +20,46 @@ from __future__ import annotations
 import sys
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
+from typing import Any
 
-from app.person import PersonConfig, SimulatedPerson
 from app.prepare import PrepareConfig, default_cache_dir, prepare
 from app.session import SessionController
+from study.person import TIMES, PersonModel, PersonParams, SimulatedPerson
 from thrifty_core.errors import ThriftyError
+from thrifty_core.fleet.clock import RealClock, VirtualClock
+
+CLOCKS = ("real", "virtual")
 
 
 @dataclass
 class SimulateResult:
     participants: list[str]
-    seconds: float
+    seconds: float  # real seconds the whole run took
     person_errors: list[str]
+    clock: str = "real"
+    virtual_seconds: float | None = None  # virtual time that passed (clock "virtual")
+    params: dict[str, PersonParams] | None = None  # each participant's drawn person
+
+
+def check_clock(clock: object) -> str:
+    if clock not in CLOCKS:
+        raise ThriftyError(f"--clock must be real or virtual, got {clock!r}")
+    return str(clock)
+
+
+def person_for(model: PersonModel, index: int, seed: int, speed: float, clock: str) -> PersonParams:
+    """Participant ``index``'s person: drawn from ``model``; at real-clock speed 0 (unpaced) a
+    person who acts at once; at speed S the delays divided by S."""
+    p = model.draw(index, seed)
+    kw: dict[str, Any] = {}
+    if clock == "real" and speed == 0:
+        kw = {n: 0.0 for n in TIMES}
+        kw.update(flip_interval_s=0.05, trial_sigma=0.0)
+    elif speed != 1:
+        kw = {n: getattr(p, n) / speed for n in TIMES}
+    return replace(p, **kw) if kw else p
 
 
 def simulate_study(
@@ -32,12 +67,14 @@ def simulate_study(
     participants: int,
     *,
     steps: int | None = None,
-    speed: float = 0.0,
+    speed: float | None = None,
+    clock: str = "real",
     cache: Path | None = None,
     prepare_config: PrepareConfig | None = None,
-    person: PersonConfig | None = None,
+    person_model: PersonModel | None = None,
     robots: int = 3,
     log: Callable[[str], None] = print,
+    threshold_overrides: dict[str, dict[str, float]] | None = None,
 ) -> SimulateResult:
     from study.api import check_new_study_file, check_study_file, remove_new_study
     from study.protocol import Study
@@ -45,11 +82,17 @@ def simulate_study(
     from thrifty_core.outpaths import check_number, check_output_dir, created_parents
 
     # everything is checked first: a refused run creates no study file, folder or cache
-    if participants < 1:
+    clock = check_clock(clock)
+    if isinstance(participants, bool) or not isinstance(participants, int) or participants < 1:
         raise ThriftyError(f"--participants must be >= 1, got {participants}")
     if steps is not None and steps < 1:
         raise ThriftyError(f"--steps must be >= 1, got {steps}")
+    if speed is None:
+        speed = 1.0 if clock == "virtual" else 0.0
     speed = check_number(speed, "--speed", minimum=0, maximum=1000)
+    if clock == "virtual" and speed <= 0:
+        raise ThriftyError("--speed must be > 0 with --clock virtual (a fleet step must take some time)")
+    model = person_model or PersonModel()
     study_path = Path(study_path)
     created = not study_path.exists()
     if created:
@@ -59,13 +102,15 @@ def simulate_study(
     cache = Path(cache) if cache is not None else default_cache_dir()
     check_output_dir(cache, flag="--cache")
     new_folders = [p for p in Path(study_path).absolute().parents if not p.exists()]
+    vclock = VirtualClock() if clock == "virtual" else None
     if created:
         with created_parents(study_path):
-            study = Study.create(study_path)
+            study = Study.create(study_path, clock=vclock)
     else:
-        study = Study.open(study_path)
+        study = Study.open(study_path, vclock)
     t0 = time.monotonic()
     done: list[str] = []
+    params: dict[str, PersonParams] = {}
     ok = False
     try:
         t = study.config.task
@@ -92,57 +137,92 @@ def simulate_study(
         prepared = prepare(pcfg, cache, progress)
         workers = start_robots(pcfg.task, robots, pcfg.task_options())
         errors: list[str] = []
+        keeper: RealClock | VirtualClock = vclock if vclock is not None else RealClock()
+        first_index = len(study.participants())
         try:
             for k in range(participants):
                 pid = study.add_participant()
+                person = person_for(model, first_index + k, study.config.seed, speed, clock)
+                params[pid] = person
                 log(f"participant {pid} ({k + 1}/{participants})")
-                ctrl = SessionController(
-                    study,
-                    pid,
-                    prepared,
-                    workers,
-                    speed=speed,
-                    steps_override=steps,
-                    exploration_steps=min(steps or 30, 30),
-                    practice_max_steps=max(100, 4 * (steps or 30)),
-                )
-                bot = SimulatedPerson(
-                    lambda c=ctrl: c,
-                    config=person
-                    or PersonConfig(
-                        reaction_s=0.0 if speed == 0 else 0.8,
-                        key_interval_s=0.0 if speed == 0 else 0.15,
-                        flip_interval_s=0.05 if speed == 0 else 0.6,
-                        seed=k,
-                    ),
-                ).start()
+                keeper.attach()  # virtual time waits for this loop while it works
                 try:
-                    shown = None
-                    while ctrl.activity.kind != "done":
-                        ctrl.tick()
-                        a = ctrl.activity
-                        if a.version != shown:
-                            shown = a.version
-                            log(f"  {a.kind}: {a.title}")
-                        if a.kind == "waiting":
-                            ctrl.next()
-                        if a.condition is not None and a.condition.error:
-                            raise ThriftyError(f"participant {pid}: {a.condition.error}")
-                        time.sleep(0.05)
+                    _run_participant(
+                        study,
+                        pid,
+                        prepared,
+                        workers,
+                        person,
+                        keeper,
+                        speed,
+                        steps,
+                        log,
+                        errors,
+                        threshold_overrides,
+                    )
                 finally:
-                    bot.stop()
-                    errors.extend(bot.errors)
-                    ctrl.close()
+                    keeper.detach()
                 done.append(pid)
         finally:
             for w in workers:
                 w.close()
         ok = True
-        return SimulateResult(done, time.monotonic() - t0, errors)
+        return SimulateResult(
+            done,
+            time.monotonic() - t0,
+            errors,
+            clock=clock,
+            virtual_seconds=vclock.monotonic() if vclock is not None else None,
+            params=params,
+        )
     finally:
         study.close()
         if created and not ok and not done:
             remove_new_study(study_path, new_folders)
+
+
+def _run_participant(
+    study,
+    pid: str,
+    prepared,
+    workers: list,
+    person: PersonParams,
+    keeper: RealClock | VirtualClock,
+    speed: float,
+    steps: int | None,
+    log: Callable[[str], None],
+    errors: list[str],
+    threshold_overrides: dict[str, dict[str, float]] | None = None,
+) -> None:
+    ctrl = SessionController(
+        study,
+        pid,
+        prepared,
+        workers,
+        speed=speed,
+        threshold_overrides=threshold_overrides,
+        steps_override=steps,
+        exploration_steps=min(steps or 30, 30),
+        practice_max_steps=max(100, 4 * (steps or 30)),
+    )
+    bot = SimulatedPerson(lambda: ctrl, params=person, clock=keeper).start()
+    try:
+        shown = None
+        while ctrl.activity.kind != "done":
+            ctrl.tick()
+            a = ctrl.activity
+            if a.version != shown:
+                shown = a.version
+                log(f"  {a.kind}: {a.title}")
+            if a.kind == "waiting":
+                ctrl.next()
+            if a.condition is not None and a.condition.error:
+                raise ThriftyError(f"participant {pid}: {a.condition.error}")
+            keeper.sleep(0.05)
+    finally:
+        bot.stop()
+        errors.extend(bot.errors)
+        ctrl.close()
 
 
 if __name__ == "__main__":  # pragma: no cover

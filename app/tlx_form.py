@@ -22,10 +22,15 @@ from __future__ import annotations
 
 import html
 import logging
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
+from app.session import Activity, SessionController
 from study.tlx import SCALES, Questionnaire
 from thrifty_core.errors import ThriftyError
+
+if TYPE_CHECKING:
+    from app.page import ClientUI
+    from app.server import ThriftyApp
 
 log = logging.getLogger(__name__)
 
@@ -206,7 +211,7 @@ def status_html(q: Questionnaire) -> str:
 class TLXForm:
     """The form's viser handles on one participant page."""
 
-    def __init__(self, ui: Any, activity: Any) -> None:
+    def __init__(self, ui: ClientUI, activity: Activity) -> None:
         self.ui = ui
         self.version = activity.version
         self.q: Questionnaire = activity.questionnaire
@@ -225,21 +230,21 @@ class TLXForm:
         self.status.content = status_html(self.q)
 
 
-def build(ui: Any, activity: Any) -> None:
+def build(ui: ClientUI, activity: Activity) -> TLXForm | None:
     """ClientUI hook: the form for a ``tlx`` activity (participant page only)."""
-    ui.tlx_form = TLXForm(ui, activity) if activity.questionnaire is not None else None
+    return TLXForm(ui, activity) if activity.questionnaire is not None else None
 
 
-def on_ui(app: Any, client_id: int, value: Any) -> None:
+def on_ui(app: ThriftyApp, client_id: int, value: Any) -> None:
     """A ``tlx`` UI action from a page (the bridge's thread): a mark, or ``submit``."""
-    if not app._is_participant(client_id):
-        return
     ctrl = app.controller
-    a = getattr(ctrl, "activity", None)
-    if a is None or a.kind != "tlx" or a.questionnaire is None:
+    if not app.is_participant(client_id) or not isinstance(ctrl, SessionController):
+        return
+    a = ctrl.activity
+    if a.kind != "tlx" or a.questionnaire is None:
         return
     ui = app.clients.get(client_id)
-    form = getattr(ui, "tlx_form", None) if ui is not None else None
+    form = ui.tlx_form if ui is not None else None
     if form is not None and form.version != a.version:
         form = None
     if value == "submit":

@@ -95,13 +95,13 @@ def streamer(robots):
     import viser
 
     from app.scene import PEG_TASK_COLORS, FleetScene, SceneOptions
-    from app.server import _Poses
+    from app.ui_loop import PoseReader
 
     server = viser.ViserServer(host="127.0.0.1", port=8099, verbose=False)
     scene = FleetScene(
         server, [robots[0].model] * len(robots), options=SceneOptions(color_overrides=PEG_TASK_COLORS)
     )
-    poses = [_Poses(r) for r in robots]
+    poses = [PoseReader(r) for r in robots]
 
     def run(seconds: float) -> dict:
         n_updates = 0

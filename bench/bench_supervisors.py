@@ -26,9 +26,9 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from thrifty_core.errors import ThriftyError  # noqa: E402
-from thrifty_core.supervisors import SUPERVISOR_MODES, make_supervisor, tilt_degrees  # noqa: E402
-from thrifty_core.tasks import TASK_NAMES, make_task  # noqa: E402
+from thrifty_core.errors import ThriftyError
+from thrifty_core.supervisors import SUPERVISOR_MODES, make_supervisor, tilt_degrees
+from thrifty_core.tasks import TASK_NAMES, make_task
 
 
 def run_config(

@@ -42,6 +42,7 @@ def main(argv: list[str] | None = None) -> int:
         "horizon": args.horizon,
         "policy_steps": args.policy_steps,
         "q_steps": args.q_steps,
+        "exec_episodes": 0,  # the grid benchmark predates the execution phase (issue 13)
     }
     cli = [sys.executable, "-m", "app.cli"]
     with tempfile.TemporaryDirectory(prefix="bench-sweep-") as tmp:

@@ -6,7 +6,7 @@ key-to-step latency, queue waits and events written vs expected (docs/RELIABILIT
     nice -n 5 .venv/bin/python bench/soak.py --out runs/soak          # ~25 min on 2 cores
     nice -n 5 .venv/bin/python bench/soak.py --out runs/soak-quick --steps 40   # a few minutes
 
-The server is a child process (``app.bot.ServerProcess``) with the study's default design
+The server is a child process (``tests/harness.py`` ServerProcess) with the study's default design
 (study/default_study.toml, 3 robots, speed 1) and, unless ``--cache`` points at a real prepared
 cache, the tiny prepared policy of the tests (2 demos, 60 gradient steps: the robots are poor,
 so they ask for help a lot, which is the point of a soak). Results: ``OUT/soak.json`` and
@@ -27,8 +27,11 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "tests"))  # the server child process harness (tests/harness.py)
 
-from app.bot import BotConfig, BrowserBot, ServerProcess, proc_tree_rss_kb  # noqa: E402
+from harness import ServerProcess, proc_tree_rss_kb  # noqa: E402 - after the sys.path lines
+
+from app.bot import BotConfig, BrowserBot  # noqa: E402 - after the sys.path lines
 
 
 def free_port() -> int:

@@ -7,6 +7,7 @@ Each returns what the CLI prints (or the written path) and raises only
 from __future__ import annotations
 
 import os
+from collections.abc import Sequence
 from pathlib import Path
 
 from study.config import load_config
@@ -46,7 +47,7 @@ def check_new_study_file(db_path: str | Path, flag: str = "--study") -> Path:
     return check_output_file(p, flag=flag)
 
 
-def remove_new_study(path: str | Path, new_folders: list[Path] = ()) -> bool:
+def remove_new_study(path: str | Path, new_folders: Sequence[Path] = ()) -> bool:
     """Remove a study file that a failed command created, if no participant is in it (a study
     with data is always kept), and the folders made for it (deepest first, if empty)."""
     path = Path(path)
@@ -112,13 +113,20 @@ def abort_step(db_path: str | Path, participant_id: str, reason: str) -> str:
         return f"aborted step {step.index + 1} ({step.title}) of {participant_id}"
 
 
-def export(db_path: str | Path, out_dir: str | Path, overwrite: bool = False) -> Path:
-    """Export into ``out_dir`` (see :mod:`study.outdir` for what ``overwrite`` may replace)."""
+def export(
+    db_path: str | Path, out_dir: str | Path, overwrite: bool = False, participants: Sequence[str] = ()
+) -> Path:
+    """Export into ``out_dir`` (see :mod:`study.outdir` for what ``overwrite`` may replace);
+    ``participants``: only these (an unknown one is refused before anything is written)."""
+    from study.analysis_export import check_participants
     from study.outdir import check_output_folder
 
     check_study_file(db_path)
     check_output_folder(out_dir, overwrite=overwrite, kind="export", protect=[db_path])
-    return export_study(db_path, out_dir, overwrite=overwrite)
+    if participants:
+        with Study.open(db_path, readonly=True) as study:
+            check_participants(study, participants)
+    return export_study(db_path, out_dir, overwrite=overwrite, only_participants=list(participants) or None)
 
 
 def report(

@@ -11,29 +11,25 @@ Unknown keys are errors too (a typo must not silently fall back to a default).
 from __future__ import annotations
 
 import json
+import math
 import tomllib
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
 from study.errors import ConfigError
+from thrifty_core.learning.gating import (
+    ALGORITHM_NAMES,
+    HUMAN_GATED_ALGORITHMS,
+    ROBOT_GATED_ALGORITHMS,
+    get_algorithm,
+)
 
 CONFIG_FORMAT = 1  # the ``format`` key of a config file
 
-ALGORITHMS: tuple[str, ...] = (
-    "thrifty",
-    "lazydagger",
-    "safedagger",
-    "hgdagger",
-    "thrifty-no-novelty",
-    "thrifty-no-risk",
-    "bc",
-)
-# Algorithms whose gate is the robot's own (they ask for help); HG-DAgger's gate is the human.
-ROBOT_GATED_ALGORITHMS = frozenset(
-    {"thrifty", "lazydagger", "safedagger", "thrifty-no-novelty", "thrifty-no-risk"}
-)
-HUMAN_GATED_ALGORITHMS = frozenset({"hgdagger"})
+# The algorithms and their gating come from the one registry (thrifty_core.learning.gating):
+# robot-gated algorithms ask for help (BC is neither: it never asks); HG-DAgger's gate is the human.
+ALGORITHMS: tuple[str, ...] = ALGORITHM_NAMES
 GATINGS = ("robot", "human")
 ORDERINGS = ("latin", "random")
 TLX_MODES = ("paper", "per_condition", "full")
@@ -114,6 +110,9 @@ class StudyConfig:
     ordering: str = "latin"
     seed: int = 0
     target_participants: int = 10
+    # seconds per fleet time step at speed 1 (docs/DATA.md "Pace"); None: real time, the
+    # task's env step (0.55 s for peg); the paper's setup ran at about 1.75 s per step
+    pace_s: float | None = None
     task: TaskConfig = TaskConfig()
     practice: PracticeConfig = PracticeConfig()
     concentration: ConcentrationConfig = ConcentrationConfig()
@@ -136,6 +135,7 @@ class StudyConfig:
                 "ordering": self.ordering,
                 "seed": self.seed,
                 "target_participants": self.target_participants,
+                **({"pace_s": self.pace_s} if self.pace_s is not None else {}),
             },
             "task": {k: v for k, v in asdict(self.task).items() if v is not None},
             "concentration": asdict(self.concentration),
@@ -207,7 +207,7 @@ _REQUIRED = object()
 
 
 def default_gating(algorithm: str) -> str:
-    return "human" if algorithm in HUMAN_GATED_ALGORITHMS else "robot"
+    return get_algorithm(algorithm).gating
 
 
 def config_from_dict(raw: dict[str, Any], source: str = "<dict>") -> StudyConfig:
@@ -223,22 +223,25 @@ def config_from_dict(raw: dict[str, Any], source: str = "<dict>") -> StudyConfig
         raise r.fail("format", f"this version reads config format {CONFIG_FORMAT}, got {fmt}")
 
     st = r.table(raw, "study", "")
-    r.check_keys(st, {"name", "description", "ordering", "seed", "target_participants"}, "study.")
+    r.check_keys(st, {"name", "description", "ordering", "seed", "target_participants", "pace_s"}, "study.")
     name = r.get(st, "name", str, _REQUIRED, "study.")
     if not name.strip():
         raise r.fail("study.name", "must not be empty")
-    description = r.get(st, "description", str, "", "study.")
-    ordering = r.choice(st, "ordering", ORDERINGS, "latin", "study.")
-    seed = r.get(st, "seed", int, 0, "study.")
-    target = r.positive(st, "target_participants", 10, "study.")
+    description = r.get(st, "description", str, StudyConfig.description, "study.")
+    ordering = r.choice(st, "ordering", ORDERINGS, StudyConfig.ordering, "study.")
+    seed = r.get(st, "seed", int, StudyConfig.seed, "study.")
+    target = r.positive(st, "target_participants", StudyConfig.target_participants, "study.")
+    pace_s = r.get(st, "pace_s", float, StudyConfig.pace_s, "study.")
+    if pace_s is not None and not (math.isfinite(pace_s) and 0 < pace_s <= 60):
+        raise r.fail("study.pace_s", f"must be a number of seconds in (0, 60], got {pace_s!r}")
 
     tk = r.table(raw, "task", "")
     r.check_keys(tk, {"name", "action_scale", "noise_std", "horizon"}, "task.")
-    task_name = r.choice(tk, "name", ("peg", "stack"), "peg", "task.")
-    action_scale = r.get(tk, "action_scale", float, 2.0, "task.")
+    task_name = r.choice(tk, "name", ("peg", "stack"), TaskConfig.name, "task.")
+    action_scale = r.get(tk, "action_scale", float, TaskConfig.action_scale, "task.")
     if not action_scale > 0:
         raise r.fail("task.action_scale", f"must be > 0, got {action_scale}")
-    noise_std = r.get(tk, "noise_std", float, 0.1414, "task.")
+    noise_std = r.get(tk, "noise_std", float, TaskConfig.noise_std, "task.")
     if not noise_std >= 0:
         raise r.fail("task.noise_std", f"must be >= 0, got {noise_std}")
     horizon = r.positive(tk, "horizon", None, "task.") if "horizon" in tk else None
@@ -246,14 +249,18 @@ def config_from_dict(raw: dict[str, Any], source: str = "<dict>") -> StudyConfig
 
     cc = r.table(raw, "concentration", "")
     r.check_keys(cc, {"practice_cards", "study_cards"}, "concentration.")
-    practice_cards = r.positive(cc, "practice_cards", 12, "concentration.", even=True, minimum=2)
-    study_cards = r.positive(cc, "study_cards", 24, "concentration.", even=True, minimum=2)
+    practice_cards = r.positive(
+        cc, "practice_cards", ConcentrationConfig.practice_cards, "concentration.", even=True, minimum=2
+    )
+    study_cards = r.positive(
+        cc, "study_cards", ConcentrationConfig.study_cards, "concentration.", even=True, minimum=2
+    )
 
     df = r.table(raw, "defaults", "")
     r.check_keys(df, {"fleet_steps", "robots", "online_learning"}, "defaults.")
-    d_steps = r.positive(df, "fleet_steps", 350, "defaults.")
-    d_robots = r.positive(df, "robots", 3, "defaults.")
-    d_online = r.get(df, "online_learning", bool, False, "defaults.")
+    d_steps = r.positive(df, "fleet_steps", ConditionConfig.fleet_steps, "defaults.")
+    d_robots = r.positive(df, "robots", ConditionConfig.robots, "defaults.")
+    d_online = r.get(df, "online_learning", bool, ConditionConfig.online_learning, "defaults.")
 
     pr = r.table(raw, "practice", "")
     r.check_keys(
@@ -270,18 +277,26 @@ def config_from_dict(raw: dict[str, Any], source: str = "<dict>") -> StudyConfig
         },
         "practice.",
     )
-    p_rg_alg = r.choice(pr, "robot_gated_algorithm", ALGORITHMS, "thrifty", "practice.")
+    p_rg_alg = r.choice(
+        pr, "robot_gated_algorithm", ALGORITHMS, PracticeConfig.robot_gated_algorithm, "practice."
+    )
     if p_rg_alg not in ROBOT_GATED_ALGORITHMS:
         raise r.fail("practice.robot_gated_algorithm", f"{p_rg_alg!r} is not robot-gated")
-    p_hg_alg = r.choice(pr, "human_gated_algorithm", ALGORITHMS, "hgdagger", "practice.")
+    p_hg_alg = r.choice(
+        pr, "human_gated_algorithm", ALGORITHMS, PracticeConfig.human_gated_algorithm, "practice."
+    )
     if p_hg_alg in ROBOT_GATED_ALGORITHMS:
         raise r.fail("practice.human_gated_algorithm", f"{p_hg_alg!r} is robot-gated")
     practice = PracticeConfig(
-        concentration=r.get(pr, "concentration", bool, True, "practice."),
-        operator_demo=r.get(pr, "operator_demo", bool, True, "practice."),
-        robot_gated_episode=r.get(pr, "robot_gated_episode", bool, True, "practice."),
+        concentration=r.get(pr, "concentration", bool, PracticeConfig.concentration, "practice."),
+        operator_demo=r.get(pr, "operator_demo", bool, PracticeConfig.operator_demo, "practice."),
+        robot_gated_episode=r.get(
+            pr, "robot_gated_episode", bool, PracticeConfig.robot_gated_episode, "practice."
+        ),
         robot_gated_algorithm=p_rg_alg,
-        human_gated_exploration=r.get(pr, "human_gated_exploration", bool, True, "practice."),
+        human_gated_exploration=r.get(
+            pr, "human_gated_exploration", bool, PracticeConfig.human_gated_exploration, "practice."
+        ),
         human_gated_algorithm=p_hg_alg,
         robots=r.positive(pr, "robots", d_robots, "practice."),
         robot_gated_min_human_actions=r.positive(
@@ -295,12 +310,14 @@ def config_from_dict(raw: dict[str, Any], source: str = "<dict>") -> StudyConfig
 
     tl = r.table(raw, "tlx", "")
     r.check_keys(tl, {"mode", "pairwise_weights", "pairwise_when", "ask_incomplete"}, "tlx.")
-    tlx_mode = r.choice(tl, "mode", TLX_MODES, "paper", "tlx.")
-    weights = r.get(tl, "pairwise_weights", bool, False, "tlx.")
+    tlx_mode = r.choice(tl, "mode", TLX_MODES, TLXConfig.mode, "tlx.")
+    weights = r.get(tl, "pairwise_weights", bool, TLXConfig.pairwise_weights, "tlx.")
     if weights and tlx_mode != "full":
         raise r.fail("tlx.pairwise_weights", 'pairwise weights need tlx.mode = "full"')
-    when = r.choice(tl, "pairwise_when", TLX_PAIRWISE_WHEN, "session", "tlx.")
-    tlx = TLXConfig(tlx_mode, weights, when, r.get(tl, "ask_incomplete", bool, False, "tlx."))
+    when = r.choice(tl, "pairwise_when", TLX_PAIRWISE_WHEN, TLXConfig.pairwise_when, "tlx.")
+    tlx = TLXConfig(
+        tlx_mode, weights, when, r.get(tl, "ask_incomplete", bool, TLXConfig.ask_incomplete, "tlx.")
+    )
 
     conds_raw = raw.get("conditions")
     if conds_raw is None:
@@ -345,6 +362,7 @@ def config_from_dict(raw: dict[str, Any], source: str = "<dict>") -> StudyConfig
         ordering=ordering,
         seed=seed,
         target_participants=target,
+        pace_s=pace_s,
         task=task,
         practice=practice,
         concentration=ConcentrationConfig(practice_cards, study_cards),

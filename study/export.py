@@ -1,11 +1,14 @@
-"""Export a study database to CSV files and a robomimic-style HDF5 file (docs/DATA.md).
+"""Export a study database to CSV files and an HDF5 file in robomimic's layout (docs/DATA.md).
 
 ``export_study(db_path, out_dir)`` writes, into a new (or empty) folder:
 
-* ``participants.csv``, ``steps.csv``, ``conditions.csv``, ``events.csv``, ``tlx.csv``
+* ``participants.csv``, ``steps.csv``, ``conditions.csv``, ``events.csv``, ``tlx.csv``, with an
+  ISO 8601 column beside every Unix time, and ``interventions.csv`` (``study.analysis_export``)
+* ``codebook.csv``: every column's meaning (``study.codebook``)
 * ``transitions.hdf5``: every robot/human transition of the conditions, one demo per robot
-  episode, in the project's dataset layout (``thrifty_core.datasets``; ``load_dataset`` reads
-  it) plus study extras (event ids, fleet steps, executed actions, per-condition masks)
+  episode, in robomimic's layout (``thrifty_core.datasets``; ``load_dataset`` reads it) plus
+  study extras (event ids, fleet steps, executed actions; filter keys per condition and
+  participant)
 * ``study_config.json`` (the config stored in the database) and ``manifest.json`` (counts)
 
 Everything is written into a temporary folder next to ``out_dir`` and renamed into place at the
@@ -16,22 +19,29 @@ from __future__ import annotations
 
 import csv
 import json
-import shutil  # noqa: F401
-import tempfile  # noqa: F401
 import time
-from collections.abc import Iterator
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from study.analysis_export import (
+    INTERVENTIONS_COLUMNS,
+    check_participants,
+    intervention_rows,
+    iso,
+    wall_of,
+    with_iso,
+)
 from study.errors import ExportError
 from study.metrics import ConditionMetrics, condition_metrics
-from study.outdir import atomic_folder  # noqa: F401 - re-exported for older imports
+from study.outdir import atomic_folder  # re-exported for older imports
 from study.protocol import Study
 from study.store import SOFTWARE, StoredEvent
 from thrifty_core.errors import DatasetError
+from thrifty_core.events import ConditionStart, EpisodeEnd, HumanAction, Reset, RobotAction, Success
 
 PARTICIPANTS_COLUMNS = [
     "participant_id",
@@ -98,6 +108,8 @@ CONDITIONS_COLUMNS = [
     "nominal_step_s",
     "realtime_factor",
     "pace",
+    "pace_s",
+    "clock",
 ]
 EVENTS_COLUMNS = [
     "event_id",
@@ -128,12 +140,20 @@ TLX_COLUMNS = [
     "run_id",
     "t_wall",
 ]
+# analysis columns (docs/DATA.md): withdrawal marks, and an ISO 8601 time beside every Unix one
+PARTICIPANTS_COLUMNS += ["withdrawn", "withdrawn_reason"]
+CONDITIONS_COLUMNS += ["withdrawn"]
+PARTICIPANTS_COLUMNS, STEPS_COLUMNS, CONDITIONS_COLUMNS, EVENTS_COLUMNS, TLX_COLUMNS = (
+    with_iso(c)
+    for c in (PARTICIPANTS_COLUMNS, STEPS_COLUMNS, CONDITIONS_COLUMNS, EVENTS_COLUMNS, TLX_COLUMNS)
+)
 CSV_COLUMNS = {
     "participants.csv": PARTICIPANTS_COLUMNS,
     "steps.csv": STEPS_COLUMNS,
     "conditions.csv": CONDITIONS_COLUMNS,
     "events.csv": EVENTS_COLUMNS,
     "tlx.csv": TLX_COLUMNS,
+    "interventions.csv": INTERVENTIONS_COLUMNS,
 }
 TRANSITIONS_FILE = "transitions.hdf5"
 ACTION_MODES = {"robot_action": 0, "human_action": 1}  # -1: offline (mode given in data)
@@ -161,7 +181,8 @@ def _write_csv(path: Path, columns: list[str], rows: Iterator[dict[str, Any]] | 
         w = csv.writer(f)
         w.writerow(columns)
         for r in rows:
-            w.writerow([_cell(r.get(c)) for c in columns])
+            walls = [wall_of(c) for c in columns]  # an ISO column is written from its Unix one
+            w.writerow([_cell(iso(r.get(u)) if u else r.get(c)) for c, u in zip(columns, walls)])
             n += 1
     return n
 
@@ -322,11 +343,12 @@ def _episodes(events: list[StoredEvent]) -> tuple[list[dict[str, Any]], int]:
     for e in events:
         r = -1 if e.robot is None else e.robot
         arr = e.arrays or {}
-        if e.type in ACTION_MODES:
+        ev = e.event
+        if isinstance(ev, (RobotAction, HumanAction)):
             if "obs" not in arr or "action" not in arr:
                 skipped += 1
                 continue
-            mode = e.data.get("mode", ACTION_MODES[e.type])
+            mode = ev.mode
             if mode not in (-1, 0, 1):
                 mode = ACTION_MODES[e.type]
             cur.setdefault(r, []).append(
@@ -340,13 +362,13 @@ def _episodes(events: list[StoredEvent]) -> tuple[list[dict[str, Any]], int]:
                     int(mode),
                 )
             )
-        elif e.type == "success":
+        elif isinstance(ev, Success):
             meta.setdefault(r, {})["success"] = True
-        elif e.type == "episode_end":
-            close(r, "episode_end", e.data.get("success"), arr.get("obs"))
-        elif e.type == "reset":
+        elif isinstance(ev, EpisodeEnd):
+            close(r, "episode_end", ev.success, arr.get("obs"))
+        elif isinstance(ev, Reset):
             close(r, "reset")
-            meta[r] = {"seed": e.data.get("seed")}
+            meta[r] = {"seed": ev.seed}
     for r in sorted(cur):
         close(r, "condition_end")
     return episodes, skipped
@@ -370,9 +392,9 @@ def _task_defaults(study: Study) -> tuple[dict[str, Any], list[tuple[str, int]]]
         if t.name == "peg":
             from thrifty_core.tasks.peg import PegInsertionTask as cls
         else:
-            from thrifty_core.tasks.stack import BlockStackingTask as cls  # type: ignore
+            from thrifty_core.tasks.stack import BlockStackingTask as cls  # type: ignore[assignment]  # both tasks share the layout attributes
         layout = [(str(k), int(w)) for k, w in cls.OBJECT_LAYOUT + PROPRIO_LAYOUT]
-    except Exception:  # pragma: no cover - layout is documentation only
+    except Exception:  # noqa: BLE001 - the layout is documentation only; never fail an export for it
         layout = []
     return env_args, layout
 
@@ -386,29 +408,34 @@ def _env_args(
     found_env = found_layout = False
     for evs in run_events.values():
         for e in evs:
-            if e.type != "condition_start":
+            ev = e.event
+            if not isinstance(ev, ConditionStart):
                 continue
             if not found_env:
-                v = e.data.get("env_kwargs", e.data.get("env_args"))
+                v = ev.env_kwargs  # old rows' env_args are read as env_kwargs (events.LEGACY_FIELDS)
                 if isinstance(v, dict) and v:
                     env_args = dict(v)
                     env_args.setdefault("task", study.config.task.name)
                     found_env, source = True, f"condition_start event {e.id}"
-            lay = e.data.get("obs_layout")
+            lay = ev.obs_layout
             if not found_layout and isinstance(lay, list) and lay:
                 layout = [(str(k), int(w)) for k, w in lay]
                 found_layout = True
     return env_args, layout, source
 
 
-def write_transitions(study: Study, path: Path) -> dict[str, int]:
+def write_transitions(study: Study, path: Path, keep: set[str] | None = None) -> dict[str, int]:
     """Write the HDF5 dataset (``thrifty_core.datasets`` layout, loadable with
     ``load_dataset``) plus the study's extras; return counts."""
     import h5py
 
     from thrifty_core.datasets import Episode, write_dataset
 
-    runs = [r for r in _all_runs(study) if r["kind"] == "condition" and r["started_wall"]]
+    runs = [
+        r
+        for r in _all_runs(study)
+        if r["kind"] == "condition" and r["started_wall"] and (keep is None or r["pid"] in keep)
+    ]
     run_events = {
         r["id"]: list(
             study.store.iter_events(
@@ -421,7 +448,7 @@ def write_transitions(study: Study, path: Path) -> dict[str, int]:
     }
     episodes: list[Episode] = []
     extras: list[dict[str, np.ndarray]] = []
-    masks: dict[str, list[str]] = {}
+    masks: dict[str, list[int]] = {}  # robomimic filter keys: condition_<C>, participant_<P>
     skipped = 0
     for r in runs:
         eps, sk = _episodes(run_events[r["id"]])
@@ -433,10 +460,10 @@ def write_transitions(study: Study, path: Path) -> dict[str, int]:
                 nxt = np.empty_like(obs)
                 nxt[:-1] = obs[1:]
                 nxt[-1] = ep["final_obs"] if ep["final_obs"] is not None else obs[-1]
-                states = np.stack([t.state for t in trs]) if all(t.state is not None for t in trs) else None
-                executed = (
-                    np.stack([t.executed for t in trs]) if all(t.executed is not None for t in trs) else None
-                )
+                state_rows = [t.state for t in trs if t.state is not None]
+                states = np.stack(state_rows) if len(state_rows) == len(trs) else None
+                executed_rows = [t.executed for t in trs if t.executed is not None]
+                executed = np.stack(executed_rows) if len(executed_rows) == len(trs) else None
                 episode = Episode(
                     obs=obs,
                     actions=np.stack([t.action for t in trs]),
@@ -463,7 +490,8 @@ def write_transitions(study: Study, path: Path) -> dict[str, int]:
                     f"run {r['id']} robot {ep['robot']}: the transitions' arrays do not stack "
                     f"(shapes differ within one episode, from event {trs[0].event_id}): {e}"
                 ) from None
-            masks.setdefault(r["condition"], []).append(f"demo_{len(episodes)}")
+            masks.setdefault(f"condition_{r['condition']}", []).append(len(episodes))
+            masks.setdefault(f"participant_{r['pid']}", []).append(len(episodes))
             episodes.append(episode)
             extra = {
                 "event_ids": np.array([t.event_id for t in trs], np.int64),
@@ -476,19 +504,19 @@ def write_transitions(study: Study, path: Path) -> dict[str, int]:
             extras.append(extra)
     env_args, layout, source = _env_args(study, run_events)
     write_dataset(
-        path, episodes, env_args=env_args, obs_layout=layout, source=f"thrifty-study export of {study.name!r}"
+        path,
+        episodes,
+        env_args=env_args,
+        obs_layout=layout,
+        source=f"thrifty-study export of {study.name!r}",
+        masks=masks,
+        extras=extras,
     )
     with h5py.File(path, "a") as f:
         data = f["data"]
         data.attrs["study"] = study.name
         data.attrs["env_args_source"] = source
         data.attrs["action_mode_meaning"] = "-1 offline, 0 robot, 1 human"
-        for i, extra in enumerate(extras):
-            for k, v in extra.items():
-                data[f"demo_{i}"].create_dataset(k, data=v)
-        mg = f.create_group("mask")
-        for cond, names in masks.items():
-            mg.create_dataset(cond.replace("/", "_"), data=np.array(names, dtype="S"))
     return {"demos": len(episodes), "samples": sum(len(e) for e in episodes), "skipped_transitions": skipped}
 
 
@@ -544,12 +572,28 @@ def tlx_rows(study: Study, run_by_id: dict[int, dict[str, Any]] | None = None) -
     return out
 
 
-def export_study(db_path: str | Path, out_dir: str | Path, *, overwrite: bool = False) -> Path:
-    """Export the study at ``db_path`` into ``out_dir`` (absent or empty); return ``out_dir``."""
+def export_study(
+    db_path: str | Path,
+    out_dir: str | Path,
+    *,
+    overwrite: bool = False,
+    only_participants: Sequence[str] | None = None,
+) -> Path:
+    """Export the study at ``db_path`` into ``out_dir`` (absent or empty); return ``out_dir``.
+    ``only_participants``: only these participants' rows, events and demos (default: everyone)."""
+    from study.codebook import CODEBOOK_FILE, write_codebook
+    from study.withdrawal import withdrawn_participants
+
     out = Path(out_dir)
     with Study.open(db_path) as study, atomic_folder(out, overwrite, kind="export", protect=[db_path]) as tmp:
         counts: dict[str, Any] = {}
-        participants = study.participants()
+        keep = check_participants(study, only_participants)
+        gone = withdrawn_participants(study)
+
+        def kept(pid: str | None) -> bool:
+            return keep is None or pid in keep
+
+        participants = [p for p in study.participants() if kept(p.participant_id)]
         by_pk = {p.row_id: p for p in participants}
         progress = {p.participant_id: study.progress(p.participant_id) for p in participants}
         prow = []
@@ -567,6 +611,8 @@ def export_study(db_path: str | Path, out_dir: str | Path, *, overwrite: bool = 
                     "aborted_steps": sum(s.status == "aborted" for s in pr.steps),
                     "created_wall": p.created_wall,
                     "note": p.note,
+                    "withdrawn": p.participant_id in gone,
+                    "withdrawn_reason": gone[p.participant_id].reason if p.participant_id in gone else None,
                 }
             )
         counts["participants.csv"] = _write_csv(tmp / "participants.csv", PARTICIPANTS_COLUMNS, prow)
@@ -581,6 +627,8 @@ def export_study(db_path: str | Path, out_dir: str | Path, *, overwrite: bool = 
         }
         srows = []
         for r in runs:
+            if not kept(r["pid"]):
+                continue
             dur = None
             if r["started_mono"] is not None and r["ended_mono"] is not None and r["status"] != "interrupted":
                 dur = _seconds(r["ended_mono"] - r["started_mono"])
@@ -595,13 +643,19 @@ def export_study(db_path: str | Path, out_dir: str | Path, *, overwrite: bool = 
             )
         counts["steps.csv"] = _write_csv(tmp / "steps.csv", STEPS_COLUMNS, srows)
 
-        crow = [c.as_csv() for c in collect_condition_rows(study)]
+        crow = [
+            {**c.as_csv(), "withdrawn": c.participant_id in gone}
+            for c in collect_condition_rows(study)
+            if kept(c.participant_id)
+        ]
         counts["conditions.csv"] = _write_csv(tmp / "conditions.csv", CONDITIONS_COLUMNS, crow)
 
         def event_rows() -> Iterator[dict[str, Any]]:
             for e in study.store.iter_events():
                 run = run_by_id.get(e.run) if e.run is not None else None
                 p = by_pk.get(e.participant) if e.participant is not None else None
+                if keep is not None and p is None:
+                    continue  # a subset: only its participants' events
                 yield {
                     "event_id": e.id,
                     "participant_id": p.participant_id if p else None,
@@ -619,9 +673,15 @@ def export_study(db_path: str | Path, out_dir: str | Path, *, overwrite: bool = 
 
         counts["events.csv"] = _write_csv(tmp / "events.csv", EVENTS_COLUMNS, event_rows())
 
-        counts["tlx.csv"] = _write_csv(tmp / "tlx.csv", TLX_COLUMNS, tlx_rows(study, run_by_id))
+        counts["tlx.csv"] = _write_csv(
+            tmp / "tlx.csv", TLX_COLUMNS, [t for t in tlx_rows(study, run_by_id) if kept(t["participant_id"])]
+        )
+        counts["interventions.csv"] = _write_csv(
+            tmp / "interventions.csv", INTERVENTIONS_COLUMNS, intervention_rows(study, keep)
+        )
 
-        counts[TRANSITIONS_FILE] = write_transitions(study, tmp / TRANSITIONS_FILE)
+        counts[TRANSITIONS_FILE] = write_transitions(study, tmp / TRANSITIONS_FILE, keep=keep)
+        write_codebook(tmp / CODEBOOK_FILE)
         (tmp / "study_config.json").write_text(
             json.dumps(study.config.to_dict(), indent=2) + "\n", encoding="utf-8"
         )
@@ -631,6 +691,8 @@ def export_study(db_path: str | Path, out_dir: str | Path, *, overwrite: bool = 
             "schema_version": study.store.schema_version(),
             "software": SOFTWARE,
             "exported_wall": time.time(),
+            "participants": "all" if keep is None else sorted(keep),
+            "withdrawn": sorted(gone),
             "rows": counts,
         }
         (tmp / "manifest.json").write_text(json.dumps(manifest, indent=2) + "\n", encoding="utf-8")

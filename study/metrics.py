@@ -12,21 +12,13 @@ from __future__ import annotations
 import math
 from collections.abc import Iterable, Sequence
 from dataclasses import asdict, dataclass
-from typing import Any, Protocol
+from typing import Any
 
-from thrifty_core.counters import SLOW_REALTIME_FACTOR, Counters
+from thrifty_core.counters import SLOW_REALTIME_FACTOR, Counters, HasEvent
+from thrifty_core.events import Event
 
-
-class _Ev(Protocol):
-    type: str
-    robot: int | None
-    fleet_step: int | None
-    t_mono: float
-    data: dict[str, Any]
-
-
-CONTROL_START = ("help_served", "takeover")  # robot -> human
-CONTROL_END = ("help_ended", "handback")  # human -> robot
+# the events of a run: typed events, or stored rows (study.store.StoredEvent: read as .event)
+_Ev = Event | HasEvent
 
 
 @dataclass(frozen=True)
@@ -48,6 +40,8 @@ class ConditionMetrics:
     speed: float | None = None  # the live run's speed (0 = unpaced); None if not recorded
     nominal_step_s: float | None = None  # nominal fleet time step (env step / speed)
     realtime_factor: float | None = None  # achieved against nominal; None when unpaced
+    pace_s: float | None = None  # the study's seconds per fleet step at speed 1; None: real time
+    clock: str | None = None  # real | virtual (simulate --clock virtual); None: not recorded
 
     def as_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -63,16 +57,16 @@ class ConditionMetrics:
 def union_length(intervals: Iterable[tuple[float, float]]) -> float:
     """Total length covered by the intervals (overlaps counted once)."""
     total = 0.0
-    cur_s = cur_e = None
+    span: tuple[float, float] | None = None  # the union's current piece
     for s, e in sorted((s, e) for s, e in intervals if e > s):
-        if cur_e is None or s > cur_e:
-            if cur_e is not None:
-                total += cur_e - cur_s  # type: ignore[operator]
-            cur_s, cur_e = s, e
+        if span is None or s > span[1]:
+            if span is not None:
+                total += span[1] - span[0]
+            span = (s, e)
         else:
-            cur_e = max(cur_e, e)
-    if cur_e is not None:
-        total += cur_e - cur_s  # type: ignore[operator]
+            span = (span[0], max(span[1], e))
+    if span is not None:
+        total += span[1] - span[0]
     return total
 
 
@@ -110,6 +104,8 @@ def condition_metrics(events: Sequence[_Ev]) -> ConditionMetrics:
         speed=c.speed,
         nominal_step_s=c.nominal_step_s,
         realtime_factor=c.realtime_factor(),
+        pace_s=c.pace_s,
+        clock=c.clock,
     )
 
 

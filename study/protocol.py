@@ -44,8 +44,9 @@ import re
 import secrets
 import socket
 import uuid
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
+from enum import StrEnum
 from pathlib import Path
 from typing import Any
 
@@ -54,19 +55,24 @@ from study.config import StudyConfig, config_from_dict, load_config
 from study.errors import ProtocolError, TLXError
 from study.latin import condition_order
 from study.store import RunSink, StudyStore
-from thrifty_core.events import Clock, Emitter, SystemClock
+from thrifty_core.events import Clock, ConditionEnd, ConditionStart, Emitter, SystemClock, decode_event
 
 PARTICIPANT_ID_RE = re.compile(r"^[A-Za-z0-9_-]{1,32}$")
 _ID_ALPHABET = "ABCDEFGHJKLMNPQRSTUVWXYZ23456789"  # no 0/O, 1/I
 
-STEP_KINDS: tuple[str, ...] = (
-    "practice_concentration",
-    "practice_operator_demo",
-    "practice_robot_gated",
-    "practice_human_gated",
-    "condition",
-    "tlx",
-)
+
+class StepKind(StrEnum):
+    """The kinds of session steps (stored as their value in ``condition_run.kind``)."""
+
+    PRACTICE_CONCENTRATION = "practice_concentration"
+    PRACTICE_OPERATOR_DEMO = "practice_operator_demo"
+    PRACTICE_ROBOT_GATED = "practice_robot_gated"
+    PRACTICE_HUMAN_GATED = "practice_human_gated"
+    CONDITION = "condition"
+    TLX = "tlx"
+
+
+STEP_KINDS: tuple[str, ...] = tuple(StepKind)
 FINISHED = ("completed", "ended_early", "aborted")  # done: the session may go on
 
 
@@ -107,7 +113,7 @@ def build_plan(config: StudyConfig, order: list[int], participant_id: str = "") 
     task = {k: v for k, v in vars(config.task).items() if v is not None}
     steps: list[dict[str, Any]] = []
 
-    def add(kind: str, params: dict[str, Any], **cols: Any) -> None:
+    def add(kind: StepKind, params: dict[str, Any], **cols: Any) -> None:
         steps.append(
             {
                 "kind": kind,
@@ -121,10 +127,10 @@ def build_plan(config: StudyConfig, order: list[int], participant_id: str = "") 
         )
 
     if pr.concentration:
-        add("practice_concentration", {"cards": config.concentration.practice_cards})
+        add(StepKind.PRACTICE_CONCENTRATION, {"cards": config.concentration.practice_cards})
     if pr.operator_demo:
         add(
-            "practice_operator_demo",
+            StepKind.PRACTICE_OPERATOR_DEMO,
             {
                 "episodes": 1,
                 "robots": pr.robots,
@@ -137,7 +143,7 @@ def build_plan(config: StudyConfig, order: list[int], participant_id: str = "") 
         )
     if pr.robot_gated_episode:
         add(
-            "practice_robot_gated",
+            StepKind.PRACTICE_ROBOT_GATED,
             {
                 "episodes": 1,
                 "robots": pr.robots,
@@ -152,7 +158,7 @@ def build_plan(config: StudyConfig, order: list[int], participant_id: str = "") 
         )
     if pr.human_gated_exploration:
         add(
-            "practice_human_gated",
+            StepKind.PRACTICE_HUMAN_GATED,
             {"free_exploration": True, "robots": pr.robots, "task": task},
             algorithm=pr.human_gated_algorithm,
             gating="human",
@@ -188,21 +194,23 @@ def build_plan(config: StudyConfig, order: list[int], participant_id: str = "") 
         }
         if c.gating == "robot":
             params["cards"] = c.cards
-        add("condition", params, condition=c.name, position=pos, algorithm=c.algorithm, gating=c.gating)
+        add(
+            StepKind.CONDITION, params, condition=c.name, position=pos, algorithm=c.algorithm, gating=c.gating
+        )
         if mode in ("per_condition", "full"):
             extra = {"pairs": pairs(f"part{pos}")} if each_part else {}
             add(
-                "tlx",
+                StepKind.TLX,
                 {**tlx_common, "rates": [c.name], **extra},
                 condition=c.name,
                 position=pos,
                 algorithm=c.algorithm,
             )
     if mode == "paper":
-        add("tlx", {**tlx_common, "rates": names})
+        add(StepKind.TLX, {**tlx_common, "rates": names})
     if config.tlx.pairwise_weights and not each_part:
         add(
-            "tlx",
+            StepKind.TLX,
             {**tlx_common, "rates": [], "pairwise": True, "weights_for": names, "pairs": pairs("session")},
         )
     return steps
@@ -216,7 +224,7 @@ class Step:
     participant_id: str
     index: int  # 0-based position in the session
     attempt: int
-    kind: str
+    kind: StepKind
     status: str
     flags: tuple[str, ...]
     condition: str | None
@@ -234,27 +242,33 @@ class Step:
 
     @property
     def title(self) -> str:
-        p = self.params
-        if self.kind == "practice_concentration":
-            return f"Practice: Concentration ({p.get('cards')} cards)"
-        if self.kind == "practice_operator_demo":
-            return "Practice: the experimenter demonstrates one robot-gated episode"
-        if self.kind == "practice_robot_gated":
-            return "Practice: robot-gated (until one help request is served and handed back)"
-        if self.kind == "practice_human_gated":
-            return "Practice: explore the human-gated interface"
-        if self.kind == "condition":
-            return (
-                f"Condition {self.position}/{p.get('of')}: {self.condition} "
-                f"({self.algorithm}, {self.gating}-gated, {p.get('fleet_steps')} fleet steps)"
-            )
-        if self.kind == "tlx" and "weights_for" in p:
-            return "NASA-TLX: the 15 pairwise comparisons (weights for every part)"
-        if self.kind == "tlx":
-            rates = p.get("rates", [])
-            what = ", ".join(rates) if len(rates) <= 1 else f"all {len(rates)} conditions"
-            return f"NASA-TLX ({p.get('mode')}): {what}"
-        return self.kind
+        return _TITLES[self.kind](self)
+
+
+def _tlx_title(step: Step) -> str:
+    p = step.params
+    if "weights_for" in p:
+        return "NASA-TLX: the 15 pairwise comparisons (weights for every part)"
+    rates = p.get("rates", [])
+    what = ", ".join(rates) if len(rates) <= 1 else f"all {len(rates)} conditions"
+    return f"NASA-TLX ({p.get('mode')}): {what}"
+
+
+_TITLES: dict[StepKind, Callable[[Step], str]] = {
+    StepKind.PRACTICE_CONCENTRATION: lambda s: f"Practice: Concentration ({s.params.get('cards')} cards)",
+    StepKind.PRACTICE_OPERATOR_DEMO: lambda s: (
+        "Practice: the experimenter demonstrates one robot-gated episode"
+    ),
+    StepKind.PRACTICE_ROBOT_GATED: lambda s: (
+        "Practice: robot-gated (until one help request is served and handed back)"
+    ),
+    StepKind.PRACTICE_HUMAN_GATED: lambda s: "Practice: explore the human-gated interface",
+    StepKind.CONDITION: lambda s: (
+        f"Condition {s.position}/{s.params.get('of')}: {s.condition} "
+        f"({s.algorithm}, {s.gating}-gated, {s.params.get('fleet_steps')} fleet steps)"
+    ),
+    StepKind.TLX: _tlx_title,
+}
 
 
 @dataclass(frozen=True)
@@ -477,7 +491,7 @@ class Study:
             participant_id=pid,
             index=row["step_index"],
             attempt=row["attempt"],
-            kind=row["kind"],
+            kind=StepKind(row["kind"]),
             status=row["status"],
             flags=_flags(row["flags"]),
             condition=row["condition"],
@@ -497,8 +511,8 @@ class Study:
     def steps(self, participant_id: str) -> list[Step]:
         """The session's steps (latest attempt of each), in order."""
         p = self.participant(participant_id)
-        with self.store._lock:
-            rows = self._latest_rows(self.store._conn, p.row_id)
+        with self.store.reading("reading the session's steps") as conn:
+            rows = self._latest_rows(conn, p.row_id)
         return [self._step(r, p.participant_id) for r in rows]
 
     def current_step(self, participant_id: str) -> Step | None:
@@ -595,14 +609,18 @@ class Study:
             "('condition_start', 'condition_end') ORDER BY id",
             (r["id"],),
         ):
-            d = json.loads(data)
-            keys = ("planned_steps", "fleet_steps") if typ == "condition_start" else ("steps", "fleet_steps")
-            v = next(
-                (d[k] for k in keys if isinstance(d.get(k), int) and not isinstance(d.get(k), bool)), None
+            ev = decode_event(typ, json.loads(data))  # old rows' fleet_steps: events.LEGACY_FIELDS
+            raw = (
+                ev.planned_steps
+                if isinstance(ev, ConditionStart)
+                else ev.steps
+                if isinstance(ev, ConditionEnd)
+                else None
             )
-            if typ == "condition_start" and planned is None:
+            v = raw if isinstance(raw, int) and not isinstance(raw, bool) else None
+            if isinstance(ev, ConditionStart) and planned is None:
                 planned = v
-            elif typ == "condition_end" and v is not None:
+            elif isinstance(ev, ConditionEnd) and v is not None:
                 run = v
         if planned is None:
             fs = json.loads(r["params"]).get("fleet_steps")
@@ -627,7 +645,7 @@ class Study:
         wall, mono = self._now()
         with self.store.transaction("completing a step") as conn:
             r = self._require_active(conn, p)
-            if r["kind"] == "tlx":
+            if r["kind"] == StepKind.TLX:
                 required = self._required_ratings(conn, p, json.loads(r["params"]))
                 if required:
                     raise ProtocolError(
@@ -635,7 +653,7 @@ class Study:
                     )
             planned = ran = None
             status = "completed"
-            if r["kind"] == "condition":
+            if r["kind"] == StepKind.CONDITION:
                 planned, ran = self._steps_of_run(conn, r)
                 if planned is not None and ran is not None and ran < planned:
                     status = "ended_early"
@@ -679,7 +697,7 @@ class Study:
                 raise ProtocolError(f"participant {participant_id!r}'s session is finished: nothing to abort")
             flags = _add_flags(r["flags"], *extra, *more_flags)
             planned = ran = None
-            if r["kind"] == "condition" and r["status"] == "active":
+            if r["kind"] == StepKind.CONDITION and r["status"] == "active":
                 planned, ran = self._steps_of_run(conn, r)
             conn.execute(
                 "UPDATE condition_run SET status = 'aborted', flags = ?, reason = ?, "
@@ -736,7 +754,7 @@ class Study:
             if r is None:
                 return None
             self._check_owner(r, force, participant_id)
-            if r["kind"] == "condition" and not continue_condition:
+            if r["kind"] == StepKind.CONDITION and not continue_condition:
                 last = conn.execute(
                     "SELECT t_wall, t_mono FROM events WHERE condition_run = ? ORDER BY id DESC LIMIT 1",
                     (r["id"],),
@@ -843,16 +861,20 @@ class Study:
         comparisons in this participant's order. None when the step asks nothing (every part
         it rates did not complete and ``ask_incomplete`` is off): complete it without answers."""
         p = self.participant(participant_id)
-        with self.store._lock:
-            conn = self.store._conn
+        with self.store.reading("reading the questionnaire") as conn:
             r = self._require_active(conn, p)
-            if r["kind"] != "tlx":
+            if r["kind"] != StepKind.TLX:
                 raise ProtocolError(
                     f"the active step of {participant_id!r} is {r['kind']}, not a NASA-TLX step"
                 )
             params = json.loads(r["params"])
             asked = self._required_ratings(conn, p, params)
-            runs = {n: self._condition_run(conn, p.row_id, n) for n in asked}
+            runs: dict[str, dict[str, Any]] = {}
+            for n in asked:
+                run = self._condition_run(conn, p.row_id, n)
+                if run is None:  # pragma: no cover - asked parts are conditions that ran
+                    raise ProtocolError(f"{participant_id!r}: no run of condition {n!r} to ask about")
+                runs[n] = run
         if not asked:
             return None
         pairs = params.get("pairs") or (
@@ -900,7 +922,7 @@ class Study:
             raise TLXError("TLX ratings must map condition name -> {scale: value}")
         with self.store.transaction("storing TLX answers") as conn:
             r = self._require_active(conn, p)
-            if r["kind"] != "tlx":
+            if r["kind"] != StepKind.TLX:
                 raise ProtocolError(
                     f"the active step of {participant_id!r} is {r['kind']}, not a NASA-TLX step"
                 )
@@ -938,14 +960,15 @@ class Study:
             for name, vals in clean.items():
                 crun = self._condition_run(conn, p.row_id, name)
                 for scale, value in vals.items():
-                    w = weights[name][scale] if weights[name] else None
+                    wn = weights[name]
+                    w = wn[scale] if wn else None
                     conn.execute(
                         "INSERT INTO tlx (participant, condition, condition_run, tlx_run, mode, "
                         "scale, value, weight, t_wall) VALUES (?,?,?,?,?,?,?,?,?)",
                         (p.row_id, name, crun["id"] if crun else None, r["id"], mode, scale, value, w, wall),
                     )
                 if weights[name]:
-                    for pair, chosen in pairwise[name].items():  # type: ignore[index]
+                    for pair, chosen in pairwise[name].items():  # type: ignore[index]  # set when weights[name]
                         a, b = sorted(tlxmod._pair_key(pair))
                         conn.execute(
                             "INSERT INTO tlx_pairwise (participant, condition, tlx_run, scale_a, "

@@ -8,6 +8,9 @@ deviation and is "n/a" with fewer than two participants. Runs that **ended early
 before their fleet steps) are listed in their own section and left out of Table 7, the figures
 and the statistics unless ``include_ended_early=True`` (then they are marked). Each run's
 real-time factor is shown; runs below 0.9x real time are flagged (their times are inflated).
+The "Statistics (within-subject)" section and ``stats.csv`` hold the Friedman and pairwise
+Wilcoxon tests of the counted runs (``study.stats``). Withdrawn participants
+(``study.withdrawal``) are left out of everything and listed under "Withdrawn".
 """
 
 from __future__ import annotations
@@ -21,9 +24,13 @@ from study.export import collect_condition_rows, tlx_rows
 from study.metrics import SLOW_REALTIME_FACTOR, mean_sd
 from study.outdir import atomic_folder
 from study.protocol import Study
+from study.stats import STATS_COLUMNS, measure_stats, report_lines, stats_rows
 from study.tlx import SCALES
+from study.withdrawal import withdrawn_participants
 
 FIGURES = ("wallclock.png", "tlx.png", "scores.png", "interventions.png")
+TESTED = ("human_teleop_s", "total_s", "robot_successes", "pairs_found", "interventions")
+"""The measures the within-subject tests are run on (with the TLX scales; study/stats.py)."""
 METRICS = (
     ("human_teleop_s", "Human wall clock time (s)"),
     ("total_s", "Total wall clock time (s)"),
@@ -108,7 +115,8 @@ def write_report(
         cfg = study.config
         names = [c.name for c in cfg.conditions]
         algo = {c.name: c.algorithm for c in cfg.conditions}
-        rows = collect_condition_rows(study)
+        gone = withdrawn_participants(study)  # left out of everything below
+        rows = [r for r in collect_condition_rows(study) if r.participant_id not in gone]
         early = [r for r in rows if r.status == "ended_early"]
         counted = ("completed", "ended_early") if include_ended_early else ("completed",)
         done = [r for r in rows if r.status in counted and r.metrics is not None]
@@ -116,11 +124,13 @@ def write_report(
         early_in = {r.condition for r in done if r.status == "ended_early"}
         mark = {n: " †" if n in early_in else "" for n in names}
         vals: dict[str, dict[str, list[float]]] = {n: {k: [] for k, _ in METRICS} for n in names}
+        per_p: dict[str, dict[str, dict[str, float]]] = {}  # measure -> participant -> condition -> value
         for r in done:
-            md = r.metrics.as_dict()  # type: ignore[union-attr]
+            md = r.metrics.as_dict()  # type: ignore[union-attr]  # `done` rows have metrics
             for k, _ in METRICS:
                 if md[k] is not None:
                     vals[r.condition][k].append(float(md[k]))
+                    per_p.setdefault(k, {}).setdefault(r.participant_id, {})[r.condition] = float(md[k])
         # TLX: answers about parts that completed (flagged ones, about parts that did not,
         # are counted apart); full mode adds the raw and weighted TLX scores per part
         tlx_mode = cfg.tlx.mode
@@ -129,11 +139,22 @@ def write_report(
         tlx: dict[str, dict[str, list[float]]] = {n: {s: [] for s in scales + score_keys_tlx} for n in names}
         tlx_flagged: set[tuple[str, str]] = set()
         for t in tlx_rows(study):
+            if t["participant_id"] in gone:
+                continue
             if t["flagged"]:
                 tlx_flagged.add((t["participant_id"], t["condition"]))
             elif t["condition"] in tlx and t["scale"] in tlx[t["condition"]]:
                 tlx[t["condition"]][t["scale"]].append(float(t["value"]))
-        parts = study.study_progress()
+                per_p.setdefault(f"tlx_{t['scale']}", {}).setdefault(t["participant_id"], {})[
+                    t["condition"]
+                ] = float(t["value"])
+        parts = [p for p in study.study_progress() if p.participant.participant_id not in gone]
+        tested = [(k, dict(METRICS)[k]) for k in TESTED] + [
+            (f"tlx_{s}", "TLX " + (SCALES[s].label if s in SCALES else s.replace("_", " ")))
+            for s in scales + score_keys_tlx
+        ]
+        n_stat = len({r.participant_id for r in done})
+        results = [measure_stats(k, lab, per_p.get(k, {}), names) for k, lab in tested]
 
         lines = [f"# Study report: {study.name}", ""]
         lines.append(
@@ -150,23 +171,37 @@ def write_report(
             f"Participants: {len(parts)} ({finished} finished). Statistics use "
             f"{what}; values are mean ± sample sd over participants (n/a with fewer "
             "than 2)."
+            + (
+                f' {len(gone)} withdrawn participant(s) are left out of everything below (see "Withdrawn").'
+                if gone
+                else ""
+            )
         )
         ran = [r for r in rows if r.metrics is not None and r.status != "pending"]
         slow = [
-            r
+            (r, r.metrics.realtime_factor)
             for r in ran
-            if r.metrics.realtime_factor is not None and r.metrics.realtime_factor < SLOW_REALTIME_FACTOR
+            if r.metrics is not None
+            and r.metrics.realtime_factor is not None
+            and r.metrics.realtime_factor < SLOW_REALTIME_FACTOR
         ]
         if slow:
             lines += [
                 "",
                 f"⚠️ **{len(slow)} run(s) ran below {SLOW_REALTIME_FACTOR}x real time** "
                 "(the machine was too slow for the fleet clock): their wall clock times are "
-                "inflated. "
-                + ", ".join(
-                    f"{r.participant_id}/{r.condition} {r.metrics.realtime_factor:.2f}x" for r in slow
-                ),
+                "inflated. " + ", ".join(f"{r.participant_id}/{r.condition} {rtf:.2f}x" for r, rtf in slow),
             ]
+        # the pace used (seconds per fleet step) and the clock: the paper's setup ran ~1.75 s/step
+        ms = [r.metrics for r in ran if r.metrics is not None]
+        paces = sorted({round(m.nominal_step_s, 4) for m in ms if m.nominal_step_s})
+        clocks = sorted({m.clock for m in ms if m.clock})
+        if paces or clocks:
+            pace = ", ".join(f"{x:g} s" for x in paces) if paces else "unpaced"
+            clock = f"; clock: {', '.join(clocks)}" if clocks else ""
+            if "virtual" in clocks:
+                clock += " (a simulated run: every time in this report is virtual time)"
+            lines += ["", f"Pace: {pace} per fleet step (the paper's setup: about 1.75 s){clock}."]
         lines += ["", "## Conditions", ""]
         lines += _table(
             [
@@ -269,6 +304,7 @@ def write_report(
                 "(flagged in tlx.csv) are not in these statistics.",
             ]
         lines += ["", "![NASA-TLX](tlx.png)", ""]
+        lines += report_lines(results, n_stat)
         if early:
             lines += ["## Ended early", ""]
             lines.append(
@@ -305,6 +341,12 @@ def write_report(
                     [r.participant_id, r.condition, r.status, r.flags or "-", str(r.attempts)]
                     for r in excluded
                 ],
+            )
+            lines.append("")
+        if gone:
+            lines += ["## Withdrawn", ""]
+            lines += _table(
+                ["Participant", "Reason"], [[w.participant_id, w.reason or "-"] for w in gone.values()]
             )
             lines.append("")
         restarted = [r for r in done if r.attempts > 1]
@@ -345,6 +387,12 @@ def write_report(
                             "" if sd is None else repr(sd),
                         ]
                     )
+
+        with open(tmp / "stats.csv", "w", newline="", encoding="utf-8") as f:
+            sw = csv.DictWriter(f, STATS_COLUMNS, restval="")
+            sw.writeheader()
+            for row in stats_rows(results):
+                sw.writerow({k: repr(v) if isinstance(v, float) else v for k, v in row.items()})
 
         def save(fig: Any, name: str) -> None:
             fig.tight_layout()

@@ -22,7 +22,7 @@ import os
 import sqlite3
 import threading
 import time
-from collections.abc import Iterator, Sequence
+from collections.abc import Iterator, Mapping, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
@@ -31,7 +31,7 @@ from typing import Any
 import numpy as np
 
 from study.errors import StoreError
-from thrifty_core.events import EVENT_TYPES, Event
+from thrifty_core.events import EVENT_CLASSES, Event, UnknownEventType, decode_event
 
 SOFTWARE = "thrifty-study 0.1.0"
 DEFAULT_BUSY_TIMEOUT_S = 5.0
@@ -272,7 +272,7 @@ def encode_data(data: dict[str, Any]) -> str:
     return json.dumps(_jsonable(data), separators=(",", ":"), allow_nan=False)
 
 
-def encode_arrays(arrays: dict[str, Any]) -> bytes | None:
+def encode_arrays(arrays: Mapping[str, Any]) -> bytes | None:
     """``np.savez`` bytes (uncompressed: the arrays are small and emit must be fast)."""
     if not arrays:
         return None
@@ -296,7 +296,9 @@ def decode_arrays(blob: bytes | None) -> dict[str, np.ndarray]:
 
 @dataclass
 class StoredEvent:
-    """An event as read back: ids resolved, data decoded; ``arrays`` only if asked for."""
+    """An event row as read back: ids resolved, ``data`` the stored JSON as written (what
+    ``events.csv`` shows), ``arrays`` only if asked for; :attr:`event` is the row as its event
+    class (old field names mapped: ``thrifty_core.events.LEGACY_FIELDS``)."""
 
     id: int
     participant: int | None  # participant row id
@@ -308,6 +310,22 @@ class StoredEvent:
     t_wall: float
     data: dict[str, Any]
     arrays: dict[str, np.ndarray] | None = None
+
+    @property
+    def event(self) -> Event:
+        """The typed event (decoded on each access; read it once per row)."""
+        try:
+            return decode_event(
+                self.type,
+                self.data,
+                robot=self.robot,
+                fleet_step=self.fleet_step,
+                t_mono=self.t_mono,
+                t_wall=self.t_wall,
+                arrays=self.arrays,
+            )
+        except UnknownEventType:
+            raise StoreError(f"event {self.id} has an unknown type {self.type!r}") from None
 
 
 # ------------------------------------------------------------------------------- the store
@@ -487,6 +505,16 @@ class StudyStore:
                 _rollback(self._conn)
                 raise
 
+    @contextmanager
+    def reading(self, what: str = "reading") -> Iterator[sqlite3.Connection]:
+        """The connection under the store's lock, for several reads that belong together (no
+        other thread of this process writes between them); any SQLite error -> StoreError."""
+        with self._lock:
+            try:
+                yield self._conn
+            except sqlite3.Error as e:
+                raise _describe(e, self.path, what) from None
+
     def query(self, sql: str, params: Sequence[Any] = (), what: str = "reading") -> list[dict[str, Any]]:
         with self._lock:
             try:
@@ -520,10 +548,6 @@ class StudyStore:
             if self._current[1] == run:
                 self._current = (self._current[0], None)
 
-    @property
-    def current_run(self) -> int | None:
-        return self._current[1]
-
     def emit(self, event: Event) -> None:
         """Record ``event`` into the current run; returns once it is committed to disk."""
         self.record(event)
@@ -539,8 +563,8 @@ class StudyStore:
         """Insert one event (one fsynced transaction) and return its id."""
         if self.readonly:
             raise StoreError(f"{self.path}: opened read-only; event {event.type!r} not recorded")
-        if event.type not in EVENT_TYPES:
-            raise StoreError(f"unknown event type {event.type!r}; not recorded")
+        if not isinstance(event, Event) or EVENT_CLASSES.get(event.type) is not type(event):
+            raise StoreError(f"unknown event type {getattr(event, 'type', event)!r}; not recorded")
         try:
             t_mono = float(event.t_mono)
             t_wall = float(event.t_wall)
@@ -567,6 +591,8 @@ class StudyStore:
                 )
             except sqlite3.Error as e:
                 raise _describe(e, self.path, f"recording event {event.type!r}") from None
+            if cur.lastrowid is None:  # pragma: no cover - an INSERT always sets it
+                raise StoreError(f"{self.path}: event {event.type!r} got no id")
             self.last_event_id = int(cur.lastrowid)
             return self.last_event_id
 
@@ -583,7 +609,8 @@ class StudyStore:
         cols = "id, participant, condition_run, type, robot, fleet_step, t_mono, t_wall, data"
         if arrays:
             cols += ", arrays"
-        where, params = [], []
+        where: list[str] = []
+        params: list[Any] = []
         if run is not None:
             where.append("condition_run = ?")
             params.append(run)

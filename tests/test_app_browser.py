@@ -10,89 +10,56 @@ from __future__ import annotations
 
 import shutil
 import time
-from pathlib import Path
 
 import numpy as np
 import pytest
-from waiting import free_port, wait_for  # noqa: E402
+from waiting import (
+    free_port,
+    headless_chromium,
+    policy_cache,
+    running_app,
+    shot,
+    tiny_prepare,
+    wait_for,
+    wait_participant_bridge,
+)
 
 from app.ui import MODE_COLOR
 
 pytestmark = pytest.mark.browser
 
 CHROMIUM = shutil.which("chromium")
-ARGS = [
-    "--headless",
-    "--no-sandbox",
-    "--disable-gpu",
-    "--disable-background-networking",
-    "--disable-component-update",
-    "--disable-sync",
-    "--no-first-run",
-]
 ALWAYS_ASK_CEDE = {"delta_h": -1.0, "beta_h": 2.0, "delta_r": 1e9, "beta_r": 2.0}
-
-
-def shot(page, name: str) -> None:
-    """Screenshots go to $THRIFTY_ARTIFACTS (e.g. docs/img when refreshing the docs)."""
-    import os
-
-    folder = os.environ.get("THRIFTY_ARTIFACTS")
-    if folder:
-        Path(folder).mkdir(parents=True, exist_ok=True)
-        page.screenshot(path=str(Path(folder) / f"{name}.png"))
 
 
 @pytest.fixture(scope="module")
 def app(tmp_path_factory):
     if CHROMIUM is None:
         pytest.skip("Debian chromium is not installed (apt-get install -y chromium)")
-    import os
-    import tempfile
+    from app.server import ServeConfig
 
-    from app.prepare import PrepareConfig
-    from app.server import ServeConfig, ThriftyApp
-
-    # prepared policies are cached by their settings: reruns start in seconds
-    cache = Path(os.environ.get("THRIFTY_TEST_CACHE", Path(tempfile.gettempdir()) / "thrifty-test-cache"))
     cfg = ServeConfig(
         demo=True,
         port=free_port(),
         experimenter_port=free_port(),
         bridge_port=free_port(),
-        cache=cache,
+        cache=policy_cache(),  # prepared policies are cached by their settings: reruns start in seconds
         speed=2.0,
         blackout=True,
-        prepare=PrepareConfig(demos=2, q_rollouts=1, policy_steps=60, q_steps=60, workers=1),
+        prepare=tiny_prepare(),
         threshold_overrides={"thrifty": ALWAYS_ASK_CEDE},
     )
-    a = ThriftyApp(cfg).start()
-    assert a.ready.wait(900), "the app did not get ready"
-    assert not a.message, a.message
-    yield a
-    a.stop()
+    yield from running_app(cfg)
 
 
 @pytest.fixture(scope="module")
 def page(app):
-    from playwright.sync_api import sync_playwright
-
-    with sync_playwright() as p:
-        browser = p.chromium.launch(executable_path=CHROMIUM, args=ARGS)
+    for browser in headless_chromium():
         pg = browser.new_page(viewport={"width": 1280, "height": 760})
         pg.goto(f"http://127.0.0.1:{app.cfg.port}")
         pg.wait_for_selector("[data-testid=teleop-banner]", timeout=60_000)
-        wait_for(
-            lambda: (
-                app.participant is not None
-                and app.bridge.page(app.participant)
-                and app.bridge.page(app.participant).connected
-            ),
-            30,
-            "the bridge to connect",
-        )
+        wait_participant_bridge(app)
         yield pg
-        browser.close()
 
 
 def events(app, *types):
@@ -189,7 +156,7 @@ def test_the_idle_teleop_view_is_black_and_says_so(app, page):
         lambda: page.get_attribute("[data-testid=teleop-banner]", "data-state") == "idle", 30, "idle banner"
     )
     assert "No robot currently needs help" in page.inner_text("[data-testid=teleop-banner]")
-    assert app._black is True
+    assert app.ui_loop.view.black is True
     assert not any(r.root_frame.visible for r in app.scene.robots)
     shot(page, "app_idle_black")
 

@@ -12,12 +12,10 @@ from __future__ import annotations
 import json
 import os
 import shutil
-import tempfile
 from collections import Counter
-from pathlib import Path
 
 import pytest
-from waiting import free_port  # noqa: E402
+from waiting import free_port, new_study, policy_cache, running_app, tiny_prepare
 
 pytestmark = pytest.mark.browser
 
@@ -52,35 +50,24 @@ def study_config(fleet_steps: int, robots: int, *, practice: bool = True) -> dic
 def app(tmp_path_factory):
     if CHROMIUM is None:
         pytest.skip("Debian chromium is not installed (apt-get install -y chromium)")
-    from app.prepare import PrepareConfig
-    from app.server import ServeConfig, ThriftyApp
-    from study.config import config_from_dict
-    from study.protocol import Study
+    from app.server import ServeConfig
 
-    db = tmp_path_factory.mktemp("bot") / "study.db"
-    st = Study.create(db, config_from_dict(study_config(8, 2)))
-    st.add_participant("B1")
-    st.close()
-    cache = Path(os.environ.get("THRIFTY_TEST_CACHE", Path(tempfile.gettempdir()) / "thrifty-test-cache"))
+    db = new_study(tmp_path_factory.mktemp("bot") / "study.db", study_config(8, 2), "B1")
     cfg = ServeConfig(
         study=db,
         participant="B1",
         port=free_port(),
         experimenter_port=free_port(),
         bridge_port=free_port(),
-        cache=cache,
+        cache=policy_cache(),
         speed=2.0,
         robots=2,
         debug_endpoint=True,
         token=TOKEN,
-        prepare=PrepareConfig(demos=2, q_rollouts=1, policy_steps=60, q_steps=60, workers=1),
+        prepare=tiny_prepare(),
         threshold_overrides={"thrifty": ALWAYS_ASK_CEDE},
     )
-    a = ThriftyApp(cfg).start()
-    assert a.ready.wait(900), "the app did not get ready"
-    assert not a.message, a.message
-    yield a
-    a.stop()
+    yield from running_app(cfg)
 
 
 def test_the_bot_does_a_whole_study_and_the_study_file_shows_it(app, tmp_path):

@@ -24,19 +24,11 @@ from collections.abc import Callable, Iterator
 from typing import Any
 
 import pytest
+from waiting import BROWSER_ARGS
 
 from app.bridge import BRIDGE_KEYS, BridgeError, KeyBridge, KeyEvent, parse_key_message
 
 CHROMIUM = shutil.which("chromium")
-CHROMIUM_ARGS = [
-    "--headless",
-    "--no-sandbox",
-    "--disable-gpu",
-    "--disable-background-networking",
-    "--disable-component-update",
-    "--disable-sync",
-    "--no-first-run",
-]
 
 
 class Recorder:
@@ -343,7 +335,7 @@ def browser() -> Iterator[Any]:
     except ImportError:
         pytest.skip("playwright (python) is not installed")
     with sync_playwright() as p:
-        b = p.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS)
+        b = p.chromium.launch(executable_path=CHROMIUM, args=BROWSER_ARGS)
         try:
             yield b
         finally:
@@ -518,14 +510,14 @@ def test_chime_is_blocked_until_one_click_then_plays(page: tuple[Any, int], app:
     assert app.bridge.chime(cid) == 1
     pg.wait_for_function("window.__thriftyChimes.requested === 1", timeout=5000)
     assert chimes()["played"] == 0 and chimes()["blocked"] == 1
-    assert _wait_until(lambda: app.bridge.page(cid).chimes_blocked == 1)  # type: ignore[union-attr]
+    assert _wait_until(lambda: app.bridge.page(cid).chimes_blocked == 1)  # type: ignore[union-attr]  # the page exists once connected
     pg.locator("#thrifty-sound-prompt").click()
-    assert _wait_until(lambda: app.bridge.page(cid).audio_unlocked, 5.0)  # type: ignore[union-attr]
+    assert _wait_until(lambda: app.bridge.page(cid).audio_unlocked, 5.0)  # type: ignore[union-attr]  # the page exists once connected
     assert pg.locator("#thrifty-sound-prompt").count() == 0
     assert app.bridge.chime(None) >= 1  # broadcast reaches this page too
     pg.wait_for_function("window.__thriftyChimes.played === 1", timeout=5000)
     assert chimes()["blocked"] == 1
-    assert _wait_until(lambda: app.bridge.page(cid).chimes_played == 1)  # type: ignore[union-attr]
+    assert _wait_until(lambda: app.bridge.page(cid).chimes_played == 1)  # type: ignore[union-attr]  # the page exists once connected
     # The audio clock ran through the chime: it was rendered, not just scheduled.
     pg.wait_for_function("window.__thriftyChimes.completed === 1", timeout=5000)
     st = pg.evaluate("window.__thriftyBridge.state.audioState")
@@ -554,7 +546,7 @@ def test_keydown_to_python_latency(page: tuple[Any, int], app: App) -> None:
         app.rec.wait_count(cid, before + 2, 5.0)
         time.sleep(0.02)
     assert len(app.rec.of(cid)) == 2 * n
-    p95 = lambda xs: sorted(xs)[int(0.95 * (len(xs) - 1))]  # noqa: E731
+    p95 = lambda xs: sorted(xs)[int(0.95 * (len(xs) - 1))]  # noqa: E731 - a one-line local helper
     report = {
         "page_keydown_to_python_ms": {
             "median": round(statistics.median(page_to_py), 2), "p95": round(p95(page_to_py), 2)

@@ -133,6 +133,8 @@ def test_help_has_text_on_every_option(capsys):
         "study add": [cli.StudyAdd],
         "study progress": [cli.StudyProgress],
         "study abort": [cli.StudyAbort],
+        "study withdraw": [cli.StudyWithdraw],
+        "replay": [cli.Replay],
     }
     for sub, classes in subs.items():
         documented: set[str] = set()
@@ -254,6 +256,7 @@ def test_experiment_refuses_before_making_its_folder(tmp_path, afile, capsys):
     refused(base + ["--horizon", "0"], capsys, "--horizon")
     refused(base + ["--policy-steps", "-1"], capsys, "--policy-steps")
     refused(base + ["--q-steps", "0"], capsys, "--q-steps")
+    refused(base + ["--exec-episodes", "-1"], capsys, "--exec-episodes")
     refused(base + ["--seed", "-1"], capsys, "--seed")
     refused(base + ["--alpha-h", "nan"], capsys, "--alpha-h")
     refused(base + ["--demos-file", afile], capsys, "not an HDF5")
@@ -404,6 +407,7 @@ def test_serve_exits_when_start_up_fails(tmp_path, capsys):
 
     from app.prepare import PrepareConfig
     from app.server import ServeConfig, ThriftyApp
+    from app.startup import study_task_options
     from thrifty_core.errors import ThriftyError
 
     cache = tmp_path / "cache"
@@ -417,7 +421,7 @@ def test_serve_exits_when_start_up_fails(tmp_path, capsys):
         prepare=PrepareConfig(demos=2, q_rollouts=1, policy_steps=60, q_steps=60, workers=1),
     )
     app = ThriftyApp(cfg)
-    pcfg = PrepareConfig(**{**cfg.prepare.__dict__, **app._study_task_options()})
+    pcfg = PrepareConfig(**{**cfg.prepare.__dict__, **(study_task_options(cfg.study) or {})})
     cache.mkdir()
     (cache / pcfg.key()).write_text("a file where the prepared policies go")  # a real failure
     capsys.readouterr()

@@ -24,10 +24,10 @@ from pathlib import Path
 import pytest
 
 hypothesis = pytest.importorskip("hypothesis")
-from hypothesis import HealthCheck, given, settings  # noqa: E402
-from hypothesis import strategies as st  # noqa: E402
+from hypothesis import HealthCheck, given, settings  # noqa: E402 - after the sys.path set-up above
+from hypothesis import strategies as st  # noqa: E402 - after the sys.path set-up above
 
-from app.cli import main  # noqa: E402
+from app.cli import main  # noqa: E402 - after the sys.path set-up above
 
 SETTINGS = settings(
     max_examples=40,

@@ -50,6 +50,37 @@ def test_summary_is_computed_as_in_the_appendix_tables():
     md = markdown(rows)
     assert "| Ours: ThriftyDAgger | 2.00 ± 1.00 | 40.0 ± 10.0 | 30.0 ±" in md and "100/200" in md
     assert csv_text(rows).splitlines()[0].startswith("algo,task,seeds,ints_mean")
+    # no execution phase / classifier in this state: N/A, not zeros
+    assert s["exec_t_ints"] is None and s["unsafe_fraction_initial"] is None
+    assert "| Ours: ThriftyDAgger | N/A | N/A | N/A | N/A | N/A | N/A | 2 |" in md
+
+
+def test_execution_metrics_and_unsafe_fraction_in_the_summary_and_table():
+    st = RunState(
+        iteration=5,
+        env_steps=10_000,
+        offline_human_actions=2687,
+        auto_success=40,
+        auto_episodes=100,
+        robot_mode_steps=6000,
+        phase="complete",
+        episodes=[ep(True, 30, 40, 1)],
+        exec_episodes=[ep(True, 12, 80, 2), ep(False, 0, 175, 0), ep(True, 20, 60, 1)],
+        classifier_fits=[
+            {"iteration": 0, "rows": 2687, "unsafe": 537, "unsafe_fraction": 537 / 2687},
+            {"iteration": 5, "rows": 4000, "unsafe": 200, "unsafe_fraction": 0.05},
+        ],
+    )
+    s = summarize(ExperimentConfig(algo="safedagger"), st)
+    # Table 4, execution half: totals over the execution episodes; T Acts (H) is online only
+    assert (s["exec_t_ints"], s["exec_t_acts_h"], s["exec_t_acts_r"]) == (3, 32, 315)
+    assert (s["exec_success"], s["exec_episodes"]) == (2, 3)
+    assert s["exec_switch_rate"] == pytest.approx(3 / 315)
+    assert s["unsafe_fraction_initial"] == pytest.approx(0.19985, abs=1e-4)
+    assert s["unsafe_fraction_last"] == 0.05
+    md = markdown(aggregate([s]))
+    assert "| SafeDAgger | 3 | 32 | 315 | 2/3 | 0.0095 | 0.200 → 0.050 | 1 |" in md
+    assert "exec_t_ints" in csv_text(aggregate([s])).splitlines()[0]
 
 
 def test_bad_configs_are_refused():
@@ -70,6 +101,7 @@ def test_a_tiny_run_interrupted_and_resumed(tmp_path, monkeypatch):
         iteration_steps=25,
         demos=2,
         eval_episodes=2,
+        exec_episodes=2,
         q_rollouts=1,
         policy_steps=20,
         q_steps=20,
@@ -102,6 +134,7 @@ def test_a_tiny_run_interrupted_and_resumed(tmp_path, monkeypatch):
     assert any("resuming" in m for m in logs)
     assert summary["iterations"] == 2 and summary["online_steps"] >= 50
     assert summary["auto_episodes"] == 2 and summary["phase"] == "complete"
+    assert summary["exec_episodes"] == 2 and (out / "steps" / "exec.csv").exists()
     state = json.loads((out / "state.json").read_text())
     eps = state["episodes"]
     assert len(eps) > first_episodes

@@ -6,6 +6,9 @@ from __future__ import annotations
 import pytest
 
 from thrifty_core.experiment import Experiment, ExperimentConfig
+from thrifty_core.learning.checkpoint import load_agent
+from thrifty_core.rollouts import autonomous_rollouts
+from thrifty_core.tasks import make_task
 
 pytestmark = pytest.mark.slow
 
@@ -19,5 +22,15 @@ def test_reduced_thriftydagger_run(tmp_path):
     assert 2000 <= s["online_steps"] < 2000 + 175  # ends at the first episode boundary after the budget
     assert s["train_episodes"] >= 10 and s["t_acts_h_offline"] > 500
     assert s["t_ints"] >= 1 and 0 < s["switch_rate"] < 1
-    assert s["auto_episodes"] == 10 and 0 <= s["auto_success"] <= 10
     assert s["t_acts_h"] + s["t_acts_r"] == s["t_acts_h_offline"] + s["online_steps"]
+    # Auto Succ. is the final policy's: the saved checkpoint, run alone on seeds 0..9, gives it
+    agent = load_agent(tmp_path / "run" / "checkpoints" / "iter_2")
+    task = make_task("peg")
+    try:
+        _, successes, _ = autonomous_rollouts(task, lambda o: agent.evaluate(o).action, range(10))
+    finally:
+        task.close()
+    assert s["auto_episodes"] == 10 and s["auto_success"] == successes
+    # execution time: 20 episodes with the gate and the supervisor, on the same scenes
+    assert s["exec_episodes"] == 20 and s["exec_t_acts_h"] + s["exec_t_acts_r"] >= 20
+    assert 0 <= s["exec_t_ints"] <= s["exec_t_acts_h"]

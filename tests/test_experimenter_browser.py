@@ -14,27 +14,17 @@ at every step and cede after one human step, so a request is served on cue.
 
 from __future__ import annotations
 
-import os
 import shutil
 import time
-from pathlib import Path
 
 import pytest
-from waiting import free_port, policy_cache, running_app, tiny_prepare, wait_for  # noqa: E402
+from waiting import free_port, policy_cache, running_app, shot, tiny_prepare, wait_for
 
 pytestmark = pytest.mark.browser
 
 CHROMIUM = shutil.which("chromium")
 ALWAYS_ASK_CEDE = {"delta_h": -1.0, "beta_h": 2.0, "delta_r": 1e9, "beta_r": 2.0}
 PID = "E1"
-
-
-def shot(page, name: str) -> None:
-    """Screenshots go to $THRIFTY_ARTIFACTS (e.g. docs/img when refreshing the docs)."""
-    folder = os.environ.get("THRIFTY_ARTIFACTS")
-    if folder:
-        Path(folder).mkdir(parents=True, exist_ok=True)
-        page.screenshot(path=str(Path(folder) / f"{name}.png"))
 
 
 @pytest.fixture(scope="module")

@@ -21,14 +21,21 @@ import os
 import shutil
 import sqlite3
 import subprocess
-import tempfile
 import time
 import urllib.error
 import urllib.request
 from pathlib import Path
 
 import pytest
-from waiting import free_port, wait_for  # noqa: E402
+from waiting import (
+    free_port,
+    headless_chromium,
+    new_study,
+    policy_cache,
+    running_app,
+    tiny_prepare,
+    wait_for,
+)
 
 pytestmark = pytest.mark.browser
 
@@ -55,10 +62,7 @@ def _try_tmpfs(folder: Path, size_mb: int) -> bool:
 def app(tmp_path_factory):
     if CHROMIUM is None:
         pytest.skip("Debian chromium is not installed (apt-get install -y chromium)")
-    from app.prepare import PrepareConfig
-    from app.server import ServeConfig, ThriftyApp
-    from study.config import config_from_dict
-    from study.protocol import Study
+    from app.server import ServeConfig
 
     base = tmp_path_factory.mktemp("faults")
     disk = base / "disk"
@@ -82,10 +86,7 @@ def app(tmp_path_factory):
             {"name": "HG-DAgger", "algorithm": "hgdagger"},
         ],
     }
-    with Study.create(db, config_from_dict(raw)) as st:
-        for pid in ("P1", "P2", "P3"):  # Latin rows: P1 and P3 start with ThriftyDAgger, P2 with HG
-            st.add_participant(pid)
-    cache = Path(os.environ.get("THRIFTY_TEST_CACHE", Path(tempfile.gettempdir()) / "thrifty-test-cache"))
+    new_study(db, raw, "P1", "P2", "P3")  # Latin rows: P1 and P3 start with ThriftyDAgger, P2 with HG
     cfg = ServeConfig(
         host="0.0.0.0",
         token=TOKEN,
@@ -94,45 +95,38 @@ def app(tmp_path_factory):
         port=free_port(),
         experimenter_port=free_port(),
         bridge_port=free_port(),
-        cache=cache,
+        cache=policy_cache(),
         speed=2.0,
         robots=2,
         debug_endpoint=True,
-        prepare=PrepareConfig(demos=2, q_rollouts=1, policy_steps=60, q_steps=60, workers=1),
+        prepare=tiny_prepare(),
         threshold_overrides={"thrifty": ASK_NEVER_CEDE},
     )
-    acked: list[tuple] = []
-    a = ThriftyApp(cfg)
-    original = a._on_fleet_event
 
-    def hook(ev):  # called after each event's write returned (the acknowledgement)
-        acked.append((ev.type, ev.robot, ev.fleet_step, ev.t_mono))
-        original(ev)
+    def setup(a):
+        acked: list[tuple] = []
+        original = a._on_fleet_event
 
-    a._on_fleet_event = hook
-    a.acked = acked
-    a.real_disk = real_disk
-    a.start()
+        def hook(ev):  # called after each event's write returned (the acknowledgement)
+            acked.append((ev.type, ev.robot, ev.fleet_step, ev.t_mono))
+            original(ev)
+
+        a._on_fleet_event = hook
+        a.acked = acked
+        a.real_disk = real_disk
+
     try:
-        assert a.ready.wait(900), "the app did not get ready"
-        assert not a.message, a.message
-        yield a
+        yield from running_app(cfg, setup)
     finally:
-        a.stop()
         if real_disk:
             subprocess.run(["umount", "-l", str(disk)], capture_output=True, timeout=20)
 
 
 @pytest.fixture(scope="module")
 def browser(app):
-    from playwright.sync_api import sync_playwright
-
     from app.bot import CHROMIUM_ARGS
 
-    with sync_playwright() as p:
-        b = p.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS)
-        yield b
-        b.close()
+    yield from headless_chromium(CHROMIUM_ARGS)
 
 
 def url(app, token: str | None = TOKEN) -> str:
@@ -269,7 +263,9 @@ def _press_and_wait(app, bot, robot: int) -> None:
 def test_reload_or_closed_tab_during_an_intervention_loses_nothing(app, bot, browser, how):
     cond = app.controller.activity.condition
     assert cond is not None and cond.algorithm == "thrifty"
-    bot.run_until(lambda st: (st["condition"] or {}).get("serving") is not None, 60, "a served robot")
+    bot.run_until(
+        lambda st: st.condition is not None and st.condition.serving is not None, 60, "a served robot"
+    )
     wait_for(lambda: role_of(app, bot.page) == "participant", 20, "the participant role")
     serving, queue = _served(app)
     _press_and_wait(app, bot, serving)  # the person is helping this robot
@@ -402,7 +398,7 @@ def _check_stopped_cleanly(app, bot, ctrl, cond, run, words: str, t_fault: float
     assert app.stats["ui_ticks"] > ticks0  # the app itself goes on
     assert all(w.alive and not w.busy for w in app.robots)  # workers free for the next part
     # every acknowledged event is in the file, and nothing that was not acknowledged
-    key = lambda e: (e["type"], e["robot"], e["fleet_step"], e["t_mono"])  # noqa: E731
+    key = lambda e: (e["type"], e["robot"], e["fleet_step"], e["t_mono"])  # noqa: E731 - a one-line local helper
     in_run = {key(e) for e in db_events(app, run)}
     everything = {key(e) for e in db_events(app)}
     start = min(k[3] for k in in_run)  # the part's first event (condition_start)

@@ -1,7 +1,7 @@
 """SIGKILL the server at a random moment of a condition while the bot takes part through the page,
 restart it: no acknowledged event is lost and the session resumes (docs/RELIABILITY.md).
 
-The server is a child process (``app.bot.ServerProcess``: ``ThriftyApp`` with the tiny cached
+The server is a child process (``tests/harness.py`` ServerProcess: ``ThriftyApp`` with the tiny cached
 prepared policy, 2 robots, speed 2; ThriftyDAgger forced to ask at every step and cede after one
 human step, so the bot's key presses are part of what must survive). Acknowledgement evidence:
 
@@ -22,12 +22,11 @@ import random
 import shutil
 import signal
 import sqlite3
-import tempfile
 import time
 from pathlib import Path
 
 import pytest
-from waiting import free_port  # noqa: E402
+from waiting import free_port, new_study, policy_cache, tiny_prepare
 
 pytestmark = pytest.mark.browser
 
@@ -63,10 +62,10 @@ def active_run(db: Path) -> int | None:
 def test_sigkill_mid_condition_then_restart_loses_no_acknowledged_event(tmp_path):
     if CHROMIUM is None:
         pytest.skip("Debian chromium is not installed (apt-get install -y chromium)")
-    from app.bot import BotConfig, BrowserBot, ServerProcess, proc_tree_rss_kb
-    from app.prepare import PrepareConfig
+    from harness import ServerProcess, proc_tree_rss_kb
+
+    from app.bot import BotConfig, BrowserBot
     from app.server import ServeConfig
-    from study.config import config_from_dict
     from study.protocol import Study
 
     seed = int(os.environ.get("THRIFTY_KILL_SEED", random.SystemRandom().randrange(10**6)))
@@ -90,21 +89,19 @@ def test_sigkill_mid_condition_then_restart_loses_no_acknowledged_event(tmp_path
         "tlx": {"mode": "paper"},
         "conditions": [{"name": "ThriftyDAgger", "algorithm": "thrifty"}],
     }
-    with Study.create(db, config_from_dict(raw)) as st:
-        st.add_participant("K1")
-    cache = Path(os.environ.get("THRIFTY_TEST_CACHE", Path(tempfile.gettempdir()) / "thrifty-test-cache"))
+    new_study(db, raw, "K1")
     cfg = ServeConfig(
         study=db,
         participant="K1",
         port=free_port(),
         experimenter_port=free_port(),
         bridge_port=free_port(),
-        cache=cache,
+        cache=policy_cache(),
         speed=4.0,
         robots=2,
         debug_endpoint=True,
         token=TOKEN,
-        prepare=PrepareConfig(demos=2, q_rollouts=1, policy_steps=60, q_steps=60, workers=1),
+        prepare=tiny_prepare(),
         threshold_overrides={"thrifty": ALWAYS_ASK_CEDE},
     )
     log_path = tmp_path / "server.log"
@@ -141,10 +138,10 @@ def test_sigkill_mid_condition_then_restart_loses_no_acknowledged_event(tmp_path
         # --- what was acknowledged, just before the kill
         # a fresh look (the bot's last one may be a failed fetch on a loaded machine)
         fresh, end = None, time.monotonic() + 20
-        while not (fresh and fresh.get("condition")) and time.monotonic() < end:
+        while not (fresh and fresh.condition) and time.monotonic() < end:
             fresh = bot.fetch_state(fresh=True)
-        seen = (fresh or bot.state or {}).get("condition") or {}
-        seen_counters = dict(seen.get("counters") or {})
+        seen = fresh or bot.state
+        seen_counters = dict(seen.condition.counters) if seen is not None and seen.condition else {}
         acked_presses = bot.report.presses_acknowledged
         pids = set(proc_tree_rss_kb(servers[0].pid)) - {servers[0].pid}  # the simulator workers
         committed = read_events(db)

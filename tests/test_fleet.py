@@ -6,6 +6,8 @@ import numpy as np
 import pytest
 from fakes import ExpertResponder, FakeTask, NeverAsk, ScriptedController
 
+from thrifty_core import events as E
+from thrifty_core.control import Control
 from thrifty_core.errors import ThriftyError
 from thrifty_core.events import Emitter, FakeClock, ListSink
 from thrifty_core.fleet import Fleet, LocalBackend, Mode, Reset, Step, run_headless
@@ -235,7 +237,7 @@ def test_headless_run_is_algorithm_one_with_a_scripted_responder():
     eps = sink.of_type("episode_end")
     assert eps and all(e.data["success"] for e in eps)
     assert eps[0].data["human_actions"] == 2 and eps[0].data["robot_actions"] == 16
-    human = [lab for lab in labels if lab.mode == 1]
+    human = [lab for lab in labels if lab.mode is Control.HUMAN]
     assert human and all(lab.action[0] == 1.0 for lab in human)
     assert ctrl.episodes_ended == len(eps)
 
@@ -269,12 +271,12 @@ def test_deferred_events_keep_order_and_are_written_on_exit():
     seen = []
     em.add_listener(lambda ev: seen.append(ev.type))
     with em.deferred():
-        em("note", text="a")
+        em(E.Note(text="a"))
         with em.deferred():  # nested: written by the outermost block
-            em("note", text="b")
+            em(E.Note(text="b"))
         assert sink.events == [] and seen == []
     assert [e.data["text"] for e in sink.events] == ["a", "b"] and seen == ["note", "note"]
-    em("note", text="c")  # not deferred: written at once
+    em(E.Note(text="c"))  # not deferred: written at once
     assert len(sink.events) == 3
 
 
@@ -286,4 +288,4 @@ def test_deferred_write_errors_propagate():
     em = Emitter(Broken(), FakeClock())
     with pytest.raises(OSError, match="disk full"):
         with em.deferred():
-            em("note", text="x")
+            em(E.Note(text="x"))

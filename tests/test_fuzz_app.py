@@ -16,14 +16,12 @@ import os
 import random
 import sqlite3
 import string
-import tempfile
 import time
 from contextlib import redirect_stderr, redirect_stdout
-from pathlib import Path
 from typing import Any
 
 import pytest
-from waiting import free_port, wait_for  # noqa: E402
+from waiting import free_port, new_study, policy_cache, running_app, tiny_prepare, wait_for
 
 ASK_NEVER_CEDE = {"delta_h": -1.0, "beta_h": 2.0, "delta_r": -1.0, "beta_r": -1.0}
 SEED = int(os.environ.get("THRIFTY_FUZZ_SEED", "1234"))
@@ -113,7 +111,7 @@ class RawViser:
     def close(self) -> None:
         try:
             self.ws.close()
-        except Exception:  # noqa: BLE001
+        except Exception:  # noqa: BLE001 - the fuzzed socket may already be dead
             pass
 
 
@@ -175,10 +173,7 @@ def junk_values(rng: random.Random) -> list[Any]:
 
 @pytest.fixture(scope="module")
 def app(tmp_path_factory):
-    from app.prepare import PrepareConfig
-    from app.server import ServeConfig, ThriftyApp
-    from study.config import config_from_dict
-    from study.protocol import Study
+    from app.server import ServeConfig
 
     db = tmp_path_factory.mktemp("fuzz") / "study.db"
     raw = {
@@ -196,29 +191,21 @@ def app(tmp_path_factory):
         "tlx": {"mode": "paper", "ask_incomplete": True},
         "conditions": [{"name": "ThriftyDAgger", "algorithm": "thrifty"}],
     }
-    with Study.create(db, config_from_dict(raw)) as st:
-        st.add_participant("F1")
-    cache = Path(os.environ.get("THRIFTY_TEST_CACHE", Path(tempfile.gettempdir()) / "thrifty-test-cache"))
+    new_study(db, raw, "F1")
     cfg = ServeConfig(
         study=db,
         participant="F1",
         port=free_port(),
         experimenter_port=free_port(),
         bridge_port=free_port(),
-        cache=cache,
+        cache=policy_cache(),
         speed=2.0,
         robots=1,
         debug_endpoint=True,
-        prepare=PrepareConfig(demos=2, q_rollouts=1, policy_steps=60, q_steps=60, workers=1),
+        prepare=tiny_prepare(),
         threshold_overrides={"thrifty": ASK_NEVER_CEDE},
     )
-    a = ThriftyApp(cfg).start()
-    try:
-        assert a.ready.wait(900), "the app did not get ready"
-        assert not a.message, a.message
-        yield a
-    finally:
-        a.stop()
+    yield from running_app(cfg)
 
 
 @pytest.fixture(scope="module")

@@ -14,32 +14,29 @@ robot A after the server switched to robot B, deterministically.
 from __future__ import annotations
 
 import json
-import os
 import shutil
-import tempfile
 import time
-from pathlib import Path
 from types import SimpleNamespace
 
 import numpy as np
 import pytest
 from fakes import FakeTask, ScriptedController
-from waiting import free_port, wait_for
+from waiting import (
+    free_port,
+    headless_chromium,
+    policy_cache,
+    running_app,
+    shot,
+    tiny_prepare,
+    wait_for,
+    wait_participant_bridge,
+)
 
 from app.bridge import KeyBridge, KeyEvent
 from thrifty_core.events import Emitter, FakeClock, ListSink
 from thrifty_core.fleet import Fleet, LocalBackend, Mode
 
 CHROMIUM = shutil.which("chromium")
-ARGS = [
-    "--headless",
-    "--no-sandbox",
-    "--disable-gpu",
-    "--disable-background-networking",
-    "--disable-component-update",
-    "--disable-sync",
-    "--no-first-run",
-]
 ALWAYS_ASK_CEDE = {"delta_h": -1.0, "beta_h": 2.0, "delta_r": 1e9, "beta_r": 2.0}
 VIEWPORT = {"width": 1400, "height": 850}
 
@@ -252,27 +249,21 @@ def test_the_overview_makes_the_robots_large(viser_server, aspect):
 def app():
     if CHROMIUM is None:
         pytest.skip("Debian chromium is not installed (apt-get install -y chromium)")
-    from app.prepare import PrepareConfig
-    from app.server import ServeConfig, ThriftyApp
+    from app.server import ServeConfig
 
-    cache = Path(os.environ.get("THRIFTY_TEST_CACHE", Path(tempfile.gettempdir()) / "thrifty-test-cache"))
     cfg = ServeConfig(
         demo=True,
         port=free_port(),
         experimenter_port=free_port(),
         bridge_port=free_port(),
-        cache=cache,
+        cache=policy_cache(),
         speed=2.0,
         blackout=True,
         key_lockout_s=0.3,
-        prepare=PrepareConfig(demos=2, q_rollouts=1, policy_steps=60, q_steps=60, workers=1),
+        prepare=tiny_prepare(),
         threshold_overrides={"thrifty": ALWAYS_ASK_CEDE},
     )
-    a = ThriftyApp(cfg).start()
-    assert a.ready.wait(900), "the app did not get ready"
-    assert not a.message, a.message
-    yield a
-    a.stop()
+    yield from running_app(cfg)
 
 
 class ViewGate:
@@ -307,12 +298,7 @@ class ViewGate:
 
 @pytest.fixture(scope="module")
 def browser(app):
-    from playwright.sync_api import sync_playwright
-
-    with sync_playwright() as p:
-        b = p.chromium.launch(executable_path=CHROMIUM, args=ARGS)
-        yield b
-        b.close()
+    yield from headless_chromium()
 
 
 @pytest.fixture(scope="module")
@@ -323,25 +309,10 @@ def page(app, browser):
     pg.route_web_socket(lambda url: f":{port}/ws?token=" in url, gate.handler)
     pg.goto(f"http://127.0.0.1:{app.cfg.port}")
     pg.wait_for_selector("[data-testid=teleop-banner]", timeout=60_000)
-    wait_for(
-        lambda: (
-            app.participant is not None
-            and app.bridge.page(app.participant)
-            and app.bridge.page(app.participant).connected
-        ),
-        30,
-        "the bridge to connect",
-    )
+    wait_participant_bridge(app)
     pg.gate = gate
     yield pg
     pg.close()
-
-
-def shot(page, name: str) -> None:
-    folder = os.environ.get("THRIFTY_ARTIFACTS")
-    if folder:
-        Path(folder).mkdir(parents=True, exist_ok=True)
-        page.screenshot(path=str(Path(folder) / f"{name}.png"))
 
 
 def wait_pg(page, cond, timeout=30.0, what="condition"):
@@ -368,7 +339,9 @@ def shown_on_page(page):
 
 
 def _ready_for(app, page, robot: int) -> None:
-    wait_for(lambda: shown_on_page(page) == [robot, "1", "1"], 20, f"the page to show robot {robot + 1}")
+    # a fresh page renders its first 3D frames in software: on 2 loaded cores its script may
+    # confirm the view only after ~18 s (measured, before and after the app's split), so wait longer
+    wait_for(lambda: shown_on_page(page) == [robot, "1", "1"], 60, f"the page to show robot {robot + 1}")
 
 
 @pytest.mark.browser
@@ -600,7 +573,10 @@ def test_human_gated_digits_hand_back_and_a_large_view_of_the_robots(app, page):
     page.wait_for_timeout(1000 * 0.5)
     assert cond.fleet.robots[1].human_actions == n1  # never applied to the robot handed back
     for d in events(app, "key_dropped")[drops0:]:
-        assert d.data["served"] == 2 and d.data["shown"] != 2 or d.data["why"] == "lockout"
+        # dropped because robot 3 was not served yet (its take-over still pending), or the page did
+        # not show it yet, or the lockout ran: never as a key for robot 2
+        assert d.data["served"] in (2, None)
+        assert d.data["served"] is None or d.data["shown"] != 2 or d.data["why"] == "lockout"
     _ready_for(app, page, 2)
     shot(page, "app_human_gated_large")
     page.get_by_role("button", name="Hand back Robot 3").click()

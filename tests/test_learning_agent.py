@@ -66,8 +66,8 @@ def _thrifty(**kw) -> Agent:
 def test_fit_initial_sets_delta_h_and_delta_r_from_the_split() -> None:
     a = Agent(algorithm="thrifty", **TINY)
     obs, act = _data()
-    init = a.fit_initial(obs, act)
-    assert (init.n_train, init.n_holdout) == (270, 30)
+    init = a.fit_initial(obs, act, refit=False)
+    assert (init.n_train, init.n_holdout) == (270, 30) and init.refit is None
     assert sorted(np.concatenate([init.train_index, init.holdout_index]).tolist()) == list(range(300))
     ho, tr = init.holdout_index, init.train_index
     assert a.thresholds.delta_h == order_statistic(np.asarray(a.policy.novelty(obs[ho])), 1 - 0.01)
@@ -75,6 +75,34 @@ def test_fit_initial_sets_delta_h_and_delta_r_from_the_split() -> None:
     assert a.thresholds.delta_r == pytest.approx(expected_r, rel=1e-6)  # labels are float32 inside
     assert (a.thresholds.beta_h, a.thresholds.beta_r) == (pytest.approx(0.52), pytest.approx(0.505))
     assert len(init.policy.val_loss) == 2 and a.version == 1
+
+
+@pytest.mark.parametrize(
+    ("algorithm", "rows"), [("thrifty", [270, 300]), ("lazydagger", [210, 300]), ("hgdagger", [300])]
+)
+def test_fit_initial_refits_on_all_demos_after_the_thresholds(algorithm: str, rows: list[int]) -> None:
+    # Algorithm 1 line 2: pi_r is BC on all of D_h; the split only sets thresholds / classifier
+    obs, act = _data()
+    split = Agent(algorithm=algorithm, **TINY)
+    split.fit_initial(obs, act, refit=False)
+    a = Agent(algorithm=algorithm, **TINY)
+    seen: list[int] = []
+    real_fit = a.policy.fit
+
+    def spy(o, *args, **kw):
+        seen.append(len(o))
+        return real_fit(o, *args, **kw)
+
+    a.policy.fit = spy  # type: ignore[method-assign]  # records the rows each fit trained on
+    init = a.fit_initial(obs, act)
+    assert seen == rows and (init.refit is not None) == (len(rows) == 2)
+    assert a.thresholds == split.thresholds  # set from the split, before the refit
+    if init.refit is not None:
+        ho = init.holdout_index
+        err_split = np.mean((split.policy.act(obs[ho]) - act[ho]) ** 2)
+        err_refit = np.mean((a.policy.act(obs[ho]) - act[ho]) ** 2)
+        assert err_refit < err_split  # the held-out rows are now training rows
+        assert a.version == split.version + 1
 
 
 def test_evaluate_shapes_and_consistency() -> None:
@@ -206,7 +234,7 @@ def test_progress_callback_and_retrain() -> None:
         assert mine[-1] == (stage, total, total)
         done = [c[1] for c in mine]
         assert done == sorted(done) and len(done) >= 2
-    assert a.version == 4  # initial + q + policy + q
+    assert a.version == 5  # initial (split + refit on all) + q + policy + q
 
 
 def test_clone_and_pickle_are_independent_exact_copies() -> None:
@@ -230,18 +258,37 @@ def test_clone_and_pickle_are_independent_exact_copies() -> None:
         Agent.from_bytes(b"garbage")
 
 
-def test_lazydagger_noise_and_model_swap() -> None:
-    obs, act = _data()
-    lazy = Agent(algorithm="lazydagger", **TINY)
-    rng = np.random.default_rng(0)
-    a_h = np.array([0.0, 0.5, 1.0])
-    noisy = np.array([lazy.executed_supervisor_action(a_h, rng) for _ in range(4000)])
+def test_lazydagger_noise_hits_every_action_dim_on_the_fleet_path() -> None:
+    # the one noise path: the fleet (used by the experiment runner and the app) perturbs the
+    # EXECUTED supervisor action on all 5 dims, gripper included (the authors'); the label stays clean
+    from fakes import NeverAsk
+
+    from thrifty_core.control import Control
+    from thrifty_core.events import Emitter, FakeClock, ListSink
+    from thrifty_core.fleet import Fleet
+    from thrifty_core.learning import get_algorithm
+
+    std = get_algorithm("lazydagger").supervisor_noise_std
+    assert std == pytest.approx(np.sqrt(0.02)) and get_algorithm("thrifty").supervisor_noise_std == 0
+    fleet = Fleet(
+        1, NeverAsk(), Emitter(ListSink(), FakeClock()), human_noise_std=std, rng=np.random.default_rng(0)
+    )
+    a_h = np.array([0.0, 0.5, 1.0, -0.45, 1.0])
+    steps = [fleet._step_cmd(fleet.robots[0], a_h, Control.HUMAN) for _ in range(4000)]
+    noisy = np.array([st.action for st in steps])
+    assert all(np.array_equal(st.label, a_h) for st in steps)
     assert np.all(np.abs(noisy) <= 1.0)
     assert noisy[:, 0].std() == pytest.approx(np.sqrt(0.02), rel=0.05)  # variance 0.02 per dim
     assert noisy[:, 1].mean() == pytest.approx(0.5, abs=0.01)
-    assert np.all(noisy[:, 2] <= 1.0) and np.mean(noisy[:, 2] == 1.0) > 0.4  # clipped at the box
-    thr = Agent(algorithm="thrifty", **TINY)
-    np.testing.assert_array_equal(thr.executed_supervisor_action(a_h, rng), a_h)
+    assert noisy[:, 3].std() == pytest.approx(np.sqrt(0.02), rel=0.05)
+    # the gripper dim is perturbed too (the old path left it exact), then clipped at the box
+    assert np.mean(noisy[:, 4] < 1.0) > 0.4 and np.mean(noisy[:, 4] == 1.0) > 0.4
+    assert np.all(noisy[:, 2] <= 1.0) and np.mean(noisy[:, 2] == 1.0) > 0.4
+    assert not hasattr(Agent, "executed_supervisor_action")  # no second, unused path
+
+
+def test_model_swap() -> None:
+    obs, act = _data()
     # swap: trained networks, live thresholds/tuner
     live = _thrifty()
     trained = live.clone()

@@ -75,12 +75,29 @@ def test_balancing_flags_a_region_where_unsafe_is_likely_but_not_the_majority() 
     assert recalls[True] > 0.9 and recalls[False] < 0.2, recalls
 
 
+def test_default_is_plain_bce_and_reports_the_unsafe_fraction() -> None:
+    # the authors' loss: no class weights unless asked for (issue 13). In a region where
+    # P(unsafe | x) = 0.4 plain BCE says "safe" (0.4 < 0.5); the old default (balanced) flagged it.
+    assert ClassifierConfig().balance_classes is False
+    rng = np.random.default_rng(3)
+    x = rng.uniform(-1, 1, size=(4000, 1))
+    y = (x[:, 0] > 0.5) & (rng.uniform(size=4000) < 0.4)
+    clf = DiscrepancyClassifier(1, ClassifierConfig(hidden=(16, 16), steps=1500), rng)
+    rep = clf.fit(x, y, rng)
+    assert rep.extra["pos_weight"] == 1.0
+    assert rep.extra["unsafe_fraction"] == pytest.approx(y.mean()) and 0.05 < y.mean() < 0.15
+    region = np.linspace(0.6, 1.0, 50)[:, None]
+    assert np.mean(np.asarray(clf.unsafe_prob(region)) > 0.5) < 0.2
+
+
 def test_pos_weight_is_capped_and_single_class_ok() -> None:
     rng = np.random.default_rng(1)
     x = rng.uniform(size=(500, 2))
     y = np.zeros(500, bool)
     y[:2] = True  # 2 positives vs 498 negatives
-    clf = DiscrepancyClassifier(2, ClassifierConfig(hidden=(8,), steps=20, max_class_weight=10.0), rng)
+    clf = DiscrepancyClassifier(
+        2, ClassifierConfig(hidden=(8,), steps=20, max_class_weight=10.0, balance_classes=True), rng
+    )
     assert clf.fit(x, y, rng).extra["pos_weight"] == 10.0
     rep = clf.fit(x, np.zeros(500, bool), rng, steps=300)
     assert rep.extra["pos_weight"] == 1.0 and np.all(np.asarray(clf.unsafe_prob(x)) < 0.5)

@@ -16,13 +16,12 @@ from thrifty_core.learning import (
     ROBOT,
     GateSignals,
     LearningError,
-    SimulatedHuman,
-    SimulatedHumanConfig,
     Thresholds,
     get_algorithm,
     make_gate,
     scaled_discrepancy_threshold,
 )
+from thrifty_core.simulated_human import SimulatedHuman, SimulatedHumanConfig, SimulatedHumanError
 
 TH = Thresholds(
     delta_h=0.1, delta_r=0.2, beta_h=0.5, beta_r=0.3, unsafe_discrepancy=0.16, lazy_cede_discrepancy=0.04
@@ -248,7 +247,19 @@ def test_simulated_human_boundaries_and_reset() -> None:
     # in control: one agreeing step (patience 1) hands back; disagreement keeps control
     assert sim.wants_control(big, z, True)
     assert not sim.wants_control(z, z, True)
-    with pytest.raises(LearningError):
+    with pytest.raises(SimulatedHumanError):
         sim.wants_control(np.full(5, np.nan), z, False)
-    with pytest.raises(LearningError):
+    with pytest.raises(SimulatedHumanError):
         SimulatedHumanConfig(takeover_patience=0)
+    with pytest.raises(SimulatedHumanError):
+        SimulatedHumanConfig(takeover_threshold=-0.1)
+    assert issubclass(SimulatedHumanError, ThriftyError)
+
+
+def test_simulated_human_imports_no_torch() -> None:
+    import subprocess
+    import sys
+
+    code = "import sys, thrifty_core.simulated_human; print('torch' in sys.modules)"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "False"

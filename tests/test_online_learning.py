@@ -7,7 +7,7 @@ import time
 import numpy as np
 
 from app.live import OnlineLearner
-from thrifty_core.datasets import MODE_HUMAN, MODE_ROBOT
+from thrifty_core.control import Control
 from thrifty_core.fleet import Label
 from thrifty_core.learning.agent import Agent, AgentConfig
 
@@ -24,10 +24,10 @@ def test_retrain_in_a_background_process_after_enough_new_labels():
     learner = OnlineLearner(base_obs, base_act, min_new_labels=5, policy_steps=20)
     try:
         for _ in range(10):
-            learner.add(label(rng, MODE_ROBOT))  # robot actions are not labels
+            learner.add(label(rng, Control.ROBOT))  # robot actions are not labels
         assert learner.new_labels == 0 and not learner.maybe_start(agent)
         for _ in range(5):
-            learner.add(label(rng, MODE_HUMAN))
+            learner.add(label(rng, Control.HUMAN))
         assert learner.new_labels == 5
         assert learner.maybe_start(agent)
         assert learner.busy and not learner.maybe_start(agent)  # one retrain at a time

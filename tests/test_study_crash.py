@@ -8,7 +8,8 @@ import sys
 import threading
 from pathlib import Path
 
-from study.fake_driver import drive_session, small_config
+from fake_session import drive_session, small_config
+
 from study.protocol import Study
 from thrifty_core.events import FakeClock
 
@@ -18,7 +19,7 @@ CHILD = r"""
 import sys, threading
 import numpy as np
 from study.protocol import Study
-from thrifty_core.events import Event, SystemClock
+from thrifty_core.events import ConditionStart, RobotAction, SystemClock
 
 db, pid = sys.argv[1], sys.argv[2]
 study = Study.open(db)
@@ -28,16 +29,14 @@ sink = study.sink(pid)
 clock = SystemClock()
 out = threading.Lock()
 print("STEP", step.run_id, flush=True)
-sink.record(Event("condition_start", clock.monotonic(), clock.wall(),
-                  data={"algorithm": step.algorithm}))
+sink.record(ConditionStart(t_mono=clock.monotonic(), t_wall=clock.wall(), algorithm=step.algorithm))
 
 def robot(r):
     rng = np.random.default_rng(r)
     k = 0
     while True:
-        ev = Event("robot_action", clock.monotonic(), clock.wall(), robot=r, fleet_step=k,
-                   data={"mode": 0}, arrays={"obs": rng.normal(size=51),
-                                             "action": rng.uniform(-1, 1, 5)})
+        ev = RobotAction(t_mono=clock.monotonic(), t_wall=clock.wall(), robot=r, fleet_step=k,
+                         arrays={"obs": rng.normal(size=51), "action": rng.uniform(-1, 1, 5)})
         eid = sink.record(ev)  # returns once committed
         with out:
             print("ACK", eid, flush=True)

@@ -10,14 +10,15 @@ from pathlib import Path
 import h5py
 import numpy as np
 import pytest
+from fake_session import drive_session, run_step, small_config
 
 from study import export as export_mod
 from study.errors import ExportError, ProtocolError
 from study.export import CSV_COLUMNS, export_study
-from study.fake_driver import drive_session, run_step, small_config
 from study.protocol import Study
 from study.report import FIGURES, write_report
 from study.store import SCHEMA_VERSION
+from thrifty_core import events as ev
 from thrifty_core.events import FakeClock
 
 DATA_MD = Path(__file__).resolve().parents[1] / "docs" / "DATA.md"
@@ -55,7 +56,7 @@ def study_db(tmp_path_factory):
     drive_session(s, pid, clock, seed=5, max_steps=4)
     cond = s.next(pid)
     em = s.emitter(pid)
-    em("condition_start", algorithm=cond.algorithm)
+    em(ev.ConditionStart(algorithm=cond.algorithm))
     em(
         "robot_action",
         robot=0,
@@ -65,7 +66,7 @@ def study_db(tmp_path_factory):
     s.close()
     s = Study.open(db, clock)
     with pytest.raises(ProtocolError, match="call resume"):
-        s.emitter(pid)("note", text="misfiled")
+        s.emitter(pid)(ev.Note(text="misfiled"))
     step = s.resume(pid)  # restart: attempt 2
     assert step.attempt == 2
     run_step(s, pid, step, clock, random.Random(1))
@@ -159,8 +160,9 @@ def test_hdf5(exported):
     ]
     with h5py.File(exported / "transitions.hdf5") as f:
         data = f["data"]
-        env = json.loads(data.attrs["env_args"])
-        assert env["env_name"] == "NutAssemblyRound" and env["action_scale"] == 2.0
+        env = json.loads(data.attrs["env_args"])  # robomimic's {env_name, type, env_kwargs}
+        assert env["env_name"] == "NutAssemblyRound" and env["type"] == 1
+        assert json.loads(data.attrs["thrifty_env_args"])["action_scale"] == 2.0
         assert data.attrs["env_args_source"].startswith("condition_start event")
         layout = json.loads(data.attrs["obs_layout"])
         assert sum(w for _, w in layout) == 51 and layout[0] == ["RoundNut_pos", 3]
@@ -172,8 +174,10 @@ def test_hdf5(exported):
         mode_of = {int(e["event_id"]): (0 if e["type"] == "robot_action" else 1) for e in actions}
         for d in demos:
             n = d.attrs["num_samples"]
-            assert d["obs"].shape == (n, 51) and d["actions"].shape == (n, 5)
-            np.testing.assert_array_equal(d["next_obs"][:-1], d["obs"][1:])
+            obs = np.concatenate([d["obs"][k][:] for k, _ in layout], axis=1)
+            nxt = np.concatenate([d["next_obs"][k][:] for k, _ in layout], axis=1)
+            assert obs.shape == (n, 51) and d["actions"].shape == (n, 5)
+            np.testing.assert_array_equal(nxt[:-1], obs[1:])
             assert d["states"].shape == (n, 12) and d["rewards"].shape == (n,)
             if d.attrs["run_status"] == "completed":
                 assert d["executed_actions"].shape == (n, 5)
@@ -182,8 +186,11 @@ def test_hdf5(exported):
             assert d["rewards"][:].sum() == (1.0 if d.attrs["success"] else 0.0)
         assert {d.attrs["run_status"] for d in demos} == {"completed", "interrupted"}
         masks = {k: [x.decode() for x in f["mask"][k][:]] for k in f["mask"]}
-        assert sorted(sum(masks.values(), [])) == sorted(data)
-        assert set(masks) == {"SafeDAgger", "LazyDAgger", "ThriftyDAgger", "HG-DAgger"}
+        by_cond = {k: v for k, v in masks.items() if k.startswith("condition_")}
+        assert sorted(sum(by_cond.values(), [])) == sorted(data)
+        assert set(by_cond) == {
+            f"condition_{c}" for c in ("SafeDAgger", "LazyDAgger", "ThriftyDAgger", "HG-DAgger")
+        }
     # the project's loader reads it
     from thrifty_core.datasets import load_dataset
 

@@ -3,6 +3,7 @@
 import pytest
 
 from study.metrics import condition_metrics, mean_sd, union_length
+from thrifty_core import events as ev
 from thrifty_core.events import Emitter, FakeClock, ListSink
 
 
@@ -10,49 +11,51 @@ def _run():
     clock = FakeClock(100.0)
     sink = ListSink()
     em = Emitter(sink, clock)
-    at = lambda t: setattr(clock, "now", 100.0 + t)  # noqa: E731
+    at = lambda t: setattr(clock, "now", 100.0 + t)  # noqa: E731 - a one-line local helper
     at(0)
-    em("condition_start", algorithm="thrifty")
+    em(ev.ConditionStart(algorithm="thrifty"))
     at(1)
-    em("robot_action", robot=0, fleet_step=0)
+    em(ev.RobotAction(robot=0, fleet_step=0))
     at(1)
-    em("help_request", robot=0, fleet_step=0)
+    em(ev.HelpRequest(robot=0, fleet_step=0, reason="novelty", queue_position=1))
     at(2)
-    em("help_request", robot=1, fleet_step=1)
+    em(ev.HelpRequest(robot=1, fleet_step=1, reason="novelty", queue_position=1))
     at(3)
-    em("help_request", robot=0, fleet_step=1)  # duplicate while waiting: ignored
+    em(
+        ev.HelpRequest(robot=0, fleet_step=1, reason="novelty", queue_position=1)
+    )  # duplicate while waiting: ignored
     at(4)
-    em("help_served", robot=0, fleet_step=2)  # wait 3
+    em(ev.HelpServed(robot=0, fleet_step=2, wait_s=0.0))  # wait 3
     at(5)
-    em("human_action", robot=0, fleet_step=2)
+    em(ev.HumanAction(robot=0, fleet_step=2))
     at(6)
-    em("human_action", robot=0, fleet_step=3)
+    em(ev.HumanAction(robot=0, fleet_step=3))
     at(7)
-    em("help_ended", robot=0, fleet_step=3)  # teleop 4..7
+    em(ev.HelpEnded(robot=0, fleet_step=3, how="cede"))  # teleop 4..7
     at(7)
-    em("help_served", robot=1, fleet_step=3)  # wait 5
+    em(ev.HelpServed(robot=1, fleet_step=3, wait_s=0.0))  # wait 5
     at(8)
-    em("game_match", pairs=1)
+    em(ev.GameMatch(pairs=1, face=0, game=0))
     at(9)
-    em("success", robot=1, fleet_step=4)
+    em(ev.Success(robot=1, fleet_step=4))
     at(9)
-    em("episode_end", robot=1, fleet_step=4, success=True)
+    em(ev.EpisodeEnd(robot=1, fleet_step=4, success=True, steps=1, human_actions=0, robot_actions=1))
     at(9)
-    em("help_ended", robot=1, fleet_step=4, how="episode_end")  # teleop 7..9
+    em(ev.HelpEnded(robot=1, fleet_step=4, how="episode_end"))  # teleop 7..9
     at(10)
-    em("help_request", robot=2, fleet_step=5)  # never served
+    em(ev.HelpRequest(robot=2, fleet_step=5, reason="novelty", queue_position=1))  # never served
     at(11)
-    em("takeover", robot=2, fleet_step=5)  # open until the end: 11..14
+    em(ev.Takeover(robot=2, fleet_step=5, source="button"))  # open until the end: 11..14
     at(12)
-    em("game_match", pairs=2)
+    em(ev.GameMatch(pairs=2, face=0, game=0))
     at(12)
-    em("robot_action", robot=1, fleet_step=6)
+    em(ev.RobotAction(robot=1, fleet_step=6))
     at(13)
-    em("help_request", robot=1, fleet_step=7)
+    em(ev.HelpRequest(robot=1, fleet_step=7, reason="novelty", queue_position=1))
     at(14)
-    em("help_ended", robot=1, fleet_step=7, how="condition_end", served=False)
+    em(ev.HelpEnded(robot=1, fleet_step=7, how="condition_end", served=False))
     at(14)
-    em("condition_end", reason="done", steps=350)
+    em(ev.ConditionEnd(reason="done", steps=350))
     return sink.events
 
 
@@ -93,15 +96,15 @@ def test_repeated_takeover_counts_once():
     clock = FakeClock()
     sink = ListSink()
     em = Emitter(sink, clock)
-    em("condition_start")
-    em("takeover", robot=0)
+    em(ev.ConditionStart())
+    em(ev.Takeover(robot=0, source="button"))
     clock.advance(2)
-    em("takeover", robot=0)  # already under control
+    em(ev.Takeover(robot=0, source="button"))  # already under control
     clock.advance(1)
-    em("handback", robot=0)
-    em("handback", robot=0)  # nothing open
+    em(ev.Handback(robot=0, how="hand_back"))
+    em(ev.Handback(robot=0, how="hand_back"))  # nothing open
     clock.advance(1)
-    em("condition_end", reason="done")
+    em(ev.ConditionEnd(reason="done"))
     m = condition_metrics(sink.events)
     assert m.interventions == 1 and m.context_switches == 2
     assert m.human_teleop_s == pytest.approx(3.0) and m.total_s == pytest.approx(4.0)

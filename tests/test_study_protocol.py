@@ -6,11 +6,12 @@ import subprocess
 import sys
 
 import pytest
+from fake_session import drive_session, small_config
 
 from study.errors import ProtocolError, StoreError, TLXError
-from study.fake_driver import drive_session, small_config
 from study.latin import latin_order
 from study.protocol import PARTICIPANT_ID_RE, Study, random_participant_id
+from thrifty_core import events as ev
 from thrifty_core.events import FakeClock
 
 
@@ -135,8 +136,8 @@ def test_resume_restarts_interrupted_condition(tmp_path):
     cond = s.next(pid)
     assert cond.kind == "condition"
     em = s.emitter(pid)
-    em("condition_start", algorithm=cond.algorithm)
-    em("robot_action", robot=0, fleet_step=0)
+    em(ev.ConditionStart(algorithm=cond.algorithm))
+    em(ev.RobotAction(robot=0, fleet_step=0))
     s.close()  # "crash": the step stays active in the file
     s2 = Study.open(path, clock)
     assert s2.current_step(pid).run_id == cond.run_id
@@ -147,7 +148,7 @@ def test_resume_restarts_interrupted_condition(tmp_path):
     old = s2.store.query("SELECT * FROM condition_run WHERE id = ?", [cond.run_id])[0]
     assert old["status"] == "interrupted" and "interrupted" in old["flags"]
     assert s2.store.event_count(cond.run_id) == 2  # kept
-    s2.emitter(pid)("condition_start", algorithm=cond.algorithm)
+    s2.emitter(pid)(ev.ConditionStart(algorithm=cond.algorithm))
     assert s2.store.event_count(step.run_id) == 1
     with pytest.raises(ProtocolError, match="still active"):
         s2.next(pid)
@@ -283,11 +284,11 @@ def test_full_tlx_with_weights(tmp_path):
 def test_events_routed_to_active_step(study):
     pid = study.add_participant("A")
     em = study.emitter(pid)
-    em("note", text="before start")
+    em(ev.Note(text="before start"))
     first = study.start(pid)
-    em("game_new", cards=12)
+    em(ev.GameNew(cards=12, game=0))
     study.complete(pid)
-    em("note", text="between steps")
+    em(ev.Note(text="between steps"))
     rows = study.store.query("SELECT type, participant, condition_run FROM events ORDER BY id")
     assert [(r["type"], r["condition_run"]) for r in rows] == [
         ("note", None),
@@ -297,9 +298,9 @@ def test_events_routed_to_active_step(study):
     assert all(r["participant"] is not None for r in rows)
     # the store's own sink refuses events for a step that has ended
     with pytest.raises(StoreError, match="after its step"):
-        from thrifty_core.events import Event
+        from thrifty_core.events import Note
 
-        study.store.record(Event("note", 0.0, 0.0), run=first.run_id, use_current=False)
+        study.store.record(Note(), run=first.run_id, use_current=False)
 
 
 def test_progress_text(study):

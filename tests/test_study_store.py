@@ -2,16 +2,18 @@
 
 import sqlite3
 import threading
+from dataclasses import dataclass
 
 import numpy as np
 import pytest
+from fake_session import small_config
 
 from study.errors import StoreError
-from study.fake_driver import small_config
 from study.protocol import Study
 from study.store import MIGRATIONS, SCHEMA_VERSION, StudyStore, apply_migrations
+from thrifty_core import events as E
 from thrifty_core.errors import ThriftyError
-from thrifty_core.events import Emitter, Event, FakeClock
+from thrifty_core.events import Emitter, Event, FakeClock, HumanAction, Note, RobotAction
 
 
 @pytest.fixture
@@ -49,30 +51,44 @@ def test_event_round_trip_and_append_only(path):
         em = Emitter(st, FakeClock(3.5))
         obs = np.arange(51, dtype=np.float32)
         em(
-            "human_action",
-            robot=2,
-            fleet_step=7,
-            key="w",
-            value=np.float64(np.nan),
-            n=np.int64(3),
-            arrays={"obs": obs, "action": np.ones(5)},
+            HumanAction(
+                robot=2, fleet_step=7, key="w", t=np.int64(3), arrays={"obs": obs, "action": np.ones(5)}
+            )
         )
         eid = st.last_event_id
-        (ev,) = list(st.iter_events(arrays=True))
+        em(Note(text={"value": np.float64(np.nan), "n": np.int64(3)}))  # numpy values become JSON
+        ev, note = list(st.iter_events(arrays=True))
         assert (ev.id, ev.type, ev.robot, ev.fleet_step, ev.t_mono) == (eid, "human_action", 2, 7, 3.5)
         assert ev.t_wall == 3.5 + 1_700_000_000.0
-        assert ev.data == {"key": "w", "value": None, "n": 3}
+        assert ev.data == {"mode": 1, "key": "w", "t": 3}  # optional fields left out while None
+        assert note.data == {"text": {"value": None, "n": 3}}
         assert ev.arrays["obs"].dtype == np.float32
         np.testing.assert_array_equal(ev.arrays["obs"], obs)
+        typed = ev.event  # the row as its class, arrays included
+        assert isinstance(typed, HumanAction) and (typed.key, typed.t, typed.mode, typed.episode) == (
+            "w",
+            3,
+            1,
+            None,
+        )
+        assert (typed.robot, typed.fleet_step, typed.t_mono) == (2, 7, 3.5)
+        np.testing.assert_array_equal(typed.arrays["obs"], obs)
         with pytest.raises(sqlite3.IntegrityError, match="append-only"):
             st._conn.execute("UPDATE events SET type = 'x'")
         with pytest.raises(sqlite3.IntegrityError, match="append-only"):
             st._conn.execute("DELETE FROM events")
         with pytest.raises(StoreError, match="unknown event type"):
-            st.emit(Event("bogus", 0.0, 0.0))
+            st.emit(Event())  # the base class is no event type
+
+        @dataclass(frozen=True, kw_only=True, eq=False)
+        class Unlisted(Note):  # a class the catalogue does not hold under its type
+            pass
+
+        with pytest.raises(StoreError, match="unknown event type"):
+            st.emit(Unlisted())
         with pytest.raises(StoreError, match="cannot be stored"):
-            st.emit(Event("note", 0.0, 0.0, data={"x": object()}))
-        assert st.event_count() == 1
+            st.emit(Note(text=object()))
+        assert st.event_count() == 2
 
 
 def test_threads(path):
@@ -83,7 +99,7 @@ def test_threads(path):
 
         def work(k):
             for i in range(40):
-                em("robot_action", robot=k, fleet_step=i, arrays={"action": np.zeros(5)})
+                em(E.RobotAction(robot=k, fleet_step=i, arrays={"action": np.zeros(5)}))
                 with lock:
                     ids.append(st.last_event_id)
 
@@ -137,7 +153,7 @@ def test_corrupt_and_foreign_files(tmp_path, path):
     with Study.open(path) as s:
         em = s.emitter()
         for _ in range(300):
-            em("note", text="x" * 200)
+            em(E.Note(text="x" * 200))
         s.store._conn.execute("PRAGMA wal_checkpoint(TRUNCATE)")
     raw = bytearray(path.read_bytes())
     assert len(raw) > 8 * 4096
@@ -156,12 +172,12 @@ def test_locked_database(path):
         other.execute("BEGIN EXCLUSIVE")
         try:
             with pytest.raises(StoreError, match="locked by another program.*not done"):
-                st.emit(Event("note", 1.0, 2.0, data={"n": 1}))
+                st.emit(Note(t_mono=1.0, t_wall=2.0, text=1))
         finally:
             other.execute("ROLLBACK")
             other.close()
-        st.emit(Event("note", 1.0, 2.0, data={"n": 2}))
-        assert [e.data["n"] for e in st.iter_events()] == [2]
+        st.emit(Note(t_mono=1.0, t_wall=2.0, text=2))
+        assert [e.data["text"] for e in st.iter_events()] == [2]
 
 
 def test_disk_full(path):
@@ -171,7 +187,7 @@ def test_disk_full(path):
         big = {"obs": np.zeros(20_000)}
         with pytest.raises(StoreError, match="disk is full.*was not done"):
             for _ in range(5):
-                st.emit(Event("robot_action", 0.0, 0.0, arrays=big))
+                st.emit(RobotAction(arrays=big))
         n = st.event_count()
     with StudyStore.open(path) as st:
         assert st.event_count() == n  # what was acknowledged is there; nothing half-written
@@ -180,7 +196,7 @@ def test_disk_full(path):
 def test_readonly(path):
     with StudyStore.open(path, readonly=True) as st:
         with pytest.raises(StoreError, match="read-only"):
-            st.emit(Event("note", 0.0, 0.0))
+            st.emit(Note())
 
 
 def test_migration_from_version_1(tmp_path):

@@ -76,13 +76,14 @@ def test_pairwise_weights():
 
 
 # ----------------------------------------------------------------------------- administering
-import csv  # noqa: E402
-import re  # noqa: E402
+import csv  # noqa: E402 - after the sys.path set-up above
+import re  # noqa: E402 - after the sys.path set-up above
 
-from study.fake_driver import run_step, small_config  # noqa: E402
-from study.protocol import Study  # noqa: E402
-from study.tlx import FULL_SCALE_KEYS, Part, Questionnaire, pair_order  # noqa: E402
-from thrifty_core.events import FakeClock  # noqa: E402
+from fake_session import run_step, small_config  # noqa: E402 - after the sys.path set-up above
+
+from study.protocol import Study  # noqa: E402 - after the sys.path set-up above
+from study.tlx import FULL_SCALE_KEYS, Part, Questionnaire, pair_order  # noqa: E402 - after the sys.path set-up above
+from thrifty_core.events import FakeClock  # noqa: E402 - after the sys.path set-up above
 
 R6 = {
     "mental_demand": 35,
@@ -356,8 +357,8 @@ def test_session_controller_and_simulated_person_complete_every_mode(tmp_path, m
     not asked."""
     import random
 
-    from app.person import PersonConfig, SimulatedPerson
     from app.session import SessionController
+    from study.person import PersonParams, SimulatedPerson
 
     rng = random.Random(4)
     cfg = small_config(
@@ -372,7 +373,7 @@ def test_session_controller_and_simulated_person_complete_every_mode(tmp_path, m
     with Study.create(tmp_path / "c.sqlite", cfg, FakeClock()) as s:
         pid = s.add_participant("S1")
         ctrl = None
-        person = SimulatedPerson(lambda: ctrl, config=PersonConfig(seed=1))
+        person = SimulatedPerson(lambda: ctrl, params=PersonParams(seed=1))
         aborted = None
         asked = 0
         while (step := s.upcoming_step(pid)) is not None:

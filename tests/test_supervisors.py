@@ -259,3 +259,38 @@ def test_act_key_toggles_from_the_observed_gripper_state(peg_task):
     assert sup.phase == "open"
     a = sup.act(obs)
     assert a[4] == -1.0 and not np.any(a[:4])
+
+
+class _InsideDeadband(PegSupervisor):
+    """Rules that want only a tiny move (below half a press), or none at all, gripper as is."""
+
+    move: tuple[float, float, float] = (0.0, 0.002, 0.0)
+
+    def decide(self, obs):
+        from thrifty_core.supervisors import Decision
+
+        return Decision("hold", self.move, 0.0, -1.0)
+
+
+def test_keys_mode_never_records_a_no_op_label():
+    """The paper pauses the simulation until a key is pressed: no zero-motion labels (issue 13).
+    Inside the deadband the old code returned None and a zero-motion action."""
+    spec = default_spec("peg")
+    obs = np.zeros(spec.obs_dim)  # fingers open (qpos 0), gripper wanted open
+    sup = _InsideDeadband(spec, mode="keys")
+    assert sup.act_key(obs) == "d"  # +y, the only error, though below half a press
+    np.testing.assert_array_equal(sup.act(obs), [0, 1.0, 0, 0, -1.0])
+    sup.move = (0.0, 0.0, 0.0)
+    assert sup.act_key(obs) == "r" and sup.act(obs)[2] == 1.0  # no error at all: one press up
+
+
+def test_key_demos_have_no_zero_motion_labels(stack_task):
+    """A real key-press demo: every label moves or toggles the gripper. (Stack seed 7 had a no-op
+    step in bench/results/supervisors_stack_keys.json; the unit test above is the exact case.)"""
+    from thrifty_core.demos import run_supervisor_episode
+
+    ep = run_supervisor_episode(stack_task, make_supervisor(stack_task.spec, mode="keys"), seed=7)
+    acts = np.asarray(ep.actions)
+    grip_before = np.concatenate([[-1.0], np.sign(acts[:-1, 4])])
+    no_op = ~np.any(acts[:, :4] != 0, axis=1) & (np.sign(acts[:, 4]) == grip_before)
+    assert ep.success and not no_op.any(), np.flatnonzero(no_op)

@@ -24,6 +24,7 @@ TINY = {
     "policy_steps": 20,
     "q_steps": 20,
     "horizon": 30,
+    "exec_episodes": 1,
 }
 
 
@@ -145,6 +146,7 @@ QUICK = {
     "policy_steps": 5,
     "q_steps": 5,
     "horizon": 20,
+    "exec_episodes": 1,
 }
 
 

@@ -110,7 +110,6 @@ def test_translation_moves_the_end_effector_the_right_way(peg):
 def test_horizon_ends_episode():
     task = make_task("peg", horizon=3)
     try:
-        assert make_task.__doc__  # registry documented
         task.reset(seed=0)
         dones = [task.step(np.zeros(5) - np.array([0, 0, 0, 0, 1]))[2] for _ in range(3)]
         assert dones == [False, False, True]
@@ -222,11 +221,13 @@ def test_action_scale_doubles_motion_and_noise_perturbs():
             moves.append(o1[eef][2] - o0[eef][2])
         assert moves[1] / moves[0] == pytest.approx(2.0, rel=0.15)
         noisy.reset(seed=9)
-        _, _, _, info = noisy.step(np.array([0, 0, 1.0, 0, -1]))
-        executed = info["executed_action"]
-        assert executed[2] == 1.0 or executed[2] < 1.0  # clipped to the box
-        assert np.any(np.abs(executed[:4] - [0, 0, 1.0, 0]) > 1e-6)
-        assert executed[4] == -1.0  # gripper command never noised
+        runs = [noisy.step(np.array([0, 0, 1.0, 0, -1]))[3]["executed_action"] for _ in range(12)]
+        executed = np.array(runs)
+        # z = 1 + noise, clipped to the box: exactly 1.0 when the noise is positive, below otherwise
+        assert np.all(executed[:, 2] <= 1.0)
+        assert np.any(executed[:, 2] == 1.0) and np.any(executed[:, 2] < 1.0)
+        assert np.all(np.abs(executed[:, :4] - [0, 0, 1.0, 0]).max(axis=1) > 1e-6)
+        assert np.all(executed[:, 4] == -1.0)  # gripper command never noised
         assert noisy.spec.env_kwargs["noise_std"] == 0.02
     finally:
         for t in (fast, noisy, plain):

@@ -18,7 +18,15 @@ import time
 from pathlib import Path
 
 import pytest
-from waiting import free_port, policy_cache, running_app, tiny_prepare, wait_for  # noqa: E402
+from waiting import (
+    free_port,
+    headless_chromium,
+    policy_cache,
+    running_app,
+    tiny_prepare,
+    wait_for,
+    wait_participant_bridge,
+)
 
 pytestmark = pytest.mark.browser
 
@@ -39,9 +47,10 @@ FORM = "[data-testid=tlx-form]"
 def app(tmp_path_factory):
     if CHROMIUM is None:
         pytest.skip("Debian chromium is not installed (apt-get install -y chromium)")
+    from fake_session import run_step
+
     from app.server import ServeConfig
     from study.config import config_from_dict
-    from study.fake_driver import run_step
     from study.protocol import Study
     from thrifty_core.events import FakeClock
 
@@ -85,14 +94,9 @@ def app(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def browser(app):
-    from playwright.sync_api import sync_playwright
-
     from app.bot import CHROMIUM_ARGS
 
-    with sync_playwright() as p:
-        b = p.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS)
-        yield b
-        b.close()
+    yield from headless_chromium(CHROMIUM_ARGS)
 
 
 def rows(app, sql: str, args: tuple = ()) -> list[tuple]:
@@ -106,15 +110,7 @@ def rows(app, sql: str, args: tuple = ()) -> list[tuple]:
 def open_participant_page(app, browser):
     pg = browser.new_page(viewport={"width": 1400, "height": 850})
     pg.goto(f"http://127.0.0.1:{app.cfg.port}", timeout=60_000)
-    wait_for(
-        lambda: (
-            app.participant is not None
-            and app.bridge.page(app.participant)
-            and app.bridge.page(app.participant).connected
-        ),
-        30,
-        "the bridge to connect",
-    )
+    wait_participant_bridge(app)
     return pg
 
 
@@ -350,6 +346,7 @@ def test_keyboard_only_and_an_aborted_part_is_not_asked(app, browser):
 
 def test_the_bot_completes_the_full_tlx_with_weights(app, browser):
     from app.bot import BotConfig, BrowserBot
+    from app.snapshot import ActivityView
     from study.tlx import weights_from_pairwise
 
     wait_for(lambda: app.controller.activity.kind == "done", 60, "the previous participant to finish")
@@ -359,7 +356,7 @@ def test_the_bot_completes_the_full_tlx_with_weights(app, browser):
     bot = BrowserBot(BotConfig(url=f"http://127.0.0.1:{app.cfg.port}", seed=3), page=page, say=lambda m: None)
     a = start_next(app, "tlx")
     open_form(page, "Part 1 of 2")
-    bot._tlx({"version": a.version}, 10.0)
+    bot._tlx(ActivityView("tlx", "", version=a.version), 10.0)
     wait_for(lambda: app.controller.activity.kind == "waiting", 20, "the bot's ratings")
     start_next(app, "condition")
     app.controller.abort("stopped by the test")
@@ -368,7 +365,7 @@ def test_the_bot_completes_the_full_tlx_with_weights(app, browser):
     a = start_next(app, "tlx")
     open_form(page, "Which of the two contributed more")
     pairs = list(a.questionnaire.pairs)
-    bot._tlx({"version": a.version}, 20.0)
+    bot._tlx(ActivityView("tlx", "", version=a.version), 20.0)
     wait_for(lambda: app.controller.activity.kind == "done", 20, "the bot's comparisons")
     rep = bot.report
     assert (

@@ -8,6 +8,7 @@ speed 0) and compares the live snapshot at each condition's end with its exporte
 from __future__ import annotations
 
 import csv
+import dataclasses
 import json
 import os
 import sqlite3
@@ -16,15 +17,16 @@ import time
 from pathlib import Path
 
 import pytest
+from fake_session import small_config
 from fakes import ExpertResponder, FakeTask, NeverAsk, ScriptedController
 
 from study.config import config_from_dict
 from study.export import export_study
-from study.fake_driver import small_config
 from study.metrics import condition_metrics
 from study.protocol import Study
 from study.report import write_report
 from study.store import SCHEMA_VERSION, StudyStore, apply_migrations
+from thrifty_core import events as ev
 from thrifty_core.counters import COUNTER_NAMES, Counters, realtime_factor
 from thrifty_core.events import Emitter, FakeClock, ListSink
 from thrifty_core.fleet import Fleet, LocalBackend, run_headless
@@ -55,7 +57,7 @@ def test_live_counters_are_the_export_fold(gated):
     assert {k: m[k] for k in COUNTER_NAMES} == live
     end = sink.of_type("condition_end")[-1].data
     assert {k: end[f"total_{k}"] for k in COUNTER_NAMES} == live  # the end event says the same
-    n = lambda t: len(sink.of_type(t))  # noqa: E731
+    n = lambda t: len(sink.of_type(t))  # noqa: E731 - a one-line local helper
     if gated == "robot":
         assert live["help_requests"] == n("help_request") > 0
         assert live["interventions"] == n("help_served")
@@ -71,22 +73,23 @@ def test_queued_and_open_requests_at_the_end_are_not_switches():
     sink = ListSink()
     em = Emitter(sink, clock)
     c = Counters()
-    for typ, robot, data in [
-        ("condition_start", None, {"planned_steps": 10, "speed": 1.0, "nominal_step_s": 0.55}),
-        ("help_request", 0, {}),
-        ("help_request", 1, {}),  # robot 1 is never served
-        ("help_served", 0, {}),
-        ("human_action", 0, {}),
-        ("help_ended", 0, {"how": "cede"}),
-        ("help_served", 1, {}),
-        ("help_ended", 1, {"how": "condition_end"}),  # cut off by the end: not a switch
-        ("help_request", 2, {}),
-        ("help_ended", 2, {"how": "condition_end", "served": False}),
-        ("game_match", None, {}),
-        ("condition_end", None, {"steps": 10}),
+    ask = {"reason": "novelty", "queue_position": 1}
+    for event in [
+        ev.ConditionStart(planned_steps=10, speed=1.0, nominal_step_s=0.55),
+        ev.HelpRequest(robot=0, **ask),
+        ev.HelpRequest(robot=1, **ask),  # robot 1 is never served
+        ev.HelpServed(robot=0, wait_s=0.5),
+        ev.HumanAction(robot=0),
+        ev.HelpEnded(robot=0, how="cede"),
+        ev.HelpServed(robot=1, wait_s=1.0),
+        ev.HelpEnded(robot=1, how="condition_end"),  # cut off by the end: not a switch
+        ev.HelpRequest(robot=2, **ask),
+        ev.HelpEnded(robot=2, how="condition_end", served=False),
+        ev.GameMatch(face=0, pairs=1, game=0),
+        ev.ConditionEnd(reason="done", steps=10),
     ]:
         clock.advance(0.5)
-        c.apply(em(typ, robot=robot, **data))
+        c.apply(em(event))
     assert c.as_dict() == {
         "help_requests": 3,
         "interventions": 2,
@@ -123,11 +126,11 @@ def _to_condition(s: Study, pid: str):
 
 def _run_condition(s: Study, pid: str, planned: int, ran: int, speed=1.0, secs_per_step=0.55):
     em = s.emitter(pid)
-    em("condition_start", planned_steps=planned, speed=speed, nominal_step_s=0.55 / speed if speed else None)
+    em(ev.ConditionStart(planned_steps=planned, speed=speed, nominal_step_s=0.55 / speed if speed else None))
     for t in range(ran):
         s.clock.advance(secs_per_step)
-        em("robot_action", robot=0, fleet_step=t + 1)
-    em("condition_end", reason="done" if ran == planned else "ended by the experimenter", steps=ran)
+        em(ev.RobotAction(robot=0, fleet_step=t + 1))
+    em(ev.ConditionEnd(reason="done" if ran == planned else "ended by the experimenter", steps=ran))
 
 
 def test_ended_early_status_and_the_session_goes_on(study):
@@ -298,9 +301,9 @@ ALWAYS_ASK_CEDE = {"delta_h": -1.0, "beta_h": 2.0, "delta_r": 1e9, "beta_r": 2.0
 def test_live_snapshot_at_the_end_equals_the_exported_row(tmp_path):
     """Real robosuite workers, the realtime driver at speed 0, the study store, a simulated
     person: at each condition's end the live snapshot's counters are its conditions.csv row."""
-    from app.person import PersonConfig, SimulatedPerson
     from app.prepare import PrepareConfig, prepare
     from app.session import SessionController
+    from study.person import PersonParams, SimulatedPerson
     from thrifty_core.fleet.workers import start_robots
 
     raw = {
@@ -345,7 +348,16 @@ def test_live_snapshot_at_the_end_equals_the_exported_row(tmp_path):
         )
         person = SimulatedPerson(
             lambda: ctrl,
-            config=PersonConfig(reaction_s=0.0, key_interval_s=0.0, flip_interval_s=0.05, seed=1),
+            params=PersonParams(
+                chime_reaction_s=0.0,
+                first_key_s=0.0,
+                key_interval_s=0.0,
+                return_to_game_s=0.0,
+                flip_interval_s=0.05,
+                glance_s=0.0,
+                trial_sigma=0.0,
+                seed=1,
+            ),
         ).start()
         try:
             end = time.monotonic() + 240
@@ -393,8 +405,10 @@ def test_practice_rule_needs_a_served_and_handed_back_request():
     cond = SimpleNamespace(fleet=SimpleNamespace(counters=c))
     params = {"min_interventions": 1, "min_human_actions": 2}
     for _ in range(3):  # episodes the robot finished alone
-        c.apply(em("success", robot=0, fleet_step=1))
-        c.apply(em("episode_end", robot=0, fleet_step=1, success=True))
+        c.apply(em(ev.Success(robot=0, fleet_step=1)))
+        c.apply(
+            em(ev.EpisodeEnd(robot=0, fleet_step=1, success=True, steps=1, human_actions=0, robot_actions=1))
+        )
     assert practice_progress(cond, params) == {
         "interventions": 0,
         "min_interventions": 1,
@@ -402,21 +416,21 @@ def test_practice_rule_needs_a_served_and_handed_back_request():
         "min_human_actions": 2,
         "met": False,
     }
-    c.apply(em("help_request", robot=1, fleet_step=2))
-    c.apply(em("help_served", robot=1, fleet_step=2))
-    c.apply(em("human_action", robot=1, fleet_step=2))
+    c.apply(em(ev.HelpRequest(robot=1, fleet_step=2, reason="novelty", queue_position=1)))
+    c.apply(em(ev.HelpServed(robot=1, fleet_step=2, wait_s=0.0)))
+    c.apply(em(ev.HumanAction(robot=1, fleet_step=2)))
     assert not practice_progress(cond, params)["met"]  # served, not handed back
-    c.apply(em("help_ended", robot=1, fleet_step=3, how="cede"))
+    c.apply(em(ev.HelpEnded(robot=1, fleet_step=3, how="cede")))
     assert not practice_progress(cond, params)["met"]  # handed back, one human step of two
-    c.apply(em("help_request", robot=0, fleet_step=4))
-    c.apply(em("help_served", robot=0, fleet_step=4))
-    c.apply(em("human_action", robot=0, fleet_step=4))
+    c.apply(em(ev.HelpRequest(robot=0, fleet_step=4, reason="novelty", queue_position=1)))
+    c.apply(em(ev.HelpServed(robot=0, fleet_step=4, wait_s=0.0)))
+    c.apply(em(ev.HumanAction(robot=0, fleet_step=4)))
     p = practice_progress(cond, params)
     assert p["met"] and p["interventions"] == 1 and p["human_actions"] == 2
     # cut off by the end of the practice: not a finished intervention
     c2 = Counters()
-    for typ, how in (("help_served", None), ("human_action", None), ("help_ended", "condition_end")):
-        c2.apply(em(typ, robot=0, fleet_step=1, **({"how": how} if how else {})))
+    for event in (ev.HelpServed(wait_s=0.0), ev.HumanAction(), ev.HelpEnded(how="condition_end")):
+        c2.apply(em(dataclasses.replace(event, robot=0, fleet_step=1)))
     assert not practice_progress(SimpleNamespace(fleet=SimpleNamespace(counters=c2)), {})["met"]
 
 
@@ -434,7 +448,7 @@ def test_the_live_pace_warning_looks_at_the_latest_fleet_steps():
     from app.live import LiveCondition, Snapshot
 
     me = SimpleNamespace(nominal_step_s=0.5, _ticks=deque())
-    pace = lambda step, t: LiveCondition._recent_pace(me, step, t)  # noqa: E731
+    pace = lambda step, t: LiveCondition._recent_pace(me, step, t)  # noqa: E731 - a one-line local helper
     assert pace(1, 2.0) is None  # the first step started 2 s late (resets): no verdict yet
     for k in range(2, 7):  # then on time: 0.5 s per step
         assert pace(k, 2.0 + 0.5 * (k - 1)) is None  # under 3 s of steps: nothing said

@@ -20,7 +20,14 @@ from fakes import NeverAsk
 from thrifty_core.events import Emitter, ListSink
 from thrifty_core.fleet import Fleet
 from thrifty_core.fleet.realtime import RealtimeDriver
-from thrifty_core.fleet.workers import ProcessRobot
+from thrifty_core.fleet.workers import (
+    GetStateRequest,
+    ProcessRobot,
+    ResetRequest,
+    StateReply,
+    StepDone,
+    StepRequest,
+)
 
 OPTIONS = {"horizon": 40, "noise_std": 0.0}
 ACTION = np.array([0.3, 0.0, 0.0, 0.0, -1.0])
@@ -61,20 +68,21 @@ def robot(worker):
 
 
 def test_a_killed_worker_is_respawned_in_its_last_committed_state(robot):
-    robot.call("reset", 3)
+    robot.call(ResetRequest(3))
     for _ in range(3):
-        last = robot.call("step", ACTION, 0.0)
+        last = robot.call(StepRequest(ACTION, 0.0))
+    assert isinstance(last, StepDone)
     state, t = robot.committed
-    assert t == 3 and np.array_equal(state, last[-1][0])
-    obs = last[1]
+    assert t == 3 and np.array_equal(state, last.committed[0])
+    obs = last.obs
     poses, seq = robot.poses, robot.poses.read()[2]
     old = _kill(robot)
     assert not robot.alive and robot.exit_cause == "killed by SIGKILL"
     seconds = robot.restart()
     assert seconds > 0 and robot.alive and robot.pid != old and robot.restarts == 1
     # the new simulator is exactly where the old one was (MuJoCo state, gripper, warm start)
-    reply = robot.call("get_state")
-    assert np.array_equal(reply[1], state) and reply[2] == 3
+    reply = robot.call(GetStateRequest())
+    assert isinstance(reply, StateReply) and np.array_equal(reply.state, state) and reply.t == 3
     # its end-effector too (the step's observation comes from kinematics one physics substep
     # behind the state, hence micrometres)
     eef = _slice(robot, "robot0_eef_pos")
@@ -83,8 +91,8 @@ def test_a_killed_worker_is_respawned_in_its_last_committed_state(robot):
     assert robot.poses is poses
     assert robot.poses.read()[2] > seq and int(robot.poses.arr[0]) % 2 == 0
     # the next step starts from that state, as the killed worker's would have
-    step = robot.call("step", ACTION, 0.0)
-    assert step[0] == "step_done" and np.array_equal(step[5], state) and step[4]["t"] == 4
+    step = robot.call(StepRequest(ACTION, 0.0))
+    assert isinstance(step, StepDone) and np.array_equal(step.state, state) and step.info["t"] == 4
 
 
 class KillAt(NeverAsk):
@@ -209,15 +217,10 @@ def test_a_worker_killed_mid_condition_in_the_app_is_replaced_and_nothing_is_los
     robot 2's worker SIGKILLed at fleet step 4: the condition completes, the study file holds
     the worker_restarted event and every event written before the kill, unchanged."""
     import json
-    import tempfile
-    from pathlib import Path
 
-    from waiting import free_port, wait_for
+    from waiting import app_running, free_port, new_study, policy_cache, tiny_prepare, wait_for
 
-    from app.prepare import PrepareConfig
-    from app.server import ServeConfig, ThriftyApp
-    from study.config import config_from_dict
-    from study.protocol import Study
+    from app.server import ServeConfig
 
     db = tmp_path / "study.db"
     raw = {
@@ -233,9 +236,7 @@ def test_a_worker_killed_mid_condition_in_the_app_is_replaced_and_nothing_is_los
         "tlx": {"mode": "paper"},
         "conditions": [{"name": "HG-DAgger", "algorithm": "hgdagger"}],
     }
-    with Study.create(db, config_from_dict(raw)) as st:
-        st.add_participant("P1")
-    cache = Path(os.environ.get("THRIFTY_TEST_CACHE", Path(tempfile.gettempdir()) / "thrifty-test-cache"))
+    new_study(db, raw, "P1")
     cfg = ServeConfig(
         host="127.0.0.1",
         study=db,
@@ -243,37 +244,38 @@ def test_a_worker_killed_mid_condition_in_the_app_is_replaced_and_nothing_is_los
         port=free_port(),
         experimenter_port=free_port(),
         bridge_port=free_port(),
-        cache=cache,
+        cache=policy_cache(),
         speed=0.0,
         robots=2,
-        prepare=PrepareConfig(demos=2, q_rollouts=1, policy_steps=60, q_steps=60, workers=1),
+        prepare=tiny_prepare(),
     )
-    app = ThriftyApp(cfg)
     acked: list[tuple] = []
     at_kill: dict = {}
-    original = app._on_fleet_event
 
-    def hook(ev):  # the fleet thread, right after the event's write returned
-        acked.append((ev.type, ev.robot, ev.fleet_step, ev.t_mono))
-        if ev.type == "robot_action" and ev.robot == 1 and ev.fleet_step == 4 and not at_kill:
-            at_kill["rows"] = _rows(db)
-            at_kill["pid"] = app.robots[1].pid
-            at_kill["poses"] = app.robots[1].poses
-            os.kill(at_kill["pid"], signal.SIGKILL)
-        original(ev)
+    def setup(app):
+        original = app._on_fleet_event
 
-    app._on_fleet_event = hook
-    app.start()
-    try:
-        assert app.ready.wait(900), "the app did not get ready"
-        assert not app.message, app.message
+        def hook(ev):  # the fleet thread, right after the event's write returned
+            acked.append((ev.type, ev.robot, ev.fleet_step, ev.t_mono))
+            if ev.type == "robot_action" and ev.robot == 1 and ev.fleet_step == 4 and not at_kill:
+                at_kill["rows"] = _rows(db)
+                at_kill["pid"] = app.robots[1].pid
+                at_kill["poses"] = app.robots[1].poses
+                os.kill(at_kill["pid"], signal.SIGKILL)
+            original(ev)
+
+        app._on_fleet_event = hook
+
+    with app_running(cfg, setup) as app:
         wait_for(lambda: app.study.steps("P1")[0].status != "active", 180, "the condition to end")
         step = app.study.steps("P1")[0]
         assert step.status == "completed", (step.status, step.reason)
         assert at_kill, "the kill did not happen"
         w = app.robots[1]
         assert w.alive and w.pid != at_kill["pid"] and w.restarts == 1
-        assert w.poses is at_kill["poses"] and app._poses[1].robot is w  # the viewer reads the same buffer
+        assert (
+            w.poses is at_kill["poses"] and app.ui_loop.poses[1].robot is w
+        )  # the viewer reads the same buffer
         rows = _rows(db)
         run = step.run_id
         in_run = [r for r in rows if r[1] == run]
@@ -299,5 +301,3 @@ def test_a_worker_killed_mid_condition_in_the_app_is_replaced_and_nothing_is_los
             f"worker SIGKILL in the app: replaced in {data['seconds']:.1f} s at fleet step {restart[4]}, "
             f"{len(at_kill['rows'])} earlier events unchanged, {len(in_run)} events in the run, 0 lost"
         )
-    finally:
-        app.stop()

@@ -1,10 +1,11 @@
 """Small helpers shared by the app tests: a free TCP port, polling with a deadline, the tiny
-cached preparation and a running in-process app."""
+cached preparation, a study file and a running in-process app."""
 
 from __future__ import annotations
 
 import socket
 import time
+from contextlib import contextmanager
 
 
 def free_port() -> int:
@@ -40,14 +41,83 @@ def tiny_prepare():
     return PrepareConfig(demos=2, q_rollouts=1, policy_steps=60, q_steps=60, workers=1)
 
 
-def running_app(cfg):
-    """Start a ThriftyApp for ``cfg``, yield it once ready, stop it (for module fixtures)."""
+def new_study(db, raw, *participants):
+    """A study file at ``db`` with the design ``raw`` (study.config's TOML layout as a dict)
+    and these participants; returns ``db``."""
+    from study.config import config_from_dict
+    from study.protocol import Study
+
+    with Study.create(db, config_from_dict(raw)) as st:
+        for pid in participants:
+            st.add_participant(pid)
+    return db
+
+
+def running_app(cfg, setup=None):
+    """Start a ThriftyApp for ``cfg``, yield it once ready, stop it (for module fixtures).
+    ``setup(app)`` runs before the start (e.g. to wrap ``app._on_fleet_event``)."""
     from app.server import ThriftyApp
 
-    a = ThriftyApp(cfg).start()
+    a = ThriftyApp(cfg)
+    if setup is not None:
+        setup(a)
+    a.start()
     try:
         assert a.ready.wait(900), "the app did not get ready"
         assert not a.message, a.message
         yield a
     finally:
         a.stop()
+
+
+app_running = contextmanager(running_app)  # the same, as a ``with`` block inside a test
+
+
+def shot(page, name: str) -> None:
+    """Screenshots go to $THRIFTY_ARTIFACTS (e.g. docs/img when refreshing the docs)."""
+    import os
+    from pathlib import Path
+
+    folder = os.environ.get("THRIFTY_ARTIFACTS")
+    if folder:
+        Path(folder).mkdir(parents=True, exist_ok=True)
+        page.screenshot(path=str(Path(folder) / f"{name}.png"))
+
+
+# The browser tests' Chromium flags (app.bot.CHROMIUM_ARGS adds the bot's "keep a background
+# tab running" flags; the modules that used those pass them to headless_chromium).
+BROWSER_ARGS = [
+    "--headless",
+    "--no-sandbox",
+    "--disable-gpu",
+    "--disable-background-networking",
+    "--disable-component-update",
+    "--disable-sync",
+    "--no-first-run",
+]
+
+
+def headless_chromium(args=None):
+    """Debian's chromium under Playwright (``args``: its flags, default BROWSER_ARGS); yield
+    it, close it (module fixtures)."""
+    import shutil
+
+    from playwright.sync_api import sync_playwright
+
+    with sync_playwright() as p:
+        b = p.chromium.launch(executable_path=shutil.which("chromium"), args=args or BROWSER_ARGS)
+        try:
+            yield b
+        finally:
+            b.close()
+
+
+def wait_participant_bridge(app, timeout: float = 30.0) -> None:
+    """Until the participant's page has its key bridge socket open."""
+
+    def connected():
+        pid = app.participant
+        page = app.bridge.page(pid) if pid is not None else None
+        return page is not None and page.connected
+
+    wait_for(connected, timeout, "the bridge to connect")

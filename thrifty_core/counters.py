@@ -26,7 +26,24 @@ times, the fleet steps and the pace): see :meth:`Counters.control_intervals`.
 from __future__ import annotations
 
 import threading
+from collections.abc import Iterable
 from typing import Any, Protocol
+
+from thrifty_core.events import (
+    ConditionEnd,
+    ConditionStart,
+    EpisodeEnd,
+    Event,
+    GameMatch,
+    Handback,
+    HelpEnded,
+    HelpRequest,
+    HelpServed,
+    HumanAction,
+    RobotAction,
+    Success,
+    Takeover,
+)
 
 COUNTER_NAMES: tuple[str, ...] = (
     "help_requests",
@@ -49,25 +66,28 @@ COUNTER_LABELS: dict[str, str] = {
     "episodes": "episodes",
     "pairs_found": "pairs found",
 }
-CONTROL_START = ("help_served", "takeover")  # robot -> human
-CONTROL_END = ("help_ended", "handback")  # human -> robot
-_SIMPLE = {
-    "human_action": "human_actions",
-    "robot_action": "robot_actions",
-    "success": "robot_successes",
-    "episode_end": "episodes",
-    "game_match": "pairs_found",
-    "help_request": "help_requests",
+CONTROL_START: tuple[type[HelpServed], type[Takeover]] = (HelpServed, Takeover)  # robot -> human
+CONTROL_END: tuple[type[HelpEnded], type[Handback]] = (HelpEnded, Handback)  # human -> robot
+_SIMPLE: dict[type[Event], str] = {
+    HumanAction: "human_actions",
+    RobotAction: "robot_actions",
+    Success: "robot_successes",
+    EpisodeEnd: "episodes",
+    GameMatch: "pairs_found",
+    HelpRequest: "help_requests",
 }
 SLOW_REALTIME_FACTOR = 0.9  # below this a paced condition is flagged (timing depends on the machine)
 
 
-class EventLike(Protocol):
-    type: str
-    robot: int | None
-    fleet_step: int | None
-    t_mono: float
-    data: dict[str, Any]
+class HasEvent(Protocol):
+    """A stored event (``study.store.StoredEvent``): its typed event is ``.event``."""
+
+    @property
+    def event(self) -> Event: ...
+
+
+def _typed(e: Event | HasEvent) -> Event:
+    return e if isinstance(e, Event) else e.event
 
 
 def realtime_factor(fleet_steps: int, nominal_step_s: float | None, elapsed_s: float | None) -> float | None:
@@ -109,13 +129,16 @@ class Counters:
         self.max_fleet_step = -1
         self.speed: float | None = None
         self.nominal_step_s: float | None = None
+        self.pace_s: float | None = None  # the study's seconds per fleet step (None: real time)
+        self.clock: str | None = None  # real | virtual (None: not recorded)
         self._open: dict[Any, float] = {}  # robot -> start of its open control period
         self._closed: list[tuple[float, float]] = []
         self._pending: dict[Any, float] = {}  # robot -> its oldest unserved request
         self.queue_waits: list[float] = []
 
     # ------------------------------------------------------------------ the fold
-    def apply(self, e: EventLike) -> None:
+    def apply(self, e: Event | HasEvent) -> None:
+        e = _typed(e)
         with self._lock:
             t = float(e.t_mono)
             if self.first_t is None:
@@ -123,45 +146,44 @@ class Counters:
             self.last_t = t
             if e.fleet_step is not None:
                 self.max_fleet_step = max(self.max_fleet_step, int(e.fleet_step))
-            name = _SIMPLE.get(e.type)
+            name = _SIMPLE.get(type(e))
             if name is not None:
                 setattr(self, name, getattr(self, name) + 1)
-            if e.type == "help_request":
+            if isinstance(e, HelpRequest):
                 self._pending.setdefault(e.robot, t)
-            if e.type == "help_served" and e.robot in self._pending:
+            if isinstance(e, HelpServed) and e.robot in self._pending:
                 self.queue_waits.append(max(0.0, t - self._pending.pop(e.robot)))
-            if e.type in CONTROL_START:
+            if isinstance(e, CONTROL_START):
                 if e.robot not in self._open:
                     self._open[e.robot] = t
                     self.interventions += 1
                     self.context_switches += 1
-            elif e.type in CONTROL_END and e.robot in self._open:
+            elif isinstance(e, CONTROL_END) and e.robot in self._open:
                 self._closed.append((self._open.pop(e.robot), t))
-                if (e.data or {}).get("how") != "condition_end":
+                if e.how != "condition_end":
                     self.context_switches += 1
                     self.handed_back += 1
-            elif e.type == "condition_start":
-                d = e.data or {}
+            elif isinstance(e, ConditionStart):
                 if self.start_t is None:
                     self.start_t = t
-                    self.planned_steps = _int(d.get("planned_steps", d.get("fleet_steps")))
-                    sp = d.get("speed")
+                    self.planned_steps = _int(e.planned_steps)
+                    sp = e.speed
                     self.speed = (
                         float(sp) if isinstance(sp, (int, float)) and not isinstance(sp, bool) else None
                     )
-                    ns = d.get("nominal_step_s")
+                    ns = e.nominal_step_s
                     self.nominal_step_s = float(ns) if isinstance(ns, (int, float)) and ns else None
-            elif e.type == "condition_end":
+                    ps = e.pace_s
+                    self.pace_s = float(ps) if isinstance(ps, (int, float)) and ps else None
+                    self.clock = e.clock if isinstance(e.clock, str) else None
+            elif isinstance(e, ConditionEnd):
                 self.end_t = t
-                d = e.data or {}
-                for key in ("fleet_steps", "steps"):
-                    fs = _int(d.get(key))
-                    if fs is not None:
-                        self.end_steps = fs
-                        break
+                fs = _int(e.steps)
+                if fs is not None:
+                    self.end_steps = fs
 
     @classmethod
-    def fold(cls, events: Any) -> Counters:
+    def fold(cls, events: Iterable[Event | HasEvent]) -> Counters:
         c = cls()
         for e in events:
             c.apply(e)
@@ -209,8 +231,8 @@ class CountingEmitter:
         self._emitter = emitter
         self.counters = counters
 
-    def __call__(self, type: str, **kw: Any) -> Any:
-        ev = self._emitter(type, **kw)
+    def __call__(self, event: Event | str, /, **fields: Any) -> Event:
+        ev = self._emitter(event, **fields)
         self.counters.apply(ev)
         return ev
 

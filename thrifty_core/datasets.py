@@ -1,12 +1,16 @@
-"""Robomimic-style HDF5 datasets of (obs, action) transitions, and their loader.
+"""HDF5 datasets of (obs, action) transitions in robomimic's layout, and their loader.
 
-Layout written by :class:`DatasetWriter` (and by the study export)::
+Layout written by :func:`write_dataset` (and by the study export; format "thrifty-study/2",
+robomimic's dataset structure, docs/DATA.md)::
 
-    data/                      attrs: env_args (JSON), total (int), obs_layout (JSON),
-                                      format ("thrifty-study/1"), source (str)
+    data/                      attrs: env_args (JSON: robomimic's {env_name, type: 1 (robosuite),
+                                      env_kwargs}), total (int), num_demos, obs_layout (JSON),
+                                      thrifty_env_args (JSON: the task's settings as given),
+                                      format ("thrifty-study/2"), source (str)
       demo_0/                  attrs: num_samples, success, seed (or -1), robot (or -1)
-        obs        (N, D)      float64, flat observation in the task's order (see obs_layout)
-        next_obs   (N, D)      float64, the observation after each step
+        obs/<key>  (N, w)      float64, one dataset per observation key, in obs_layout's order
+                               (without a layout: one key "flat" holding the whole vector)
+        next_obs/<key> (N, w)  float64, the observation after each step
         actions    (N, 5)      float64, the actor's 5-D action (the label: what the supervisor or
                                         the robot chose, before any injected noise)
         executed_actions (N, 5) float64, optional: what the simulator executed (after noise)
@@ -17,9 +21,13 @@ Layout written by :class:`DatasetWriter` (and by the study export)::
                                         the source has no simulator states, e.g. converted demos)
       demo_1/ ...
 
-robomimic proper stores ``obs`` as a group of per-key arrays; we store the flat vector and the
-key layout in ``data.attrs["obs_layout"]`` (``[[key, width], ...]``), which is what training
-needs; :func:`obs_by_key` splits it back.
+    mask/<filter key>          names of demos (bytes), robomimic's filter keys; always ``human``
+                               (demos with a human step) and ``human_only`` (every step human),
+                               plus the caller's (the study export: per condition and participant)
+
+:func:`load_dataset` reads this layout, the older "thrifty-study/1" one (``obs``/``next_obs`` as
+flat (N, D) arrays, ``env_args`` the flat settings), and gives the flat vectors either way
+(:func:`obs_by_key` splits them by the layout).
 """
 
 from __future__ import annotations
@@ -27,7 +35,7 @@ from __future__ import annotations
 import json
 import os
 import tempfile
-from collections.abc import Iterable, Iterator
+from collections.abc import Iterable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -36,7 +44,49 @@ import numpy as np
 
 from thrifty_core.errors import DatasetError
 
-FORMAT = "thrifty-study/1"
+FORMAT = "thrifty-study/2"
+ROBOSUITE_ENV_TYPE = 1  # robomimic's EnvType.ROBOSUITE_TYPE
+FLAT_KEY = "flat"  # the one obs key when no layout is given
+# our settings in env_args that robosuite.make does not take (kept in thrifty_env_args)
+NOT_ROBOSUITE_KWARGS = frozenset(
+    {
+        "env_name",
+        "task",
+        "action_scale",
+        "noise_std",
+        "horizon",
+        "settle_steps",
+        "supervisor_mode",
+        "seed_start",
+        "source_robosuite",
+        "note",
+        "physics",
+    }
+)
+TASK_ENV_NAMES = {"peg": "NutAssemblyRound", "stack": "Stack"}
+
+
+def robomimic_env_args(env_args: dict[str, Any]) -> dict[str, Any]:
+    """robomimic's ``env_args`` ({env_name, type, env_kwargs}) from our flat task settings."""
+    name = env_args.get("env_name") or TASK_ENV_NAMES.get(str(env_args.get("task")), "")
+    return {
+        "env_name": str(name),
+        "type": ROBOSUITE_ENV_TYPE,
+        "env_kwargs": {k: v for k, v in env_args.items() if k not in NOT_ROBOSUITE_KWARGS},
+    }
+
+
+def _obs_keys(width: int, layout: list[tuple[str, int]]) -> list[tuple[str, int, int]]:
+    """(key, start, end) of each observation key; one ``flat`` key if the layout does not fit."""
+    if layout and sum(w for _, w in layout) == width and len({k for k, _ in layout}) == len(layout):
+        out, start = [], 0
+        for k, w in layout:
+            out.append((k, start, start + w))
+            start += w
+        return out
+    return [(FLAT_KEY, 0, width)]
+
+
 MODE_OFFLINE = -1
 MODE_ROBOT = 0
 MODE_HUMAN = 1
@@ -160,25 +210,37 @@ def write_dataset(
     env_args: dict[str, Any],
     obs_layout: Iterable[tuple[str, int]] | None = None,
     source: str = "",
+    masks: Mapping[str, Sequence[int]] | None = None,
+    extras: Iterable[dict[str, np.ndarray]] | None = None,
 ) -> Path:
-    """Write episodes to ``path`` atomically (temp file in the same folder, then rename)."""
+    """Write episodes to ``path`` atomically (temp file in the same folder, then rename), in
+    robomimic's layout (module docstring). ``masks``: filter key -> indices of its demos (written
+    beside ``human`` and ``human_only``); ``extras``: per demo, more arrays to store in it."""
     import h5py
 
     path = Path(path)
+    layout = [(str(k), int(w)) for k, w in (obs_layout or [])]
+    extra_list = list(extras or [])
     tmp = _atomic_target(path)
     try:
         total = 0
+        human: list[int] = []
+        human_only: list[int] = []
         with h5py.File(tmp, "w") as f:
             grp = f.create_group("data")
             grp.attrs["format"] = FORMAT
-            grp.attrs["env_args"] = json.dumps(env_args, sort_keys=True)
-            grp.attrs["obs_layout"] = json.dumps([list(x) for x in (obs_layout or [])])
+            grp.attrs["env_args"] = json.dumps(robomimic_env_args(env_args), sort_keys=True)
+            grp.attrs["thrifty_env_args"] = json.dumps(env_args, sort_keys=True)
+            grp.attrs["obs_layout"] = json.dumps([list(x) for x in layout])
             grp.attrs["source"] = source
             count = 0
             for i, ep in enumerate(episodes):
                 g = grp.create_group(f"demo_{i}")
-                g.create_dataset("obs", data=ep.obs)
-                g.create_dataset("next_obs", data=ep.next_obs)
+                keys = _obs_keys(ep.obs.shape[1] if ep.obs.ndim == 2 else 0, layout)
+                for name, arr in (("obs", ep.obs), ("next_obs", ep.next_obs)):
+                    og = g.create_group(name, track_order=True)
+                    for k, a, b in keys:
+                        og.create_dataset(k, data=arr[:, a:b])
                 g.create_dataset("actions", data=ep.actions)
                 g.create_dataset("rewards", data=ep.rewards)
                 g.create_dataset("dones", data=ep.dones)
@@ -192,10 +254,21 @@ def write_dataset(
                 g.attrs["robot"] = int(ep.robot)
                 for k, v in ep.attrs.items():
                     g.attrs[k] = v
+                if i < len(extra_list):
+                    for k, v in extra_list[i].items():
+                        g.create_dataset(k, data=v)
+                if np.any(ep.action_mode == MODE_HUMAN):
+                    human.append(i)
+                    if len(ep) and np.all(ep.action_mode == MODE_HUMAN):
+                        human_only.append(i)
                 total += len(ep)
                 count += 1
             grp.attrs["total"] = total
             grp.attrs["num_demos"] = count
+            mg = f.create_group("mask")
+            for key, idx in {"human": human, "human_only": human_only, **(masks or {})}.items():
+                names = [f"demo_{j}" for j in idx]
+                mg.create_dataset(key.replace("/", "_"), data=np.array(names, dtype="S"))
         from thrifty_core.outpaths import file_mode
 
         os.chmod(tmp, file_mode())  # mkstemp made it 0600; a CSV beside it gets 0644 (umask)
@@ -250,20 +323,24 @@ def load_dataset(path: str | os.PathLike[str]) -> Dataset:
         raise DatasetError(f"cannot read dataset {path}: not an HDF5 file or corrupt ({exc})") from None
     with f:
         if "data" not in f:
-            raise DatasetError(f"dataset {path} has no 'data' group (not a robomimic-style file)")
+            raise DatasetError(f"dataset {path} has no 'data' group (not a robomimic-layout file)")
         grp = f["data"]
         try:
             env_args = json.loads(grp.attrs.get("env_args", "{}"))
+            if "thrifty_env_args" in grp.attrs:  # ours, robomimic layout: the settings as given
+                env_args = json.loads(grp.attrs["thrifty_env_args"])
+            elif set(env_args) >= {"env_name", "type", "env_kwargs"}:  # a robomimic file
+                env_args = {"env_name": env_args["env_name"], **dict(env_args["env_kwargs"] or {})}
             layout = [tuple(x) for x in json.loads(grp.attrs.get("obs_layout", "[]"))]
-        except (json.JSONDecodeError, TypeError) as exc:
+        except (json.JSONDecodeError, TypeError, ValueError) as exc:
             raise DatasetError(f"dataset {path} has malformed metadata: {exc}") from None
         names = sorted((k for k in grp.keys() if k.startswith("demo_")), key=lambda k: int(k[5:]))
         episodes = []
         for name in names:
             g = grp[name]
             try:
-                obs = g["obs"][()]
-                next_obs = g["next_obs"][()] if "next_obs" in g else _shift(obs)
+                obs = _flat_obs(g["obs"], layout)
+                next_obs = _flat_obs(g["next_obs"], layout) if "next_obs" in g else _shift(obs)
                 ep = Episode(
                     obs=obs,
                     actions=g["actions"][()],
@@ -286,6 +363,21 @@ def load_dataset(path: str | os.PathLike[str]) -> Dataset:
             obs_layout=[(str(k), int(w)) for k, w in layout],
             source=str(grp.attrs.get("source", "")),
         )
+
+
+def _flat_obs(node: Any, layout: list[tuple[Any, ...]]) -> np.ndarray:
+    """A demo's observations as one (N, D) array: the old flat dataset, or the robomimic
+    ``obs/<key>`` group concatenated in the layout's order (else the group's stored order)."""
+    import h5py
+
+    if not isinstance(node, h5py.Group):
+        return np.asarray(node[()])
+    keys = [str(k) for k, *_ in layout] if layout and all(str(k) in node for k, *_ in layout) else list(node)
+    if not keys:
+        raise KeyError(f"{node.name} has no observation keys")
+    parts = [np.asarray(node[k][()], dtype=np.float64) for k in keys]
+    parts = [p.reshape(len(p), -1) for p in parts]
+    return np.concatenate(parts, axis=1)
 
 
 def _shift(obs: np.ndarray) -> np.ndarray:

@@ -4,7 +4,8 @@ One run = one algorithm on one task with one seed:
 
 1. Offline demos D_h from the key-press supervisor (30 for peg insertion; BC gets 50% more on
    peg and twice as many on stacking, as in the appendix).
-2. Initial BC fit of the ensemble with a hold-out (thresholds / classifier from it).
+2. Initial BC fit of the ensemble with a hold-out (thresholds / classifier from it), then a
+   refit on all of D_h (Algorithm 1 line 2; ``Agent.fit_initial``).
 3. D_r from ``q_rollouts`` autonomous episodes of pi_r; Q fit on D_r U D_h (risk algorithms).
 4. Iterations of ~``iteration_steps`` env steps: a fleet of one robot whose "human" is the
    supervisor (robot-gated: it answers requests until the algorithm cedes; HG-DAgger: it takes
@@ -12,10 +13,19 @@ One run = one algorithm on one task with one seed:
    boundary after its step budget; then pi_r is retrained on D_h, ``q_rollouts`` new
    autonomous episodes join D_r, and Q is refit on D_r U D_h.
 5. ``eval_episodes`` autonomous episodes of the final pi_r (Auto Succ.).
+6. ``exec_episodes`` episodes of the final pi_r WITH its gate and the supervisor answering,
+   learning off (no labels kept, no retraining, thresholds frozen, no LazyDAgger noise, which
+   only serves to spread training data): the execution-time half of
+   appendix Table 4 (T Ints, T Acts (H) online only, T Acts (R)) and the mixed policy's
+   success there. Same scenes (seeds) as the autonomous evaluation. Not for BC (N/A in the
+   paper). The appendix does not say how many execution episodes it ran; the default, 20, is
+   the order its Table 4 implies (2,100-3,000 execution actions at up to 175 per episode).
 
 Outputs in ``out/``: ``config.json``, ``state.json`` (resume point), ``checkpoints/iter_K/``
 (agent: torch tensors + JSON, no pickles), ``data/`` (D_h, D_r as .npz), ``steps/iter_K.csv``
-(per-step log), ``episodes.csv`` and ``summary.json`` (the metrics of appendix tables 4 and 5).
+and ``steps/exec.csv`` (per-step gate log), ``episodes.csv`` (column ``stage``: train, then exec)
+and ``summary.json`` (the metrics of appendix tables 4 and 5, the execution-time columns, and
+SafeDAgger/LazyDAgger's labelled-unsafe fraction per classifier fit).
 A run interrupted at any point resumes from its last completed iteration.
 """
 
@@ -31,11 +41,13 @@ import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import IO, TYPE_CHECKING, Any
 
 import numpy as np
 
-from thrifty_core.datasets import MODE_HUMAN, MODE_ROBOT
+from thrifty_core import events
+from thrifty_core.agent_controller import AgentController
+from thrifty_core.control import Control
 from thrifty_core.demos import SEED_DEMOS, SEED_ONLINE, collect_demos
 from thrifty_core.errors import ThriftyError
 from thrifty_core.events import Emitter, Event, ListSink
@@ -43,6 +55,11 @@ from thrifty_core.fleet import Fleet, Label, LocalBackend, run_headless
 from thrifty_core.fleet.responders import ScriptedResponder
 from thrifty_core.rollouts import autonomous_rollouts, concat_transitions, episode_transitions
 from thrifty_core.tasks import make_task
+
+if TYPE_CHECKING:
+    from thrifty_core.learning.agent import Agent
+    from thrifty_core.learning.ensemble import FitReport
+    from thrifty_core.tasks.base import Task
 
 SEED_ROLLOUTS = 300_000
 SEED_MAX = 100_000  # keeps every derived seed (SEED_ONLINE + 10_000 * seed + episode) < 2**32
@@ -71,6 +88,7 @@ class ExperimentConfig:
     horizon: int | None = None  # None: the task's (175); smaller only for quick tests
     physics: str = "lite"  # robosuite's lite_physics (its default, True) or "classic" (False)
     rollout_workers: int = 1  # >1: eval and Q rollouts in that many simulator processes, batched policy
+    exec_episodes: int = 20  # execution-time episodes (gate + supervisor, learning off); 0: skip
 
     def validate(self) -> None:
         from thrifty_core.learning.gating import get_algorithm
@@ -84,6 +102,12 @@ class ExperimentConfig:
                 raise ThriftyError(f"--{name.replace('_', '-')} must be >= 1, got {getattr(self, name)}")
         if self.q_rollouts < 0:
             raise ThriftyError("--q-rollouts must be >= 0")
+        if (
+            isinstance(self.exec_episodes, bool)
+            or not isinstance(self.exec_episodes, int)
+            or self.exec_episodes < 0
+        ):
+            raise ThriftyError(f"--exec-episodes must be >= 0, got {self.exec_episodes}")
         if not 0 < self.alpha_h < 1:
             raise ThriftyError(f"--alpha-h must be in (0, 1), got {self.alpha_h}")
         # everything a later phase would refuse is refused here, before the run folder exists
@@ -148,13 +172,17 @@ class RunState:
     iteration: int = 0  # completed online iterations
     env_steps: int = 0  # online env steps so far (human + robot)
     episodes_started: int = 0
-    phase: str = "online"  # online | eval | complete
+    phase: str = "online"  # online | eval | exec | complete
     episodes: list[dict[str, Any]] = field(default_factory=list)
     timings: dict[str, float] = field(default_factory=dict)
     offline_human_actions: int = 0
     auto_success: int | None = None
     auto_episodes: int = 0
     robot_mode_steps: int = 0
+    # one entry per discrepancy-classifier fit (SafeDAgger/LazyDAgger): iteration (0 = the
+    # initial fit), rows of D_h, labelled-unsafe rows and their share
+    classifier_fits: list[dict[str, Any]] = field(default_factory=list)
+    exec_episodes: list[dict[str, Any]] = field(default_factory=list)  # execution-time episodes
 
 
 def _atomic_json(path: Path, obj: Any) -> None:
@@ -181,8 +209,9 @@ def _save_npz(path: Path, **arrays: np.ndarray) -> None:
     os.replace(tmp, path)
 
 
-class StepLog:
-    """Per-step decisions: a controller wrapper that records what the gate saw and said."""
+class StepLog(AgentController):
+    """Per-step decisions: the agent's controller (thrifty_core.agent_controller), recording
+    what the gate saw and said."""
 
     FIELDS = (
         "iteration",
@@ -199,9 +228,8 @@ class StepLog:
         "beta_r",
     )
 
-    def __init__(self, agent: Any, iteration: int) -> None:
-        self.agent = agent
-        self.robot_gated = agent.spec.robot_gated
+    def __init__(self, agent: Any, iteration: int, learn: bool = True) -> None:
+        super().__init__(agent, learn=learn)  # learn False (execution time): no tuning, no re-tuning
         self.iteration = iteration
         self.rows: list[tuple] = []
         self.episode = 0
@@ -212,8 +240,7 @@ class StepLog:
         return tuple(getattr(th, k, None) for k in ("delta_h", "beta_h", "delta_r", "beta_r"))
 
     def decide_robot(self, obs: np.ndarray):
-        # human-gated: the simulated human takes over through the fleet, not through the gate
-        d = self.agent.decide_robot(obs, human_wants_control=None if self.robot_gated else False)
+        d = super().decide_robot(obs)  # human-gated: the simulated human takes over through the fleet
         self.rows.append(
             (
                 self.iteration,
@@ -230,7 +257,7 @@ class StepLog:
         return d
 
     def decide_human(self, obs: np.ndarray, a_h: np.ndarray):
-        d = self.agent.decide_human(obs, a_h)
+        d = super().decide_human(obs, a_h)
         sig = getattr(self.agent, "last_signals", None)
         self.rows.append(
             (
@@ -246,9 +273,6 @@ class StepLog:
             )
         )
         return d
-
-    def end_episode(self) -> None:
-        self.agent.end_episode()
 
     def csv_text(self) -> str:
         buf = io.StringIO()
@@ -298,8 +322,8 @@ class Experiment:
         check_output_dir(self.out, flag="--out")  # a file, or unwritable: refused, nothing made
         self.progress = progress or (lambda stage, done, total: None)
         self.log = log
-        self.task = None
-        self.agent = None
+        self.task: Task  # set by run() (the simulator) and by _setup/_load (the agent)
+        self.agent: Agent
         self.state = RunState()
         self.dh: dict[str, np.ndarray] = {}  # D_h as transitions (obs, act, next_obs, goal, done)
         self.dr: dict[str, np.ndarray] = {}  # D_r, same layout
@@ -418,39 +442,47 @@ class Experiment:
             self.state.timings["fit_q_s"] = self.state.timings.get("fit_q_s", 0.0) + time.time() - t0
 
     # ------------------------------------------------------------------ online
-    def _iteration(self) -> None:
+    def _run_fleet(
+        self,
+        it: int,
+        first_episode: int,
+        seeds: Callable[[int], int],
+        stop: Callable[[Fleet], bool],
+        learn: bool,
+    ) -> tuple[Fleet, list[Label], list[EpisodeRecord], StepLog]:
+        """Episodes of pi_r with its gate and the scripted supervisor answering, until ``stop``
+        holds at an episode boundary. ``learn=False`` (execution time): thresholds frozen (no
+        tuning samples, no re-tuning); the caller keeps no labels."""
         c = self.config
-        it = self.state.iteration + 1
         sink = ListSink()
         emitter = Emitter(sink)
-        log = StepLog(self.agent, it)
-        first_episode = self.state.episodes_started
+        log = StepLog(self.agent, it, learn=learn)
         labels: list[Label] = []
         episode_ints = [0]
         records: list[EpisodeRecord] = []
 
         def on_event(ev: Event) -> None:
-            if ev.type in ("help_request", "takeover"):
+            if isinstance(ev, (events.HelpRequest, events.Takeover)):
                 episode_ints[0] += 1
-            elif ev.type == "episode_end":
-                idx = first_episode + int(ev.data["episode"])
+            elif isinstance(ev, events.EpisodeEnd):
+                idx = first_episode + int(ev.episode or 0)
                 records.append(
                     EpisodeRecord(
                         it,
                         idx,
-                        SEED_ONLINE + 10_000 * c.seed + idx,
-                        bool(ev.data["success"]),
-                        int(ev.data["steps"]),
-                        int(ev.data["human_actions"]),
-                        int(ev.data["robot_actions"]),
+                        seeds(idx),
+                        bool(ev.success),
+                        int(ev.steps),
+                        int(ev.human_actions),
+                        int(ev.robot_actions),
                         episode_ints[0],
                     )
                 )
                 episode_ints[0] = 0
                 log.episode = idx + 1
                 log.t = 0
-            elif ev.type in ("robot_action", "human_action"):
-                log.t = int(ev.data.get("t", 0))
+            elif isinstance(ev, (events.RobotAction, events.HumanAction)):
+                log.t = int(ev.t or 0)
 
         emitter.add_listener(on_event)
         spec = self.agent.spec
@@ -460,13 +492,14 @@ class Experiment:
             emitter,
             steps=10**9,
             human_gated=not spec.robot_gated,
-            seeds=lambda robot, ep: SEED_ONLINE + 10_000 * c.seed + first_episode + ep,
-            human_noise_std=spec.supervisor_noise_std,
+            seeds=lambda robot, ep: seeds(first_episode + ep),
+            # LazyDAgger's noise spreads the training data; with learning off there is none
+            human_noise_std=spec.supervisor_noise_std if learn else 0.0,
             rng=np.random.default_rng([c.seed, it]),
             on_label=labels.append,
         )
         log.episode = first_episode
-        from thrifty_core.learning.gating import SimulatedHuman
+        from thrifty_core.simulated_human import SimulatedHuman
         from thrifty_core.supervisors import make_supervisor
 
         responder = ScriptedResponder(
@@ -475,26 +508,41 @@ class Experiment:
             robot_action=(lambda obs: self.agent.evaluate(obs).action) if not spec.robot_gated else None,
             simulated_human=SimulatedHuman if not spec.robot_gated else None,
         )
+
+        def on_tick(f: Fleet) -> None:
+            if stop(f) and f.robots[0].t == 0 and f.serving is None:
+                f.finish("iteration" if learn else "execution")
+
+        run_headless(fleet, LocalBackend([self.task], record_states=False), responder, on_tick=on_tick)
+        return fleet, labels, records, log
+
+    def _iteration(self) -> None:
+        c = self.config
+        it = self.state.iteration + 1
         budget = min(c.iteration_steps, c.online_steps - self.state.env_steps)
         start_steps = self.state.env_steps
 
-        def on_tick(f: Fleet) -> None:
+        def stop(f: Fleet) -> bool:
             done_steps = f.counters.human_actions + f.counters.robot_actions
             self.progress("online", start_steps + done_steps, c.online_steps)
-            r = f.robots[0]
-            if done_steps >= budget and r.t == 0 and f.serving is None:
-                f.finish("iteration")
+            return done_steps >= budget
 
         t0 = time.time()
-        run_headless(fleet, LocalBackend([self.task], record_states=False), responder, on_tick=on_tick)
+        fleet, labels, records, log = self._run_fleet(
+            it,
+            self.state.episodes_started,
+            lambda idx: SEED_ONLINE + 10_000 * c.seed + idx,
+            stop,
+            learn=True,
+        )
         self.state.timings[f"iter_{it}_online_s"] = time.time() - t0
         # aggregate
         self.state.env_steps += fleet.counters.human_actions + fleet.counters.robot_actions
         self.state.robot_mode_steps += fleet.counters.robot_actions
         self.state.episodes_started += fleet.robots[0].episodes_done
         self.state.episodes.extend(asdict(r) for r in records)
-        human = [lab for lab in labels if lab.mode == MODE_HUMAN]
-        robot = [lab for lab in labels if lab.mode == MODE_ROBOT]
+        human = [lab for lab in labels if lab.mode is Control.HUMAN]
+        robot = [lab for lab in labels if lab.mode is Control.ROBOT]
         if human:
             self.dh = concat_transitions(self.dh, _label_transitions(human))
         if robot:
@@ -513,10 +561,14 @@ class Experiment:
             steps=c.policy_steps,
         )
         if self.agent.classifier is not None:
-            self.agent.fit_classifier(
-                self.dh["obs"], self.dh["act"], lambda s, d, n: self.progress("fit classifier", d, n)
+            rep = self.agent.fit_classifier(
+                self.dh["obs"],
+                self.dh["act"],
+                lambda s, d, n: self.progress("fit classifier", d, n),
+                steps=c.policy_steps,
             )
-        if spec.uses_risk:
+            self._record_classifier_fit(it, rep)
+        if self.agent.spec.uses_risk:
             part, _ = self._rollouts(
                 c.q_rollouts, SEED_ROLLOUTS + 10_000 * c.seed + 100 * it, "rollouts for Q"
             )
@@ -528,6 +580,35 @@ class Experiment:
         if self.state.env_steps >= c.online_steps:
             self.state.phase = "eval"
         self._save()
+
+    def _record_classifier_fit(self, it: int, rep: FitReport) -> None:
+        self.state.classifier_fits.append(
+            {
+                "iteration": it,
+                "rows": int(rep.extra["rows"]),
+                "unsafe": int(rep.extra["positives"]),
+                "unsafe_fraction": float(rep.extra["unsafe_fraction"]),
+            }
+        )
+
+    def _execution(self) -> None:
+        """Execution time (appendix Table 4, right half): the final pi_r with its gate and the
+        supervisor answering, learning off, on the autonomous evaluation's scenes."""
+        c = self.config
+        n = c.exec_episodes
+
+        def stop(f: Fleet) -> bool:
+            self.progress("execution", f.robots[0].episodes_done, n)
+            return f.robots[0].episodes_done >= n
+
+        t0 = time.time()
+        _, _, records, log = self._run_fleet(0, 0, lambda idx: SEED_EVAL + idx, stop, learn=False)
+        self.state.exec_episodes = [asdict(r) for r in records[:n]]
+        (self.out / "steps").mkdir(exist_ok=True)
+        tmp = self.out / "steps" / "exec.csv.tmp"
+        tmp.write_text(log.csv_text())
+        os.replace(tmp, self.out / "steps" / "exec.csv")
+        self.state.timings["exec_s"] = time.time() - t0
 
     # ------------------------------------------------------------------ run
     def run(self) -> dict[str, Any]:
@@ -552,6 +633,11 @@ class Experiment:
                 self.state.auto_success = int(succ)
                 self.state.auto_episodes = c.eval_episodes
                 self.state.timings["eval_s"] = time.time() - t0
+                runs_exec = self.agent.spec.learns_online and c.exec_episodes > 0
+                self.state.phase = "exec" if runs_exec else "complete"
+                _atomic_json(self.out / "state.json", asdict(self.state))
+            if self.state.phase == "exec":  # resumed here: rerun it whole (the agent is unchanged)
+                self._execution()
                 self.state.phase = "complete"
                 _atomic_json(self.out / "state.json", asdict(self.state))
             summary = summarize(self.config, self.state)
@@ -566,7 +652,7 @@ class Experiment:
         """One process per run folder: a second one would interleave its writes with the first's."""
         import fcntl
 
-        self._lock_file = open(self.out / ".lock", "w")  # noqa: SIM115 - held for the whole run
+        self._lock_file: IO[str] | None = open(self.out / ".lock", "w")
         try:
             fcntl.flock(self._lock_file, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except OSError:
@@ -596,12 +682,15 @@ class Experiment:
             )
         )
         t0 = time.time()
-        self.agent.fit_initial(
+        init = self.agent.fit_initial(
             self.dh["obs"],
             self.dh["act"],
             lambda s, d, n: self.progress(f"fit {s}", d, n),
             steps=c.policy_steps,
+            classifier_steps=c.policy_steps,
         )
+        if init.classifier is not None:
+            self._record_classifier_fit(0, init.classifier)
         self.state.timings["fit_initial_s"] = time.time() - t0
         if self.agent.spec.uses_risk:
             part, _ = self._rollouts(c.q_rollouts, SEED_ROLLOUTS + 10_000 * c.seed, "rollouts for Q")
@@ -611,13 +700,16 @@ class Experiment:
         self._save()
 
     def _write_episodes_csv(self) -> None:
-        if not self.state.episodes:
+        """Training episodes (``stage`` train), then execution-time ones (``stage`` exec)."""
+        rows = [{**e, "stage": "train"} for e in self.state.episodes]
+        rows += [{**e, "stage": "exec"} for e in self.state.exec_episodes]
+        if not rows:
             return
-        fields = list(self.state.episodes[0].keys())
+        fields = list(rows[0].keys())
         buf = io.StringIO()
         w = csv.DictWriter(buf, fieldnames=fields)
         w.writeheader()
-        w.writerows(self.state.episodes)
+        w.writerows(rows)
         tmp = self.out / "episodes.csv.tmp"
         tmp.write_text(buf.getvalue())
         os.replace(tmp, self.out / "episodes.csv")
@@ -651,6 +743,10 @@ def summarize(config: ExperimentConfig, state: RunState) -> dict[str, Any]:
     t_h_online = sum(e["human_actions"] for e in eps)
     t_r = sum(e["robot_actions"] for e in eps)
     robot_steps = state.robot_mode_steps
+    ex = state.exec_episodes
+    ex_ints = sum(e["interventions"] for e in ex)
+    ex_r = sum(e["robot_actions"] for e in ex)
+    fits = state.classifier_fits
     return {
         "algo": config.algo,
         "task": config.task,
@@ -675,6 +771,20 @@ def summarize(config: ExperimentConfig, state: RunState) -> dict[str, Any]:
         "alpha_h": config.alpha_h,
         # achieved context-switch rate: interventions (robot -> human) per autonomous step
         "switch_rate": (t_ints / robot_steps) if robot_steps else None,
+        # execution time (Table 4, right half): gate + supervisor, learning off; T Acts (H) is
+        # online only. None when not run (BC, exec_episodes 0, runs from before issue 13).
+        "exec_episodes": len(ex) if ex else None,
+        "exec_success": sum(bool(e["success"]) for e in ex) if ex else None,
+        "exec_t_ints": ex_ints if ex else None,
+        "exec_t_acts_h": sum(e["human_actions"] for e in ex) if ex else None,
+        "exec_t_acts_r": ex_r if ex else None,
+        "exec_switch_rate": (ex_ints / ex_r) if ex and ex_r else None,
+        # SafeDAgger/LazyDAgger: labelled-unsafe share of D_h at each classifier fit (the
+        # appendix: beta_h = 0.008 marks "about 20%" unsafe); None for the other algorithms
+        "unsafe_fraction_initial": fits[0]["unsafe_fraction"] if fits else None,
+        "unsafe_fraction_last": fits[-1]["unsafe_fraction"] if fits else None,
+        "unsafe_fraction_mean": float(np.mean([f["unsafe_fraction"] for f in fits])) if fits else None,
+        "classifier_fits": fits,
         "timings": state.timings,
         "phase": state.phase,
     }

@@ -32,7 +32,7 @@ def parallel_rollouts(
 ) -> tuple[dict[str, np.ndarray], int, list[int]]:
     """Like :func:`~thrifty_core.rollouts.autonomous_rollouts`; ``policy`` maps a (B, D) batch
     of observations to (B, 5) actions. Returns (transitions, successes, steps per episode)."""
-    from thrifty_core.fleet.workers import ProcessRobot
+    from thrifty_core.fleet.workers import ProcessRobot, ResetDone, ResetRequest, StepDone, StepRequest
 
     seeds = list(seeds)
     if workers < 1:
@@ -56,11 +56,13 @@ def parallel_rollouts(
                 if not queue:
                     break
                 ep = queue.pop()
-                robots[i].send("reset", seeds[ep])
+                robots[i].send(ResetRequest(seeds[ep]))
                 started.append((i, ep))
             for i, ep in started:
                 reply = robots[i].wait(start_timeout)
-                active[i] = (ep, np.asarray(reply[1]), {k: [] for k in TRANSITION_KEYS})
+                if not isinstance(reply, ResetDone):
+                    raise ThriftyError(f"a rollout worker answered a reset with {type(reply).__name__}")
+                active[i] = (ep, np.asarray(reply.obs), {k: [] for k in TRANSITION_KEYS})
 
         start_idle()
         while active:
@@ -72,9 +74,12 @@ def parallel_rollouts(
                     f"the policy gave actions of shape {acts.shape} for {len(order)} observations"
                 )
             for i, a in zip(order, acts):
-                robots[i].send("step", a, 0.0)
+                robots[i].send(StepRequest(a, 0.0))
             for i, a in zip(order, acts):
-                _, nxt, success, done, *_ = robots[i].wait(start_timeout)
+                done_msg = robots[i].wait(start_timeout)
+                if not isinstance(done_msg, StepDone):
+                    raise ThriftyError(f"a rollout worker answered a step with {type(done_msg).__name__}")
+                nxt, success, done = done_msg.obs, done_msg.success, done_msg.done
                 ep, o, rows = active[i]
                 for k, v in zip(TRANSITION_KEYS, (o, a, np.asarray(nxt), bool(success), bool(done))):
                     rows[k].append(v)
@@ -93,7 +98,9 @@ def parallel_rollouts(
     out: dict[str, list] = {k: [] for k in TRANSITION_KEYS}
     lengths = []
     successes = 0
-    for rows, success in episodes:  # seed order, as the serial path
+    for done_ep in episodes:  # seed order, as the serial path
+        assert done_ep is not None  # every episode has finished when the loop above ends
+        rows, success = done_ep
         for k in TRANSITION_KEYS:
             out[k].extend(rows[k])
         lengths.append(len(rows["obs"]))

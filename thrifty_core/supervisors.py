@@ -10,8 +10,9 @@ Two modes:
 
 * ``"continuous"``: proportional moves on all axes at once (clipped to ``[-1, 1]``).
 * ``"keys"``: exactly one keyboard press per env step, as the paper's humans teleoperated:
-  :meth:`RuleSupervisor.act_key` returns the key name (``w/s/a/d/r/f/c/v/space``, or None when
-  nothing needs doing) and :meth:`act` returns the action that key gives through
+  :meth:`RuleSupervisor.act_key` returns the key name (``w/s/a/d/r/f/c/v/space``; never None:
+  the paper pauses the simulation until a key is pressed, so no zero-motion "no-op" label is
+  ever recorded) and :meth:`act` returns the action that key gives through
   :class:`thrifty_core.keys.KeyboardTeleop` (translation +-1 on one axis, yaw +-0.45, gripper
   +-1 toggled by ``space``).
 
@@ -230,12 +231,7 @@ class RuleSupervisor:
     def act(self, obs: np.ndarray) -> np.ndarray:
         """The supervisor's action for ``obs`` (continuous, or the action of one key press)."""
         if self.mode == "keys":
-            key = self.act_key(obs)
-            if key is None:  # nothing to press: hold still with the current gripper
-                a = np.zeros(5)
-                a[4] = self.teleop.gripper
-                return a
-            return self.teleop.action(key)
+            return self.teleop.action(self.act_key(obs))
         return self.continuous_action(self.decide(self.check_obs(obs)))
 
     def continuous_action(self, d: Decision) -> np.ndarray:
@@ -250,11 +246,17 @@ class RuleSupervisor:
         a[4] = GRIPPER_CLOSED if d.gripper > 0 else GRIPPER_OPEN
         return a
 
-    def act_key(self, obs: np.ndarray) -> str | None:
-        """The one key a keyboard user would press now (None: no press needed).
+    def act_key(self, obs: np.ndarray) -> str:
+        """The one key a keyboard user would press now (always a key).
 
         Syncs :attr:`teleop` to the gripper state seen in ``obs`` first, so ``space`` toggles the
         gripper the right way even after a robot policy left it in either state.
+
+        In the paper's interface the simulation waits until a key is pressed, so a supervisor
+        step is never a zero-motion label. When every error is inside the deadband (half a
+        press) the rules still press the key along the largest remaining error (in presses);
+        with no error at all (not seen in practice) the key is ``r``, one press up, the
+        harmless move of every phase. (The old code returned None and recorded a no-op.)
         """
         obs = self.check_obs(obs)
         d = self.decide(obs)
@@ -267,10 +269,12 @@ class RuleSupervisor:
         idx = int(np.argmax(np.abs(presses)))
         if d.priority is not None and abs(presses[d.priority]) > KEY_DEADBAND:
             idx = d.priority
-        if abs(presses[idx]) > KEY_DEADBAND:
+        # outside the deadband as before; inside it (where the old code pressed nothing) too,
+        # since the paper's simulation waits for a key: a press along the largest error
+        if presses[idx] != 0:
             _, value = next(v for v in KEY_MOTIONS.values() if v[0] == idx)
             want[idx] = math.copysign(abs(value), presses[idx])
-        key = action_to_key(want, self.teleop.gripper)
+        key = action_to_key(want, self.teleop.gripper) or "r"
         self.last_key = key
         return key
 
@@ -525,12 +529,15 @@ def make_supervisor(
 
 def default_spec(name: str, action_scale: float = 1.0) -> TaskSpec:
     """The task's :class:`TaskSpec` without building a robosuite env (layouts are static)."""
+    from thrifty_core.tasks.peg import PegInsertionTask
     from thrifty_core.tasks.robosuite_task import CONTROL_FREQ, PROPRIO_LAYOUT, SETTLE_STEPS
+    from thrifty_core.tasks.stack import BlockStackingTask
 
+    cls: type[PegInsertionTask] | type[BlockStackingTask]
     if name == "peg":
-        from thrifty_core.tasks.peg import PegInsertionTask as cls
+        cls = PegInsertionTask
     elif name == "stack":
-        from thrifty_core.tasks.stack import BlockStackingTask as cls
+        cls = BlockStackingTask
     else:
         raise UnknownNameError(
             f"no scripted supervisor for task {name!r}; choose one of: {', '.join(_SUPERVISORS)}"

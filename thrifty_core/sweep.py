@@ -327,7 +327,7 @@ def run_cell(
                 raise
             log(f"done {name}")
         result.update(ok=True, summary=summary)
-    except BaseException as e:  # noqa: BLE001
+    except BaseException as e:  # noqa: BLE001 - a failed cell is reported, the others go on
         result["error"] = " ".join(f"{type(e).__name__}: {e}".split())[:500]
     result["seconds"] = time.time() - t0
     return result
@@ -399,7 +399,7 @@ def run_sweep(
         pending: dict[Any, Cell] = {}
         shown = ""
         try:
-            progress = ray.remote(num_cpus=0)(_Progress).remote()
+            progress: Any = ray.remote(num_cpus=0)(_Progress).remote()  # a Ray actor handle
             remote = ray.remote(num_cpus=1, max_calls=1, max_retries=0)(run_cell)
             for c in todo:
                 ref = remote.remote(
@@ -431,13 +431,14 @@ def run_sweep(
                     if bar is not None:
                         bar.update(1)
                 if bar is not None and pending:
+                    snap: dict[str, tuple[str, int, int]]
                     try:
                         snap = ray.get(progress.snapshot.remote(), timeout=5)
                     except Exception:  # noqa: BLE001 - progress is best effort
                         snap = {}
                     running = [
-                        f"{n} {s[0]} {s[1]}/{s[2]}"
-                        for n, s in snap.items()
+                        f"{n} {phase} {done}/{most}"
+                        for n, (phase, done, most) in snap.items()
                         if n in {c.name for c in pending.values()}
                     ]
                     postfix = "; ".join(running)[:200]

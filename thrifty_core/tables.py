@@ -11,17 +11,11 @@ from typing import Any
 import numpy as np
 
 from thrifty_core.errors import ThriftyError
+from thrifty_core.learning.gating import ALGORITHMS
 
-ORDER = ["bc", "safedagger", "lazydagger", "hgdagger", "thrifty-no-novelty", "thrifty-no-risk", "thrifty"]
-NAMES = {
-    "bc": "Behavior Cloning",
-    "safedagger": "SafeDAgger",
-    "lazydagger": "LazyDAgger",
-    "hgdagger": "HG-DAgger",
-    "thrifty-no-novelty": "Ours (-Novelty)",
-    "thrifty-no-risk": "Ours (-Risk)",
-    "thrifty": "Ours: ThriftyDAgger",
-}
+# rows in the appendix's order, named as there (from the algorithm registry)
+ORDER = sorted(ALGORITHMS, key=lambda name: ALGORITHMS[name].table_rank)
+NAMES = {name: spec.table_name for name, spec in ALGORITHMS.items()}
 CSV_FIELDS = [
     "algo",
     "task",
@@ -42,6 +36,14 @@ CSV_FIELDS = [
     "switch_rate",
     "alpha_h",
     "online_steps",
+    "exec_t_ints",
+    "exec_t_acts_h",
+    "exec_t_acts_r",
+    "exec_success",
+    "exec_episodes",
+    "exec_switch_rate",
+    "unsafe_fraction_initial",
+    "unsafe_fraction_last",
     "wall_s",
 ]
 
@@ -105,11 +107,24 @@ def aggregate(summaries: list[dict[str, Any]]) -> list[dict[str, Any]]:
                         "switch_rate",
                         "alpha_h",
                         "online_steps",
+                        "exec_t_ints",
+                        "exec_t_acts_h",
+                        "exec_t_acts_r",
+                        "exec_switch_rate",
+                        "unsafe_fraction_initial",
+                        "unsafe_fraction_last",
                     )
                 },
                 **{
                     k: _sum(rs, k)
-                    for k in ("auto_success", "auto_episodes", "train_success", "train_episodes")
+                    for k in (
+                        "auto_success",
+                        "auto_episodes",
+                        "train_success",
+                        "train_episodes",
+                        "exec_success",
+                        "exec_episodes",
+                    )
                 },
                 "wall_s": float(np.mean(wall)) if wall else None,
             }
@@ -149,6 +164,33 @@ def markdown(rows: list[dict[str, Any]]) -> str:
             f"| {_int(r['t_ints']) if online else 'N/A'} | {_int(r['t_acts_h'])} "
             f"| {_int(r['t_acts_r']) if online else 'N/A'} "
             f"| {_frac(r['train_success'], r['train_episodes']) if online else 'N/A'} | {rate} | {r['seeds']} |"
+        )
+    return "\n".join(lines) + "\n\n" + markdown_execution(rows)
+
+
+def _ratio(x: float | None, nd: int = 3) -> str:
+    return "N/A" if x is None else f"{x:.{nd}f}"
+
+
+def markdown_execution(rows: list[dict[str, Any]]) -> str:
+    """Table 4's execution half (gate + supervisor, learning off; T Acts (H) online only) and
+    SafeDAgger/LazyDAgger's labelled-unsafe share of D_h (first and last classifier fit)."""
+    lines = [
+        "| Algorithm | Exec T Ints | Exec T Acts (H) | Exec T Acts (R) | Exec Succ. "
+        "| Exec switches / robot step | unsafe fraction (first → last fit) | seeds |",
+        "|" + "---|" * 8,
+    ]
+    for r in rows:
+        unsafe = (
+            "N/A"
+            if r.get("unsafe_fraction_initial") is None
+            else f"{r['unsafe_fraction_initial']:.3f} → {r['unsafe_fraction_last']:.3f}"
+        )
+        lines.append(
+            f"| {NAMES.get(r['algo'], r['algo'])} | {_int(r.get('exec_t_ints'))} "
+            f"| {_int(r.get('exec_t_acts_h'))} | {_int(r.get('exec_t_acts_r'))} "
+            f"| {_frac(r.get('exec_success'), r.get('exec_episodes'))} "
+            f"| {_ratio(r.get('exec_switch_rate'), 4)} | {unsafe} | {r['seeds']} |"
         )
     return "\n".join(lines) + "\n"
 

@@ -23,17 +23,18 @@ All times come from the injected clock (fake in tests). Events go to the injecte
 
 from __future__ import annotations
 
-import enum
 import math
 from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from enum import StrEnum
 from typing import Any, Protocol
 
 import numpy as np
 
+from thrifty_core import events as ev
+from thrifty_core.control import Control
 from thrifty_core.counters import Counters, CountingEmitter
-from thrifty_core.datasets import MODE_HUMAN, MODE_ROBOT
 from thrifty_core.errors import ThriftyError
 from thrifty_core.events import Emitter
 from thrifty_core.fleet.queue import HelpQueue, QueueEntry
@@ -42,7 +43,9 @@ from thrifty_core.keys import KeyboardTeleop, UnknownKeyError
 MAX_PENDING_HUMAN = 3  # key presses buffered while the held robot is still executing a step
 
 
-class Mode(enum.Enum):
+class Mode(StrEnum):
+    """A robot's state in the fleet (who controls it follows: HUMAN is under human control)."""
+
     AUTONOMOUS = "autonomous"
     WAITING = "waiting"  # asked for help, in the queue, holding still
     HUMAN = "human"  # under human control
@@ -62,9 +65,11 @@ class RobotDecision:
 
 
 class Controller(Protocol):
-    """The robot policy plus its gating rule (see ``thrifty_core.learning``)."""
+    """The robot policy plus its gating rule (see ``thrifty_core.learning``; an agent is adapted
+    by ``thrifty_core.agent_controller.AgentController``)."""
 
-    robot_gated: bool
+    @property
+    def robot_gated(self) -> bool: ...
 
     def decide_robot(self, obs: np.ndarray) -> RobotDecision: ...
 
@@ -82,7 +87,7 @@ class Step:
     robot: int
     action: np.ndarray  # what the simulator executes
     label: np.ndarray  # what is recorded as the actor's action (differs when noise is injected)
-    mode: int  # MODE_ROBOT or MODE_HUMAN
+    mode: Control  # who acts (the stored events keep its integer: Control.action_mode)
     key: str | None = None
 
 
@@ -131,9 +136,8 @@ class RobotState:
     last_risk: float = math.nan
 
 
-# The fleet's counters are the one fold over its events (thrifty_core.counters): the fleet feeds
-# it every event it emits, so the live pages show what the export computes from the stored events.
-FleetCounters = Counters
+# The fleet's counters (Fleet.counters) are the one fold over its events (thrifty_core.counters):
+# the fleet feeds it every event it emits, so the live pages show what the export computes.
 
 
 @dataclass
@@ -144,7 +148,7 @@ class Label:
     obs: np.ndarray
     action: np.ndarray
     next_obs: np.ndarray
-    mode: int
+    mode: Control
     success: bool
     done: bool
 
@@ -194,10 +198,6 @@ class Fleet:
             cmds.append(self._reset_cmd(r))
         return cmds
 
-    def set_controller(self, controller: Controller) -> None:
-        """Swap in a retrained controller (between fleet steps; callers hold the fleet lock)."""
-        self.controller = controller
-
     def add_listener(self, fn: Callable[[], None]) -> None:
         """``fn()`` after every state change (UI refresh)."""
         self._listeners.append(fn)
@@ -208,19 +208,6 @@ class Fleet:
         if self.finished:
             return False
         return not any(r.busy and r.mode in (Mode.AUTONOMOUS, Mode.RESETTING) for r in self.robots)
-
-    def status(self, robot: int) -> dict[str, Any]:
-        r = self.robots[robot]
-        return {
-            "robot": robot,
-            "mode": r.mode.value,
-            "queue_position": self.queue.position(robot),
-            "successes": r.successes,
-            "episode": r.episode,
-            "t": r.t,
-            "reason": r.last_reason,
-            "busy": r.busy,
-        }
 
     # ------------------------------------------------------------------ the clock
     def tick(self) -> list[Command]:
@@ -241,13 +228,10 @@ class Fleet:
             if d.ask_help and not self.human_gated:
                 self._request_help(r, d)
             else:
-                cmds.append(self._step_cmd(r, np.asarray(d.action, dtype=np.float64), MODE_ROBOT))
+                cmds.append(self._step_cmd(r, np.asarray(d.action, dtype=np.float64), Control.ROBOT))
         cmds.extend(self._serve_next())
         self._changed()
         return cmds
-
-    def steps_left(self) -> int:
-        return max(0, self.steps - self.fleet_step)
 
     # ------------------------------------------------------------------ completions
     def step_done(
@@ -265,21 +249,23 @@ class Fleet:
         executed = np.asarray(info.get("executed_action", cmd.action), dtype=np.float64)
         r.gripper = float(executed[4])
         r.t = int(info.get("t", r.t + 1))
-        human = cmd.mode == MODE_HUMAN
+        human = cmd.mode is Control.HUMAN
         arrays = {"obs": obs_before, "action": cmd.label, "executed": executed}
         if state_before is not None:
             arrays["state"] = state_before
+        action_event = ev.HumanAction if human else ev.RobotAction
         self.emit(
-            "human_action" if human else "robot_action",
-            robot=r.id,
-            fleet_step=self.fleet_step,
-            arrays=arrays,
-            mode=cmd.mode,
-            key=cmd.key,
-            episode=r.episode,
-            t=r.t,
-            success=bool(success),
-            done=bool(done),
+            action_event(
+                robot=r.id,
+                fleet_step=self.fleet_step,
+                arrays=arrays,
+                mode=cmd.mode.action_mode,
+                key=cmd.key,
+                episode=r.episode,
+                t=r.t,
+                success=bool(success),
+                done=bool(done),
+            )
         )
         if human:
             r.human_actions += 1
@@ -295,7 +281,7 @@ class Fleet:
         cmds: list[Command] = []
         if success:
             r.successes += 1
-            self.emit("success", robot=r.id, fleet_step=self.fleet_step, episode=r.episode, t=r.t)
+            self.emit(ev.Success(robot=r.id, fleet_step=self.fleet_step, episode=r.episode, t=r.t))
         if self.finished:
             r.mode = Mode.STOPPED  # a step that was in flight when the condition ended
             r.pending.clear()
@@ -311,7 +297,7 @@ class Fleet:
                     cmds.extend(self._serve_next())
             if r.mode is Mode.HUMAN and r.pending:
                 key, action = r.pending.popleft()
-                cmds.append(self._step_cmd(r, action, MODE_HUMAN, key=key))
+                cmds.append(self._step_cmd(r, action, Control.HUMAN, key=key))
         elif r.take_over_pending:
             source, r.take_over_pending = r.take_over_pending, None
             self._begin_takeover(r, source)
@@ -329,7 +315,7 @@ class Fleet:
             r.mode = Mode.STOPPED
         else:
             r.mode = Mode.AUTONOMOUS
-            self.emit("reset", robot=r.id, fleet_step=self.fleet_step, seed=cmd.seed, episode=r.episode)
+            self.emit(ev.Reset(robot=r.id, fleet_step=self.fleet_step, seed=cmd.seed, episode=r.episode))
         cmds: list[Command] = []
         if r.take_over_pending and not self.finished:
             source, r.take_over_pending = r.take_over_pending, None
@@ -345,27 +331,29 @@ class Fleet:
         r = self._robot(robot)
         if r.mode is not Mode.HUMAN:
             self.emit(
-                "key_press",
-                robot=robot,
-                fleet_step=self.fleet_step,
-                key=key,
-                accepted=False,
-                why="not under human control",
+                ev.KeyPress(
+                    robot=robot,
+                    fleet_step=self.fleet_step,
+                    key=key,
+                    accepted=False,
+                    why="not under human control",
+                )
             )
             return [], "not under human control"
         try:
             action = r.teleop.action(key)
         except UnknownKeyError as exc:
             self.emit(
-                "key_press",
-                robot=robot,
-                fleet_step=self.fleet_step,
-                key=str(key)[:16],
-                accepted=False,
-                why="unknown key",
+                ev.KeyPress(
+                    robot=robot,
+                    fleet_step=self.fleet_step,
+                    key=str(key)[:16],
+                    accepted=False,
+                    why="unknown key",
+                )
             )
             return [], str(exc)
-        return self._human_act(r, action, key, {} if shown is None else {"shown": int(shown)})
+        return self._human_act(r, action, key, None if shown is None else int(shown))
 
     def shown_key(
         self, shown: int | None, key: str, hold: str | None = None, view: int | None = None
@@ -383,24 +371,26 @@ class Fleet:
             return self.human_key(shown, key, shown=shown)
         if shown is None and served is None:
             self.emit(
-                "key_press",
-                fleet_step=self.fleet_step,
-                key=str(key)[:16],
-                accepted=False,
-                why="no robot under human control",
+                ev.KeyPress(
+                    fleet_step=self.fleet_step,
+                    key=str(key)[:16],
+                    accepted=False,
+                    why="no robot under human control",
+                )
             )
             return [], "no robot under human control"
         if hold is None:
             hold = "robot not shown" if shown != served else "held"
         self.emit(
-            "key_dropped",
-            robot=shown,
-            fleet_step=self.fleet_step,
-            key=str(key)[:16],
-            shown=shown,
-            served=served,
-            why=str(hold)[:64],
-            view=view,
+            ev.KeyDropped(
+                robot=shown,
+                fleet_step=self.fleet_step,
+                key=str(key)[:16],
+                shown=shown,
+                served=served,
+                why=str(hold)[:64],
+                view=view,
+            )
         )
         return [], "dropped"
 
@@ -455,26 +445,22 @@ class Fleet:
             elif r.mode is Mode.WAITING:
                 self.queue.remove(r.id)
                 self.emit(
-                    "help_ended",
-                    robot=r.id,
-                    fleet_step=self.fleet_step,
-                    how="condition_end",
-                    duration_s=0.0,
-                    human_actions=0,
-                    served=False,
-                    wait_s=self.clock.monotonic() - (r.request.requested_at if r.request else 0.0),
+                    ev.HelpEnded(
+                        robot=r.id,
+                        fleet_step=self.fleet_step,
+                        how="condition_end",
+                        duration_s=0.0,
+                        human_actions=0,
+                        served=False,
+                        wait_s=self.clock.monotonic() - (r.request.requested_at if r.request else 0.0),
+                    )
                 )
                 r.request = None
             r.mode = Mode.STOPPED if not r.busy else r.mode
             r.pending.clear()
         self.finished = True
-        self.emit(
-            "condition_end",
-            fleet_step=self.fleet_step,
-            reason=reason,
-            steps=self.fleet_step,
-            **{f"total_{k}": v for k, v in self.counters.as_dict().items()},
-        )
+        totals: dict[str, Any] = {f"total_{k}": v for k, v in self.counters.as_dict().items()}
+        self.emit(ev.ConditionEnd(fleet_step=self.fleet_step, reason=reason, steps=self.fleet_step, **totals))
         self._changed()
         return []
 
@@ -484,12 +470,12 @@ class Fleet:
             raise ThriftyError(f"no robot {robot!r}; robots are 0..{len(self.robots) - 1}")
         return self.robots[robot]
 
-    def _step_cmd(self, r: RobotState, action: np.ndarray, mode: int, key: str | None = None) -> Step:
+    def _step_cmd(self, r: RobotState, action: np.ndarray, mode: Control, key: str | None = None) -> Step:
         r.busy = True
         executed = action
-        if mode == MODE_HUMAN and self.human_noise_std > 0:
-            executed = action.copy()
-            executed[:4] = np.clip(executed[:4] + self._rng.normal(0, self.human_noise_std, 4), -1, 1)
+        if mode is Control.HUMAN and self.human_noise_std > 0:
+            # every action dim, gripper included, as the authors' LazyDAgger (issue 13)
+            executed = np.clip(action + self._rng.normal(0, self.human_noise_std, action.shape), -1, 1)
         return Step(r.id, executed, action, mode, key)
 
     def _reset_cmd(self, r: RobotState) -> Reset:
@@ -499,38 +485,36 @@ class Fleet:
         return Reset(r.id, r.seed)
 
     def _human_act(
-        self, r: RobotState, action: np.ndarray, key: str | None, extra: dict[str, Any] | None = None
+        self, r: RobotState, action: np.ndarray, key: str | None, shown: int | None = None
     ) -> tuple[list[Command], str]:
-        extra = extra or {}
         if r.request is not None and r.request.first_action_at is None:
             r.request.first_action_at = self.clock.monotonic()
         if r.busy:
             if len(r.pending) >= MAX_PENDING_HUMAN:
                 self.emit(
-                    "key_press",
-                    robot=r.id,
-                    fleet_step=self.fleet_step,
-                    key=key,
-                    accepted=False,
-                    why="busy: too many presses while the robot moves",
-                    **extra,
+                    ev.KeyPress(
+                        robot=r.id,
+                        fleet_step=self.fleet_step,
+                        key=key,
+                        accepted=False,
+                        why="busy: too many presses while the robot moves",
+                        shown=shown,
+                    )
                 )
                 return [], "busy"
             r.pending.append((key, action))
             self.emit(
-                "key_press",
-                robot=r.id,
-                fleet_step=self.fleet_step,
-                key=key,
-                accepted=True,
-                queued=True,
-                **extra,
+                ev.KeyPress(
+                    robot=r.id, fleet_step=self.fleet_step, key=key, accepted=True, queued=True, shown=shown
+                )
             )
             return [], "queued"
         self.emit(
-            "key_press", robot=r.id, fleet_step=self.fleet_step, key=key, accepted=True, queued=False, **extra
+            ev.KeyPress(
+                robot=r.id, fleet_step=self.fleet_step, key=key, accepted=True, queued=False, shown=shown
+            )
         )
-        return [self._step_cmd(r, action, MODE_HUMAN, key=key)], "ok"
+        return [self._step_cmd(r, action, Control.HUMAN, key=key)], "ok"
 
     def _request_help(self, r: RobotState, d: RobotDecision) -> None:
         now = self.clock.monotonic()
@@ -538,14 +522,15 @@ class Fleet:
         r.request = HelpRequest(d.reason, now, self.fleet_step)
         pos = self.queue.push(QueueEntry(r.id, now, self.fleet_step, d.reason))
         self.emit(
-            "help_request",
-            robot=r.id,
-            fleet_step=self.fleet_step,
-            reason=d.reason,
-            queue_position=pos,
-            novelty=_num(d.novelty),
-            risk=_num(d.risk),
-            chime=self.serving is None and pos == 1,
+            ev.HelpRequest(
+                robot=r.id,
+                fleet_step=self.fleet_step,
+                reason=d.reason,
+                queue_position=pos,
+                novelty=_num(d.novelty),
+                risk=_num(d.risk),
+                chime=self.serving is None and pos == 1,
+            )
         )
 
     def _serve_next(self) -> list[Command]:
@@ -560,14 +545,15 @@ class Fleet:
             r.request.served_at = now
         r.teleop.reset(r.gripper)
         self.emit(
-            "help_served",
-            robot=r.id,
-            fleet_step=self.fleet_step,
-            wait_s=now - entry.requested_at,
-            reason=entry.reason,
-            queue_left=len(self.queue),
+            ev.HelpServed(
+                robot=r.id,
+                fleet_step=self.fleet_step,
+                wait_s=now - entry.requested_at,
+                reason=entry.reason,
+                queue_left=len(self.queue),
+            )
         )
-        self.emit("chime", robot=r.id, fleet_step=self.fleet_step)
+        self.emit(ev.Chime(robot=r.id, fleet_step=self.fleet_step))
         return []
 
     def _begin_takeover(self, r: RobotState, source: str) -> None:
@@ -576,25 +562,26 @@ class Fleet:
         r.request = HelpRequest("human", now, self.fleet_step, served_at=now, source=source)
         r.teleop.reset(r.gripper)
         self.serving = r.id
-        self.emit("takeover", robot=r.id, fleet_step=self.fleet_step, source=source)
+        self.emit(ev.Takeover(robot=r.id, fleet_step=self.fleet_step, source=source))
 
     def _end_help(self, r: RobotState, how: str, why: str) -> None:
         now = self.clock.monotonic()
         req = r.request
         served = req.served_at if req and req.served_at is not None else now
         first = req.first_action_at if req else None
-        data = dict(
-            how=how,
-            why=why,
-            duration_s=now - served,
-            human_actions=req.human_actions if req else 0,
-            served=True,
-            first_action_delay_s=(first - served) if first is not None else None,
+        ended = ev.Handback if self.human_gated else ev.HelpEnded
+        self.emit(
+            ended(
+                robot=r.id,
+                fleet_step=self.fleet_step,
+                how=how,
+                why=why,
+                duration_s=now - served,
+                human_actions=req.human_actions if req else 0,
+                served=True,
+                first_action_delay_s=(first - served) if first is not None else None,
+            )
         )
-        if self.human_gated:
-            self.emit("handback", robot=r.id, fleet_step=self.fleet_step, **data)
-        else:
-            self.emit("help_ended", robot=r.id, fleet_step=self.fleet_step, **data)
         r.request = None
         r.pending.clear()
         r.mode = Mode.AUTONOMOUS
@@ -612,14 +599,15 @@ class Fleet:
 
     def _emit_episode_end(self, r: RobotState, success: bool) -> None:
         self.emit(
-            "episode_end",
-            robot=r.id,
-            fleet_step=self.fleet_step,
-            episode=r.episode,
-            success=success,
-            steps=r.t,
-            human_actions=r.episode_human_actions,
-            robot_actions=r.episode_robot_actions,
+            ev.EpisodeEnd(
+                robot=r.id,
+                fleet_step=self.fleet_step,
+                episode=r.episode,
+                success=success,
+                steps=r.t,
+                human_actions=r.episode_human_actions,
+                robot_actions=r.episode_robot_actions,
+            )
         )
         r.episodes_done += 1
         r.episode += 1

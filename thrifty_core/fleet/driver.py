@@ -52,6 +52,8 @@ class LocalBackend:
                 work.extend(fleet.reset_done(cmd, obs))
             elif isinstance(cmd, Step):
                 obs_before = fleet.robots[cmd.robot].obs
+                if obs_before is None:  # pragma: no cover - a robot steps only after its reset
+                    raise RuntimeError(f"robot {cmd.robot} stepped before its first reset")
                 state = task.get_state() if self.record_states else None
                 obs, success, done, info = task.step(cmd.action)
                 work.extend(fleet.step_done(cmd, obs_before, state, obs, success, done, info))

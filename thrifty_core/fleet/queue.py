@@ -39,9 +39,6 @@ class HelpQueue:
     def remove(self, robot: int) -> QueueEntry | None:
         return self._entries.pop(robot, None)
 
-    def head(self) -> QueueEntry | None:
-        return next(iter(self._entries.values()), None)
-
     def position(self, robot: int) -> int | None:
         """1-based place in the queue, or None if the robot is not waiting."""
         for i, r in enumerate(self._entries, start=1):

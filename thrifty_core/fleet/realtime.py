@@ -12,6 +12,12 @@ and at least ``env_step_seconds / speed`` has passed since the previous one star
 as fast as the simulators go). Autonomous steps are paced in the workers at
 ``1 / (control_freq * speed)`` per control step; human steps run unpaced.
 
+Clock: the driver keeps time on an injected clock (:mod:`thrifty_core.fleet.clock`), the
+machine's by default. On a :class:`~thrifty_core.fleet.clock.VirtualClock` nothing sleeps: the
+workers run unpaced, the thread waits on the clock (not on a timeout) whenever no command is
+running, and each fleet step starts exactly ``step_s / speed`` virtual seconds after the
+previous one; a worker's compute time counts as zero.
+
 Workers that die: when a worker's process ends (SIGKILL, a crash) or it fails a command, the
 thread replaces it (:meth:`ProcessRobot.restart`: a new process on the same pose buffer, put
 back in the robot's last committed state), emits ``worker_restarted`` and sends the command
@@ -26,7 +32,6 @@ from __future__ import annotations
 import logging
 import queue
 import threading
-import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from multiprocessing.connection import Pipe, wait
@@ -34,9 +39,18 @@ from typing import Any
 
 import numpy as np
 
-from thrifty_core.datasets import MODE_ROBOT
+from thrifty_core import events
+from thrifty_core.control import Control
+from thrifty_core.fleet.clock import RealClock, VirtualClock
 from thrifty_core.fleet.core import Command, Fleet, Reset, Step
-from thrifty_core.fleet.workers import ProcessRobot, WorkerError
+from thrifty_core.fleet.workers import (
+    ProcessRobot,
+    ResetDone,
+    ResetRequest,
+    StepDone,
+    StepRequest,
+    WorkerError,
+)
 
 log = logging.getLogger(__name__)
 
@@ -71,18 +85,31 @@ class RealtimeDriver:
         speed: float = 1.0,
         on_error: Callable[[str], None] | None = None,
         keep_latency: int = 10_000,
+        step_s: float | None = None,
+        clock: RealClock | VirtualClock | None = None,
     ) -> None:
         if len(robots) != len(fleet.robots):
             raise ValueError("one worker per fleet robot")
         if speed < 0:
             raise ValueError("speed must be >= 0 (0 = as fast as possible)")
+        self.clock = clock if clock is not None else RealClock()
+        if self.clock.virtual and speed <= 0:
+            raise ValueError("a virtual clock needs speed > 0 (a fleet step must take some time)")
         self.fleet = fleet
         self.robots = robots
         self.speed = float(speed)
         spec = robots[0].spec
         self.env_step_seconds = spec.env_step_seconds if spec else 0.55
-        self.control_period = (1.0 / (spec.control_freq * speed)) if (spec and speed > 0) else 0.0
-        self.tick_period = self.env_step_seconds / speed if speed > 0 else 0.0
+        # the pace: one fleet step lasts step_s at speed 1 (default: the env step, real time);
+        # autonomous motion is slowed (or sped up) to fill it
+        self.step_s = float(step_s) if step_s else self.env_step_seconds
+        if not (self.step_s > 0 and self.step_s < float("inf")):
+            raise ValueError(f"step_s must be a positive number of seconds, got {step_s!r}")
+        stretch = self.step_s / self.env_step_seconds
+        paced = speed > 0 and not self.clock.virtual
+        self.control_period = (stretch / (spec.control_freq * speed)) if paced and spec is not None else 0.0
+        self.tick_period = self.step_s / speed if speed > 0 else 0.0
+        self._thread_ident: int | None = None
         self._inbox: queue.Queue = queue.Queue()
         self._wake_r, self._wake_w = Pipe(duplex=False)
         self._inflight: dict[int, tuple[Command, np.ndarray | None, float]] = {}
@@ -107,11 +134,16 @@ class RealtimeDriver:
 
     def submit(self, fn: Callable[[Fleet], list[Command] | tuple | None]) -> None:
         """Run ``fn(fleet)`` on the fleet thread; it may return commands to execute."""
-        self._inbox.put((fn, time.monotonic()))
+        self._inbox.put((fn, self.clock.monotonic()))
+        self._wake_clock()
         try:
             self._wake_w.send_bytes(b"!")
         except OSError:  # pragma: no cover - driver already closed
             pass
+
+    def _wake_clock(self) -> None:
+        if isinstance(self.clock, VirtualClock) and self._thread_ident is not None:
+            self.clock.wake(self._thread_ident)
 
     def key(self, robot: int, key: str, on_result: Callable[[str], None] | None = None) -> None:
         """Convenience: a teleop key for ``robot`` (result string passed to ``on_result``)."""
@@ -128,6 +160,7 @@ class RealtimeDriver:
         """End the condition (if still running) and stop the thread."""
         self.submit(lambda fleet: fleet.finish(reason))
         self._stop.set()
+        self._wake_clock()
         try:
             self._wake_w.send_bytes(b"!")
         except OSError:
@@ -145,11 +178,13 @@ class RealtimeDriver:
 
     @property
     def last_tick_at(self) -> float:
-        """``time.monotonic()`` when the latest fleet time step started (pace measurements)."""
+        """The clock's ``monotonic()`` when the latest fleet time step started (pace measurements)."""
         return self._last_tick_at
 
     # ------------------------------------------------------------------ loop
     def _run(self) -> None:
+        self._thread_ident = threading.get_ident()
+        self.clock.attach()
         try:
             with self.lock:
                 self._dispatch(self.fleet.start())
@@ -159,7 +194,13 @@ class RealtimeDriver:
                 timeout = self._time_to_tick()
                 conns = [r.connection for i, r in enumerate(self.robots) if i in self._inflight]
                 sentinels = [r.sentinel for r in self.robots]  # a worker that exits wakes us
-                ready = wait(conns + sentinels + [self._wake_r], timeout=timeout)
+                if self.clock.virtual and not conns:
+                    # nothing computes: wait on the virtual clock (a submit wakes it)
+                    if self._inbox.empty() and timeout is not None:
+                        self.clock.sleep(timeout)
+                    ready = wait(sentinels + [self._wake_r], timeout=0)
+                else:
+                    ready = wait(conns + sentinels + [self._wake_r], timeout=timeout)
                 if self._wake_r in ready:
                     while self._wake_r.poll():
                         self._wake_r.recv_bytes()
@@ -169,7 +210,7 @@ class RealtimeDriver:
                     self._drain_inbox()
                     self._collect()
                     if not self._stop.is_set() and self.fleet.ready_for_tick() and self._time_to_tick() == 0:
-                        self._last_tick_at = time.monotonic()
+                        self._last_tick_at = self.clock.monotonic()
                         self.stats.ticks += 1
                         cmds = self.fleet.tick()
                         # a fleet step in which no robot computes (all waiting or held) lasts one
@@ -184,13 +225,14 @@ class RealtimeDriver:
             self.stats.errors.append(msg)
             try:
                 with self.lock:
-                    self.fleet.emit("error", message=msg)
+                    self.fleet.emit(events.Error(message=msg))
                     self.fleet.finish("error")
             except BaseException:  # pragma: no cover - the sink itself may be what failed
                 log.exception("could not record the driver error")
             if self.on_error is not None:
                 self.on_error(msg)
         finally:
+            self.clock.detach()
             self._done.set()
 
     def _time_to_tick(self) -> float | None:
@@ -200,7 +242,7 @@ class RealtimeDriver:
         if not self.fleet.ready_for_tick():
             return None if self._inflight else 0.05
         period = self.tick_period if self.tick_period > 0 or not self._idle_tick else self.env_step_seconds
-        return max(0.0, self._last_tick_at + period - time.monotonic())
+        return max(0.0, self._last_tick_at + period - self.clock.monotonic())
 
     def _drain_inbox(self) -> None:
         while True:
@@ -245,7 +287,9 @@ class RealtimeDriver:
             del self._failed[i]
             with self.fleet.emit.deferred(), self.lock:
                 committed_t = robot.committed[1] if robot.committed is not None else None
-                data = dict(
+                restarted = events.WorkerRestarted(
+                    robot=i,
+                    fleet_step=self.fleet.fleet_step,
                     cause=str(exc),
                     exit_code=exit_code,
                     seconds=round(seconds, 3),
@@ -254,8 +298,8 @@ class RealtimeDriver:
                     t=committed_t,
                     resumed=None if entry is None else type(entry[0]).__name__.lower(),
                 )
-                self.stats.restarts.append(dict(data, robot=i, fleet_step=self.fleet.fleet_step))
-                self.fleet.emit("worker_restarted", robot=i, fleet_step=self.fleet.fleet_step, **data)
+                self.stats.restarts.append(dict(restarted.data, robot=i, fleet_step=self.fleet.fleet_step))
+                self.fleet.emit(restarted)
                 if entry is not None:  # the command that was running: run it again
                     cmd, obs_before, t_submit = entry
                     self._send(cmd, obs_before, t_submit)
@@ -271,25 +315,31 @@ class RealtimeDriver:
             if reply is None:
                 continue
             cmd, obs_before, t_submit = self._inflight.pop(i)
-            kind = reply[0]
-            if kind in ("reset_done", "step_done"):
+            if isinstance(reply, (ResetDone, StepDone)):
                 self._streak.pop(i, None)
-            if kind == "reset_done":
-                self._dispatch(self.fleet.reset_done(cmd, reply[1]))
-            elif kind == "step_done":
-                _, obs, success, done, info, state = reply[:6]
+            if isinstance(reply, ResetDone) and isinstance(cmd, Reset):
+                self._dispatch(self.fleet.reset_done(cmd, reply.obs))
+            elif isinstance(reply, StepDone) and isinstance(cmd, Step):
+                assert obs_before is not None  # a Step is always sent with the observation it acts on
+                obs, success, done, info, state = (
+                    reply.obs,
+                    reply.success,
+                    reply.done,
+                    reply.info,
+                    reply.state,
+                )
                 self.stats.control_steps += 1 + self.robots[i].spec.settle_steps
-                if isinstance(cmd, Step) and cmd.mode != MODE_ROBOT:
+                if cmd.mode is Control.HUMAN and not self.clock.virtual:
                     lat = self.stats.human_latency
                     lat.append(StepTiming(i, t_submit, info["t_first_control"], info["t_done"]))
                     if len(lat) > self._keep_latency:
                         del lat[: len(lat) // 2]
                 self._dispatch(self.fleet.step_done(cmd, obs_before, state, obs, success, done, info))
             else:
-                raise WorkerError(f"unexpected worker reply {kind!r}")
+                raise WorkerError(f"unexpected worker reply {type(reply).__name__} to {type(cmd).__name__}")
 
     def _dispatch(self, cmds: list[Command], t_submit: float | None = None) -> None:
-        now = time.monotonic()
+        now = self.clock.monotonic()
         for cmd in cmds:
             if isinstance(cmd, Reset):
                 self._send(cmd, None, now)
@@ -306,10 +356,10 @@ class RealtimeDriver:
         robot = self.robots[cmd.robot]
         try:
             if isinstance(cmd, Reset):
-                robot.send("reset", cmd.seed)
+                robot.send(ResetRequest(cmd.seed))
             else:
-                period = self.control_period if cmd.mode == MODE_ROBOT else 0.0
-                robot.send("step", cmd.action, period)
+                period = self.control_period if cmd.mode is Control.ROBOT else 0.0
+                robot.send(StepRequest(cmd.action, period))
         except WorkerError as exc:
             self._fail(cmd.robot, exc, entry)
             return

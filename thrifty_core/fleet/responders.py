@@ -3,7 +3,7 @@
 :class:`ScriptedResponder` implements :class:`thrifty_core.fleet.driver.Responder`. In
 robot-gated conditions it just acts (the supervisor's action at the robot's state). In
 human-gated conditions (HG-DAgger) it also decides when to take over and hand back, with
-:class:`thrifty_core.learning.gating.SimulatedHuman`'s documented rule: the expert watches each
+:class:`thrifty_core.simulated_human.SimulatedHuman`'s documented rule: the expert watches each
 robot, compares its own action with the robot's proposal, takes over after a few strongly
 disagreeing steps and hands back after a few agreeing ones.
 """
@@ -51,6 +51,8 @@ class ScriptedResponder:
         if self.gates is None or self.robot_action is None:
             return False
         obs = fleet.robots[robot].obs
+        if obs is None:  # resetting: nothing to compare yet
+            return False
         # the supervisors are reactive (their action is a function of the state), so asking
         # for the expert's action while only watching changes nothing
         expert = np.asarray(self._sup(fleet, robot).act(obs), dtype=np.float64)

@@ -44,21 +44,28 @@ class PoseBuffer:
     def __init__(self, nbody: int, name: str | None = None, create: bool = False) -> None:
         self.nbody = nbody
         size = (self.HEADER + nbody * 7) * 8
-        self._mmap = None
+        self._mmap: Any = None
+        self.shm: shared_memory.SharedMemory | None = None
+        buf: memoryview
         if create:
             self.shm = shared_memory.SharedMemory(create=True, size=size)
+            if self.shm.buf is None:  # pragma: no cover - only after close()
+                raise RuntimeError("a new shared memory segment has no buffer")
             buf = self.shm.buf
+            name = self.shm.name
         else:
+            if name is None:
+                raise ValueError("attaching to a pose buffer needs its name")
             # Attach without SharedMemory: on Python < 3.13 attaching registers the segment with
             # the (shared) resource tracker, which then unlinks or double-frees the owner's one.
             import mmap
 
-            self.shm = None
             with open(f"/dev/shm/{name.lstrip('/')}", "r+b") as fh:
                 self._mmap = mmap.mmap(fh.fileno(), size)
             buf = memoryview(self._mmap)
-        self._name = name if not create else self.shm.name
-        self.arr = np.ndarray((self.HEADER + nbody * 7,), dtype=np.float64, buffer=buf)
+        self._name: str = name
+        # None once closed (the view is dropped before the mapping)
+        self.arr: Any = np.ndarray((self.HEADER + nbody * 7,), dtype=np.float64, buffer=buf)
         if create:
             self.arr[:] = 0.0
             self.arr[self.HEADER + nbody * 3 :: 4] = 1.0  # identity quaternions (w first)
@@ -107,11 +114,91 @@ class PoseBuffer:
             pass
 
 
-@dataclass
-class WorkerInfo:
-    spec: Any
+# ------------------------------------------------------------------ the wire
+# Requests (main process -> worker) and replies (worker -> main process): one frozen dataclass
+# each, pickled over the pipe. A worker answers every request but Close with one reply.
+@dataclass(frozen=True)
+class ResetRequest:
+    seed: int | None
+
+
+@dataclass(frozen=True)
+class StepRequest:
+    action: np.ndarray
+    period: float = 0.0  # seconds per control step (0: unpaced)
+
+
+@dataclass(frozen=True)
+class GetStateRequest:
+    pass
+
+
+@dataclass(frozen=True)
+class SetStateRequest:
+    state: np.ndarray
+    t: int
+
+
+@dataclass(frozen=True)
+class RestoreRequest:
+    """A replacement worker: one reset, then the robot's last committed state."""
+
+    state: np.ndarray
+    t: int
+
+
+@dataclass(frozen=True)
+class CloseRequest:
+    pass
+
+
+Request = ResetRequest | StepRequest | GetStateRequest | SetStateRequest | RestoreRequest | CloseRequest
+
+Committed = tuple[np.ndarray, int]  # (sim state, episode step t) after a finished command
+
+
+@dataclass(frozen=True)
+class Ready:
+    spec: Any  # the task's TaskSpec
     nbody: int
     pid: int
+    model: Any = None  # the MjModel, when asked for (the viewer's robot)
+
+
+@dataclass(frozen=True)
+class ResetDone:
+    obs: np.ndarray
+    committed: Committed
+
+
+@dataclass(frozen=True)
+class StepDone:
+    obs: np.ndarray
+    success: bool
+    done: bool
+    info: dict[str, Any]
+    state: np.ndarray  # before the step (recorded with it)
+    committed: Committed  # after it (a respawned worker is put back there)
+
+
+@dataclass(frozen=True)
+class StateReply:
+    state: np.ndarray
+    t: int
+
+
+@dataclass(frozen=True)
+class SetStateDone:
+    obs: np.ndarray
+
+
+@dataclass(frozen=True)
+class WorkerFailed:
+    message: str
+    traceback: str = ""
+
+
+Reply = Ready | ResetDone | StepDone | StateReply | SetStateDone | WorkerFailed
 
 
 def _worker_main(
@@ -122,11 +209,12 @@ def _worker_main(
     try:
         from thrifty_core.tasks import make_task
 
-        task = make_task(task_name, **options)
+        # a robosuite task: step_substeps (each control step) is not part of the Task protocol
+        task: Any = make_task(task_name, **options)
         nbody = int(task.model.nbody)
-        conn.send(("ready", task.spec, nbody, os.getpid(), task.model if send_model else None))
-    except BaseException as exc:  # report, then exit
-        conn.send(("error", f"{type(exc).__name__}: {exc}", traceback.format_exc()))
+        conn.send(Ready(task.spec, nbody, os.getpid(), task.model if send_model else None))
+    except BaseException as exc:  # noqa: BLE001 - a worker reports every failure to its parent, then exits
+        conn.send(WorkerFailed(f"{type(exc).__name__}: {exc}", traceback.format_exc()))
         return
     poses = PoseBuffer(nbody, name=shm_name) if shm_name else None  # prefix of the owner's
     data = task.data
@@ -142,16 +230,15 @@ def _worker_main(
                 msg = conn.recv()
             except EOFError:
                 break
-            kind = msg[0]
             try:
-                if kind == "close":
+                if isinstance(msg, CloseRequest):
                     break
-                if kind == "reset":
-                    obs = task.reset(seed=msg[1])
+                if isinstance(msg, ResetRequest):
+                    obs = task.reset(seed=msg.seed)
                     publish()
-                    conn.send(("reset_done", obs, (task.get_state(), task.t)))
-                elif kind == "step":
-                    _, action, period = msg
+                    conn.send(ResetDone(obs, (task.get_state(), task.t)))
+                elif isinstance(msg, StepRequest):
+                    action, period = msg.action, msg.period
                     t_recv = time.monotonic()
                     state = task.get_state()
                     gen = task.step_substeps(action)
@@ -183,25 +270,25 @@ def _worker_main(
                     # the state before the step (recorded with it) and after it (the robot's
                     # committed state: a respawned worker is put back there)
                     conn.send(
-                        ("step_done", obs, bool(success), bool(done), info, state, (task.get_state(), task.t))
+                        StepDone(obs, bool(success), bool(done), info, state, (task.get_state(), task.t))
                     )
-                elif kind == "get_state":
-                    conn.send(("state", task.get_state(), task.t))
-                elif kind == "set_state":
-                    obs = task.set_state(msg[1], t=msg[2])
+                elif isinstance(msg, GetStateRequest):
+                    conn.send(StateReply(task.get_state(), task.t))
+                elif isinstance(msg, SetStateRequest):
+                    obs = task.set_state(msg.state, t=msg.t)
                     publish()
-                    conn.send(("set_state_done", obs))
-                elif kind == "restore":
+                    conn.send(SetStateDone(obs))
+                elif isinstance(msg, RestoreRequest):
                     # a replacement worker: a fresh env needs one reset before its state fits
                     # (robosuite sizes the gripper's command there); the viewer sees only the end
                     task.reset(seed=None)
-                    obs = task.set_state(msg[1], t=msg[2])
+                    obs = task.set_state(msg.state, t=msg.t)
                     publish()
-                    conn.send(("set_state_done", obs))
+                    conn.send(SetStateDone(obs))
                 else:
-                    conn.send(("error", f"unknown worker command {kind!r}", ""))
-            except BaseException as exc:
-                conn.send(("error", f"{type(exc).__name__}: {exc}", traceback.format_exc()))
+                    conn.send(WorkerFailed(f"unknown worker command {type(msg).__name__}"))
+            except BaseException as exc:  # noqa: BLE001 - every command failure goes back to the parent
+                conn.send(WorkerFailed(f"{type(exc).__name__}: {exc}", traceback.format_exc()))
     finally:
         if poses is not None:
             poses.close()
@@ -243,16 +330,17 @@ class ProcessRobot:
         # nbody is not known before the task exists: allocate generously, the child uses a prefix
         self._max_bodies = 256
         self.poses = PoseBuffer(self._max_bodies, create=True)
-        self.spec = None
+        self.spec: Any = None  # the task's TaskSpec, once the worker is ready
         self.nbody = 0
-        self.model = None
-        self.pid = None
+        self.model: Any = None
+        self.pid: int | None = None
         self.committed: tuple[np.ndarray, int] | None = None  # (state, t) after the last finished command
         self.restarts = 0
         self.restored_obs: np.ndarray | None = None  # the observation after the last restart
         self._spawn(send_model)
 
     def _spawn(self, send_model: bool) -> None:
+        self._conn: Any  # multiprocessing Connection (its type is private to multiprocessing)
         self._conn, child = self._ctx.Pipe(duplex=True)
         self._proc = self._ctx.Process(
             target=_worker_main,
@@ -263,7 +351,7 @@ class ProcessRobot:
         self._proc.start()
         child.close()
         self._pending = False
-        self._sent: tuple | None = None
+        self._sent: Request | None = None
         self._started = (self._start_timeout, time.monotonic())
 
     # ---------------------------------------------------------------- start-up
@@ -274,19 +362,21 @@ class ProcessRobot:
             if not self._conn.poll(left):
                 raise WorkerError(f"simulator worker did not start within {timeout:.0f} s")
             msg = self._recv()
-            if msg[0] != "ready":
-                raise WorkerError(f"simulator worker failed to start: {msg[1]}")
+            if isinstance(msg, WorkerFailed):
+                raise WorkerError(f"simulator worker failed to start: {msg.message}")
+            if not isinstance(msg, Ready):
+                raise WorkerError(f"simulator worker sent {type(msg).__name__} before it was ready")
         except WorkerError:
             if keep_poses:  # a replacement: the viewer keeps the (last) poses
                 self._stop_child()
             else:
                 self.close()
             raise
-        _, spec, nbody, self.pid, model = msg
-        self.spec = spec if self.spec is None else self.spec
-        self.model = model if model is not None else self.model
-        self.nbody = nbody
-        self.poses.resize(nbody)  # the child writes a prefix of the generous buffer
+        self.pid = msg.pid
+        self.spec = msg.spec if self.spec is None else self.spec
+        self.model = msg.model if msg.model is not None else self.model
+        self.nbody = msg.nbody
+        self.poses.resize(msg.nbody)  # the child writes a prefix of the generous buffer
         return self
 
     # ---------------------------------------------------------------- replacement
@@ -317,14 +407,14 @@ class ProcessRobot:
         if self.committed is not None:
             state, t = self.committed
             try:
-                reply = self.call("restore", state, t, timeout=self._start_timeout)
+                reply = self.call(RestoreRequest(state, t), timeout=self._start_timeout)
             except WorkerError:
                 self._stop_child()
                 raise
-            if reply[0] != "set_state_done":
+            if not isinstance(reply, SetStateDone):
                 self._stop_child()
-                raise WorkerError(f"the new simulator worker did not take the state: {reply[0]!r}")
-            self.restored_obs = reply[1]
+                raise WorkerError(f"the new simulator worker did not take the state: {type(reply).__name__}")
+            self.restored_obs = reply.obs
         self.restarts += 1
         return time.monotonic() - t0
 
@@ -347,7 +437,7 @@ class ProcessRobot:
     def connection(self):
         return self._conn
 
-    def send(self, *msg: Any) -> None:
+    def send(self, msg: Request) -> None:
         if self._pending:
             raise WorkerError("worker is busy: one command at a time")
         try:
@@ -358,7 +448,7 @@ class ProcessRobot:
         self._sent = msg
         self._pending = True
 
-    def poll(self) -> tuple | None:
+    def poll(self) -> Reply | None:
         """The finished command's reply, or None if it is still running."""
         if not self._pending:
             return None
@@ -366,16 +456,16 @@ class ProcessRobot:
             return None
         return self._recv()
 
-    def wait(self, timeout: float | None = None) -> tuple:
+    def wait(self, timeout: float | None = None) -> Reply:
         if not self._conn.poll(timeout):
             raise WorkerError("simulator worker did not answer in time")
         return self._recv()
 
-    def call(self, *msg: Any, timeout: float | None = 60.0) -> tuple:
-        self.send(*msg)
+    def call(self, msg: Request, timeout: float | None = 60.0) -> Reply:
+        self.send(msg)
         return self.wait(timeout)
 
-    def _recv(self) -> tuple:
+    def _recv(self) -> Reply:
         try:
             msg = self._conn.recv()
         except (EOFError, OSError):
@@ -383,14 +473,14 @@ class ProcessRobot:
             self._proc.join(timeout=2)  # reap it, so its exit code is known
             raise WorkerError(f"simulator worker died ({self.exit_cause})") from None
         self._pending = False
-        if msg[0] == "error" and self.spec is not None:
-            raise WorkerError(f"simulator worker error: {msg[1]}")
-        if msg[0] in ("step_done", "reset_done"):
-            self.committed = msg[-1]
-        elif msg[0] == "state":
-            self.committed = (msg[1], msg[2])
-        elif msg[0] == "set_state_done" and self._sent and self._sent[0] in ("set_state", "restore"):
-            self.committed = (np.asarray(self._sent[1], dtype=np.float64), int(self._sent[2]))
+        if isinstance(msg, WorkerFailed) and self.spec is not None:
+            raise WorkerError(f"simulator worker error: {msg.message}")
+        if isinstance(msg, (StepDone, ResetDone)):
+            self.committed = msg.committed
+        elif isinstance(msg, StateReply):
+            self.committed = (msg.state, msg.t)
+        elif isinstance(msg, SetStateDone) and isinstance(self._sent, (SetStateRequest, RestoreRequest)):
+            self.committed = (np.asarray(self._sent.state, dtype=np.float64), int(self._sent.t))
         return msg
 
     @property
@@ -407,7 +497,7 @@ class ProcessRobot:
             if self._proc.is_alive():
                 try:
                     if not self._pending:
-                        self._conn.send(("close",))
+                        self._conn.send(CloseRequest())
                 except (BrokenPipeError, OSError):
                     pass
                 self._proc.join(timeout=3)

@@ -30,7 +30,7 @@ def config_from_dict(cls: type[T], data: Mapping[str, Any], nested: Mapping[str,
     """Build ``cls`` from a dict; unknown keys are an error (a typo must not pass silently)."""
     if not isinstance(data, Mapping):
         raise LearningError(f"{cls.__name__} must be a mapping, got {type(data).__name__}")
-    names = {f.name for f in dataclasses.fields(cls)}  # type: ignore[arg-type]
+    names = {f.name for f in dataclasses.fields(cls)}  # type: ignore[arg-type]  # cls is a dataclass type
     unknown = sorted(set(data) - names)
     if unknown:
         raise LearningError(

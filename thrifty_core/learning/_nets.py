@@ -197,11 +197,12 @@ def as_obs_batch(obs: object, dim: int, what: str = "obs") -> tuple[np.ndarray, 
         arr = np.asarray(obs, dtype=np.float32)
     except (TypeError, ValueError) as exc:
         raise LearningError(f"{what} must be numbers, got {type(obs).__name__}") from exc
+    given = arr.shape
     single = arr.ndim == 1
     if single:
         arr = arr[None, :]
     if arr.ndim != 2 or arr.shape[1] != dim:
-        raise LearningError(f"{what} must have shape ({dim},) or (B, {dim}), got {np.shape(obs)}")
+        raise LearningError(f"{what} must have shape ({dim},) or (B, {dim}), got {given}")
     if not np.all(np.isfinite(arr)):
         raise LearningError(f"{what} contains NaN or infinity")
     return arr, single

@@ -152,6 +152,7 @@ class InitialFit:
     classifier: FitReport | None = None
     train_index: np.ndarray | None = None  # rows of the demos used for the initial BC
     holdout_index: np.ndarray | None = None  # rows held out (delta_h is computed on them)
+    refit: FitReport | None = None  # the refit on all demos after the thresholds were set
 
 
 class Agent:
@@ -260,7 +261,7 @@ class Agent:
     ) -> RobotDecision:
         """Robot mode at ``obs``: should the supervisor take over at this state?
 
-        ``human_wants_control`` is HG-DAgger's signal (the person or :class:`SimulatedHuman`).
+        ``human_wants_control`` is HG-DAgger's signal (the person or :class:`thrifty_core.simulated_human.SimulatedHuman`).
         """
         self._require_models()
         x, single = as_obs_batch(obs, self.config.obs_dim)
@@ -290,19 +291,6 @@ class Agent:
         self.last_signals = sig
         d = self.gate.decide(HUMAN, sig, self.thresholds)
         return HumanDecision(d.mode == ROBOT, d.reason)
-
-    def executed_supervisor_action(self, a_h: np.ndarray, rng: np.random.Generator) -> np.ndarray:
-        """The action to EXECUTE for supervisor label ``a_h``: LazyDAgger adds Gaussian noise
-        (variance ``spec.supervisor_noise_var`` per dim) and clips to the action box; other
-        algorithms return ``a_h`` unchanged. Store the clean ``a_h`` in D_h, and pass the clean
-        one to :meth:`decide_human`."""
-        a, single = as_obs_batch(a_h, self.config.act_dim, "supervisor action")
-        out = a[0].astype(np.float64) if single else a.astype(np.float64)
-        if self.spec.supervisor_noise_var <= 0:
-            return out
-        half = self.config.action_range / 2.0
-        noisy = out + rng.normal(0.0, self.spec.supervisor_noise_std, size=out.shape)
-        return np.clip(noisy, -half, half)
 
     # ---- training -----------------------------------------------------------------------------
     def fit_policy(
@@ -374,12 +362,18 @@ class Agent:
         *,
         holdout_fraction: float | None = None,
         steps: int | None = None,
+        classifier_steps: int | None = None,
+        refit: bool = True,
     ) -> InitialFit:
         """Algorithm 1 lines 1-2 and 5: BC on the offline demos minus a random hold-out, then
         delta_h = q(held-out novelty, 1 - alpha_h) and delta_r = mean training discrepancy
-        (Thrifty family), and the classifier on all demos (SafeDAgger/LazyDAgger). Like the
-        authors' code, the policy is NOT refit on the hold-out here: the next ``fit_policy``
-        on all of D_h includes it."""
+        (Thrifty family), and the classifier on all demos with labels from the split policy
+        (SafeDAgger/LazyDAgger: the held-out rows give it real "unsafe" examples). Then, with
+        ``refit`` (default), pi_r is refit on ALL of the demos: Algorithm 1 line 2 initialises
+        pi_r by BC on D_h, and the appendix mentions no hold-out, so the first online iteration
+        runs with a policy fit on all of D_h (the authors' code kept the split policy for the
+        whole first iteration). The thresholds and the classifier stay as set from the split.
+        Without a hold-out (HG-DAgger, BC) the first fit already used all rows."""
         o, a = check_pairs(obs, act, self.config.obs_dim, self.config.act_dim, "offline demos")
         frac = holdout_fraction
         if frac is None:
@@ -408,13 +402,18 @@ class Agent:
                 raise LearningError(f"{self.spec.name} needs a hold-out (> 0) to set delta_h")
             th = initial_thresholds(
                 np.asarray(self.policy.novelty(o[ho])).reshape(-1),
-                discrepancy(self.policy.act(o[tr]), a[tr]),
+                np.asarray(discrepancy(self.policy.act(o[tr]), a[tr])),
                 self.config.alpha_h,
                 self.thresholds,
             )
             self.tuner.thresholds = th
-        clf = self.fit_classifier(o, a, progress, steps=None) if self.classifier is not None else None
-        return InitialFit(rep, int(tr.size), int(ho.size), self.thresholds, clf, tr, ho)
+        clf = (
+            self.fit_classifier(o, a, progress, steps=classifier_steps)
+            if self.classifier is not None
+            else None
+        )
+        refit_rep = self.fit_policy(o, a, progress, steps=steps) if refit and ho.size else None
+        return InitialFit(rep, int(tr.size), int(ho.size), self.thresholds, clf, tr, ho, refit_rep)
 
     def retrain(
         self,

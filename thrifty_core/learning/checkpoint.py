@@ -38,7 +38,7 @@ def _versions() -> dict[str, str]:
         from importlib.metadata import version
 
         own = version("thrifty-study")
-    except Exception:  # not installed (running from a source tree)
+    except Exception:  # noqa: BLE001 - not installed (running from a source tree)
         own = "unknown"
     return {
         "thrifty-study": own,

@@ -5,14 +5,15 @@ computed from the CURRENT policy against the supervisor's labels (the agent comp
 see :func:`discrepancy_labels`). It trains on logits with ``binary_cross_entropy_with_logits``
 (numerically safer than BCE on a sigmoid output); the sigmoid is applied at inference.
 
-Class imbalance: the policy was fit to the same D_h, so "unsafe" rows are usually the
-minority (SafeDAgger reports ~20%; on training rows it can be far fewer). With
-``balance_classes`` (default) the positive class gets weight n_neg / n_pos in the loss
-(capped at ``max_class_weight``, 10, so a handful of positives cannot dominate), i.e. both
-classes count equally. At the 0.5 decision threshold this favours catching unsafe states
-over avoiding false alarms, which is the error SafeDAgger/LazyDAgger can afford: a false
-alarm costs one supervisor query, a miss lets the robot drift. With a single class present
-there is nothing to balance and the classifier learns that constant.
+Loss: plain binary cross-entropy by default, as the authors' code (no class weights). The
+policy was fit to the same D_h, so "unsafe" rows are usually the minority (the appendix says
+beta_h = 0.008 marks about 20% of states unsafe); :meth:`DiscrepancyClassifier.fit` reports
+the labelled-unsafe share of its rows (``report.extra["unsafe_fraction"]``) and the experiment
+runner records it per fit. Class re-weighting is an explicit option only:
+``balance_classes=True`` weights the positive class by n_neg / n_pos in the loss (capped at
+``max_class_weight``), which makes the classifier flag more states at the 0.5 decision
+threshold and so raises SafeDAgger's/LazyDAgger's intervention counts. With a single class
+present the classifier learns that constant.
 """
 
 from __future__ import annotations
@@ -36,7 +37,7 @@ class ClassifierConfig:
     batch_size: int = 100
     # 5 x 500 steps, the same budget as one policy fit (authors' code)
     steps: int = 2_500
-    balance_classes: bool = True
+    balance_classes: bool = False  # plain BCE (the authors'); True: weight positives n_neg/n_pos
     max_class_weight: float = 10.0
     progress_every: int = 100
 
@@ -121,10 +122,11 @@ class DiscrepancyClassifier:
             call_progress(progress, "classifier", step, total, cfg.progress_every)
         self._snap = None
         self.fitted = True
-        pred = self.unsafe_prob(o) > 0.5
+        pred = np.asarray(self.unsafe_prob(o)) > 0.5
         report.extra = {
             "positives": float(n_pos),
             "rows": float(y.size),
+            "unsafe_fraction": float(n_pos / y.size),
             "pos_weight": pos_weight,
             "train_accuracy": float(np.mean(pred == y)),
             "train_recall": float(np.mean(pred[y])) if n_pos else float("nan"),

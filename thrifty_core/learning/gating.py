@@ -30,25 +30,26 @@ from __future__ import annotations
 
 import math
 from abc import ABC, abstractmethod
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, fields, replace
 from typing import Any, NamedTuple
 
 import numpy as np
 
+from thrifty_core.control import Control
 from thrifty_core.errors import UnknownNameError
 from thrifty_core.learning._config import check_positive_int, check_range
 from thrifty_core.learning.errors import LearningError
 
-ROBOT = "robot"
-HUMAN = "human"
-MODES = (ROBOT, HUMAN)
+ROBOT = Control.ROBOT
+HUMAN = Control.HUMAN
+MODES = tuple(Control)
 REASONS = ("ok", "novelty", "risk", "unsafe", "human", "hold", "cede", "safe", "handback")
 NAN = float("nan")
 
 
 class GateDecision(NamedTuple):
-    mode: str
+    mode: Control
     reason: str
 
 
@@ -258,18 +259,25 @@ class BCGate(Gate):
 # ---- algorithms ---------------------------------------------------------------------------
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, kw_only=True)
 class AlgorithmSpec:
-    """Static facts about one algorithm that the agent and the runner need."""
+    """Static facts about one algorithm: what the agent, the runner, the study config, the CLI,
+    the preparation, the tables and the app read. :data:`ALGORITHMS` is the one registry;
+    adding an algorithm means one entry there (and its gate class)."""
 
     name: str
     description: str
-    robot_gated: bool
-    uses_novelty: bool
-    uses_risk: bool
-    uses_classifier: bool
-    tunes_thresholds: bool  # ThriftyDAgger's online tuning from alpha_h
-    learns_online: bool  # False for BC: trained on offline demos, then frozen
+    gate: Callable[[], Gate]  # makes the algorithm's gate (its switching rule)
+    label: str  # the short name on pages and in the study's demo menu ("ThriftyDAgger")
+    table_name: str  # its row in the appendix tables ("Ours: ThriftyDAgger")
+    table_rank: int  # the row's position in those tables
+    robot_gated: bool = True  # False: the human decides when to intervene (HG-DAgger)
+    uses_novelty: bool = False
+    uses_risk: bool = False
+    uses_classifier: bool = False
+    tunes_thresholds: bool = False  # ThriftyDAgger's online tuning from alpha_h
+    learns_online: bool = True  # False for BC: trained on offline demos, then frozen
+    in_user_study: bool = False  # one of the paper's user study conditions (prepared by default)
     # SafeDAgger/LazyDAgger discrepancy threshold as in the paper, before action-range scaling
     discrepancy_beta_h: float | None = None
     lazy_beta_r_ratio: float | None = None
@@ -287,82 +295,106 @@ class AlgorithmSpec:
     def supervisor_noise_std(self) -> float:
         return math.sqrt(self.supervisor_noise_var)
 
+    @property
+    def asks_for_help(self) -> bool:
+        """Robot-gated with a signal to ask on (BC is robot-gated but never asks)."""
+        return self.robot_gated and (self.uses_novelty or self.uses_risk or self.uses_classifier)
 
-ALGORITHMS: dict[str, AlgorithmSpec] = {
-    "thrifty": AlgorithmSpec(
-        "thrifty",
-        "ThriftyDAgger: novelty or risk asks; low discrepancy and risk cede",
-        True,
-        True,
-        True,
-        False,
-        True,
-        True,
+    @property
+    def gating(self) -> str:
+        """Who gates a study condition of this algorithm by default: ``robot`` or ``human``."""
+        return ROBOT if self.robot_gated else HUMAN
+
+
+# The registry (the appendix tables sort by table_rank).
+_SPECS = (
+    AlgorithmSpec(
+        name="thrifty",
+        description="ThriftyDAgger: novelty or risk asks; low discrepancy and risk cede",
+        gate=lambda: ThriftyGate("thrifty", use_novelty=True, use_risk=True),
+        label="ThriftyDAgger",
+        table_name="Ours: ThriftyDAgger",
+        table_rank=6,
+        uses_novelty=True,
+        uses_risk=True,
+        tunes_thresholds=True,
+        in_user_study=True,
         initial_holdout_fraction=0.1,
     ),
-    "thrifty-no-novelty": AlgorithmSpec(
-        "thrifty-no-novelty",
-        "ThriftyDAgger ablation without novelty/discrepancy",
-        True,
-        False,
-        True,
-        False,
-        True,
-        True,
+    AlgorithmSpec(
+        name="thrifty-no-novelty",
+        description="ThriftyDAgger ablation without novelty/discrepancy",
+        gate=lambda: ThriftyGate("thrifty-no-novelty", use_novelty=False, use_risk=True),
+        label="ThriftyDAgger (-Novelty)",
+        table_name="Ours (-Novelty)",
+        table_rank=4,
+        uses_risk=True,
+        tunes_thresholds=True,
         initial_holdout_fraction=0.1,
     ),
-    "thrifty-no-risk": AlgorithmSpec(
-        "thrifty-no-risk",
-        "ThriftyDAgger ablation without risk",
-        True,
-        True,
-        False,
-        False,
-        True,
-        True,
+    AlgorithmSpec(
+        name="thrifty-no-risk",
+        description="ThriftyDAgger ablation without risk",
+        gate=lambda: ThriftyGate("thrifty-no-risk", use_novelty=True, use_risk=False),
+        label="ThriftyDAgger (-Risk)",
+        table_name="Ours (-Risk)",
+        table_rank=5,
+        uses_novelty=True,
+        tunes_thresholds=True,
         initial_holdout_fraction=0.1,
     ),
-    "safedagger": AlgorithmSpec(
-        "safedagger",
-        "SafeDAgger: classifier asks, classifier hands back",
-        True,
-        False,
-        False,
-        True,
-        False,
-        True,
+    AlgorithmSpec(
+        name="safedagger",
+        description="SafeDAgger: classifier asks, classifier hands back",
+        gate=SafeDAggerGate,
+        label="SafeDAgger",
+        table_name="SafeDAgger",
+        table_rank=1,
+        uses_classifier=True,
+        in_user_study=True,
         discrepancy_beta_h=0.008,
         initial_holdout_fraction=0.3,
     ),
-    "lazydagger": AlgorithmSpec(
-        "lazydagger",
-        "LazyDAgger: classifier asks, true discrepancy < beta_r cedes",
-        True,
-        False,
-        False,
-        True,
-        False,
-        True,
+    AlgorithmSpec(
+        name="lazydagger",
+        description="LazyDAgger: classifier asks, true discrepancy < beta_r cedes",
+        gate=LazyDAggerGate,
+        label="LazyDAgger",
+        table_name="LazyDAgger",
+        table_rank=2,
+        uses_classifier=True,
+        in_user_study=True,
         discrepancy_beta_h=0.015,
         lazy_beta_r_ratio=0.25,
         supervisor_noise_var=0.02,
         initial_holdout_fraction=0.3,
     ),
-    "hgdagger": AlgorithmSpec(
-        "hgdagger",
-        "HG-DAgger: the supervisor decides when to intervene",
-        False,
-        False,
-        False,
-        False,
-        False,
-        True,
+    AlgorithmSpec(
+        name="hgdagger",
+        description="HG-DAgger: the supervisor decides when to intervene",
+        gate=HGDAggerGate,
+        label="HG-DAgger",
+        table_name="HG-DAgger",
+        table_rank=3,
+        robot_gated=False,
+        in_user_study=True,
     ),
-    "bc": AlgorithmSpec(
-        "bc", "Behavior cloning on offline demos, frozen; never asks", True, False, False, False, False, False
+    AlgorithmSpec(
+        name="bc",
+        description="Behavior cloning on offline demos, frozen; never asks",
+        gate=BCGate,
+        label="Behavior Cloning",
+        table_name="Behavior Cloning",
+        table_rank=0,
+        learns_online=False,
     ),
-}
+)
+ALGORITHMS: dict[str, AlgorithmSpec] = {spec.name: spec for spec in _SPECS}
 ALGORITHM_NAMES: tuple[str, ...] = tuple(ALGORITHMS)
+# the study config's sets: algorithms that ask for help, and those whose gate is the human
+ROBOT_GATED_ALGORITHMS: frozenset[str] = frozenset(n for n, s in ALGORITHMS.items() if s.asks_for_help)
+HUMAN_GATED_ALGORITHMS: frozenset[str] = frozenset(n for n, s in ALGORITHMS.items() if not s.robot_gated)
+USER_STUDY_ALGORITHMS: tuple[str, ...] = tuple(n for n, s in ALGORITHMS.items() if s.in_user_study)
 
 
 def get_algorithm(name: str) -> AlgorithmSpec:
@@ -373,20 +405,8 @@ def get_algorithm(name: str) -> AlgorithmSpec:
 
 
 def make_gate(name: str) -> Gate:
-    get_algorithm(name)
-    if name == "thrifty":
-        return ThriftyGate(name, True, True)
-    if name == "thrifty-no-novelty":
-        return ThriftyGate(name, use_novelty=False, use_risk=True)
-    if name == "thrifty-no-risk":
-        return ThriftyGate(name, use_novelty=True, use_risk=False)
-    if name == "safedagger":
-        return SafeDAggerGate()
-    if name == "lazydagger":
-        return LazyDAggerGate()
-    if name == "hgdagger":
-        return HGDAggerGate()
-    return BCGate()
+    """The gate of algorithm ``name`` (a new object each call)."""
+    return get_algorithm(name).gate()
 
 
 def scaled_discrepancy_threshold(
@@ -405,84 +425,3 @@ def scaled_discrepancy_threshold(
     check_range("discrepancy beta", beta, 0.0, 1e9, lo_open=True)
     check_positive_int("act_dim", act_dim)
     return float(beta * act_dim * action_range**2) if scale else float(beta)
-
-
-# ---- simulated human for headless HG-DAgger --------------------------------------------
-
-
-@dataclass(frozen=True)
-class SimulatedHumanConfig:
-    """Constants of the simulated HG-DAgger supervisor (raw squared-action units).
-
-    - ``takeover_threshold`` 0.5: "strong disagreement" = ||a_expert - a_robot||^2 > 0.5, e.g.
-      one translation axis off by more than 0.71 (the expert's keys are +-1) or the gripper
-      command of the wrong sign (a difference of ~2 in that dim alone gives ~4).
-    - ``takeover_patience`` 3: a person watching reacts after a few bad steps, not to one
-      noisy action; the robot executes 2 disagreeing actions and the expert takes over at the
-      3rd (at that same state).
-    - ``handback_threshold`` 0.2 and ``handback_patience`` 5: hand back once the robot's
-      proposed action has agreed with the expert's (every dim within ~0.2) for 5 consecutive
-      supervised steps, so each intervention lasts at least 5 steps.
-    """
-
-    takeover_threshold: float = 0.5
-    takeover_patience: int = 3
-    handback_threshold: float = 0.2
-    handback_patience: int = 5
-
-    def __post_init__(self) -> None:
-        check_range("takeover_threshold", self.takeover_threshold, 0.0, 1e9)
-        check_range("handback_threshold", self.handback_threshold, 0.0, 1e9)
-        check_positive_int("takeover_patience", self.takeover_patience)
-        check_positive_int("handback_patience", self.handback_patience)
-
-
-class SimulatedHuman:
-    """Headless stand-in for the HG-DAgger supervisor; one instance per robot.
-
-    Every step the expert "watches": it computes its own action a_e(s) and the robot's
-    proposal a_r(s). Call :meth:`wants_control` with the current mode; the result is the
-    ``human_wants_control`` signal for :class:`HGDAggerGate`. Rule: in robot mode, take over
-    after ``takeover_patience`` consecutive steps with ||a_e - a_r||^2 > takeover_threshold;
-    in human mode, hand back after ``handback_patience`` consecutive steps with
-    ||a_e - a_r||^2 < handback_threshold. Streaks restart when the mode changes; call
-    :meth:`reset` at each episode start.
-
-    Runner pattern per step: in robot mode ``w = sim.wants_control(a_e, a_r, False)`` then
-    ``agent.decide_robot(obs, human_wants_control=w)``; in human mode (including the state
-    where the takeover happened, since the expert acts there) ``w = sim.wants_control(a_e,
-    a_r, True)`` then ``agent.decide_human(obs, a_e, human_wants_control=w)``.
-    """
-
-    def __init__(self, config: SimulatedHumanConfig | None = None) -> None:
-        self.config = config or SimulatedHumanConfig()
-        self._disagree = 0
-        self._agree = 0
-
-    def reset(self) -> None:
-        self._disagree = 0
-        self._agree = 0
-
-    def wants_control(
-        self, expert_action: np.ndarray, robot_action: np.ndarray, human_in_control: bool
-    ) -> bool:
-        c = self.config
-        d = float(np.sum((np.asarray(expert_action, float) - np.asarray(robot_action, float)) ** 2))
-        if not np.isfinite(d):
-            raise LearningError("simulated human: actions must be finite")
-        if not human_in_control:
-            self._agree = 0
-            self._disagree = self._disagree + 1 if d > c.takeover_threshold else 0
-            if self._disagree >= c.takeover_patience:
-                self._disagree = 0
-                return True
-            return False
-        self._disagree = 0
-        self._agree = self._agree + 1 if d < c.handback_threshold else 0
-        if self._agree >= c.handback_patience:
-            self._agree = 0
-            return False
-        return True
-
-    def state_dict(self) -> dict[str, int]:
-        return {"disagree": self._disagree, "agree": self._agree}

@@ -302,10 +302,10 @@ class QRisk:
 
     def load_state_tensors(self, tensors: dict[str, torch.Tensor], prefix: str = "q.") -> None:
         for name, module in (("net.", self.net), ("target.", self.target)):
-            p = prefix + name
+            pre = prefix + name
             module.load_state_dict(
-                {k[len(p) :]: v for k, v in tensors.items() if k.startswith(p)}, strict=True
+                {k[len(pre) :]: v for k, v in tensors.items() if k.startswith(pre)}, strict=True
             )
-        for p in self.target.parameters():
-            p.requires_grad_(False)
+        for param in self.target.parameters():
+            param.requires_grad_(False)
         self._snap = None

@@ -282,7 +282,7 @@ class RobosuiteTask:
     def close(self) -> None:
         try:
             self._env.close()
-        except Exception:  # pragma: no cover - robosuite close is best effort
+        except Exception:  # noqa: BLE001 - robosuite's close is best effort
             pass
 
     # ------------------------------------------------------------ internals

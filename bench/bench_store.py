@@ -1,6 +1,6 @@
 """Measure the store's emit throughput (events/s, each committed with synchronous=FULL).
 
-    .venv/bin/python -m study.benchmark [--events 2000] [--dir /tmp]
+    .venv/bin/python bench/bench_store.py [--events 2000] [--dir /tmp]
 
 Prints one line per case. For comparison it also runs synchronous=NORMAL (not what the store
 uses: NORMAL may lose the last transactions on power loss, though not on a process crash).
@@ -16,13 +16,14 @@ from pathlib import Path
 
 import numpy as np
 
-from study.fake_driver import small_config
+from study.config import load_config
 from study.protocol import Study
-from thrifty_core.events import Emitter
+from thrifty_core.events import Emitter, RobotAction
 
 
 def _case(db: Path, n: int, arrays: bool, threads: int, sync: str) -> float:
     with Study.open(db) as s:
+        # the comparison case reaches past the store's API on purpose (the store always uses FULL)
         s.store._conn.execute(f"PRAGMA synchronous={sync}")
         em = Emitter(s.store)
         rng = np.random.default_rng(0)
@@ -39,7 +40,7 @@ def _case(db: Path, n: int, arrays: bool, threads: int, sync: str) -> float:
 
         def work(r: int) -> None:
             for k in range(per):
-                em("robot_action", robot=r, fleet_step=k, mode=0, arrays=arr)
+                em(RobotAction(robot=r, fleet_step=k, arrays=arr or {}))
 
         t0 = time.perf_counter()
         ts = [threading.Thread(target=work, args=(r,)) for r in range(threads)]
@@ -57,7 +58,7 @@ def main() -> None:
     a = ap.parse_args()
     with tempfile.TemporaryDirectory(dir=a.dir) as d:
         db = Path(d) / "bench.sqlite"
-        Study.create(db, small_config(5)).close()
+        Study.create(db, load_config()).close()
         for sync in ("FULL", "NORMAL"):
             for arrays in (False, True):
                 for threads in (1, 3):

@@ -1,12 +1,21 @@
-"""A fake study driver: runs a participant's session emitting plausible events, no simulator.
+"""A fake session (a test double): runs a participant's session emitting plausible events, no
+simulator, no fleet.
 
-For tests and demos of the study layer (export, report) before the fleet runner exists. It
-uses the same protocol calls a real driver uses (``current_step`` / events / ``complete`` or
-``submit_tlx`` / ``next``) and emits through ``thrifty_core.events.Emitter``:
+The study layer's tests (store, protocol, export, TLX) use it where the real fleet
+(``thrifty_core.fleet``, driven by ``app.session`` and ``app.simulate``) would cost a simulator.
+It is not a second fleet: it makes no gating decisions and keeps no queue rules beyond a FIFO of
+requests; it only produces events of the real classes (``thrifty_core.events``) with the
+fields the real emitters fill. It uses the same protocol calls a real driver uses
+(``current_step`` / events / ``complete`` or ``submit_tlx`` / ``next``) and emits through
+``thrifty_core.events.Emitter``:
 ``condition_start``, ``robot_action`` / ``human_action`` (small ``obs``/``action``/``state``
 arrays), ``help_request`` / ``help_served`` / ``help_ended`` (robot-gated FIFO queue, one
 human), ``takeover`` / ``handback`` (human-gated), ``success``, ``episode_end``, ``reset``,
 Concentration ``game_new`` / ``game_flip`` / ``game_match`` / ``game_miss``, ``condition_end``.
+The executed actions carry the study's injected noise (``task.noise_std``, 0.1414 by default,
+as the real fleet's ``human_noise_std``) on the first four dimensions of every action, robot
+ones included (the real fleet adds it to human actions only; the fake only needs arrays of the
+right shape and scale).
 """
 
 from __future__ import annotations
@@ -17,8 +26,9 @@ from typing import Any
 
 import numpy as np
 
-from study.protocol import Step, Study
+from study.protocol import Step, StepKind, Study
 from study.tlx import FULL_SCALE_KEYS, PAIRS
+from thrifty_core import events as ev
 from thrifty_core.events import Emitter, FakeClock
 
 OBS_DIM, ACT_DIM, STATE_DIM = 51, 5, 12
@@ -26,8 +36,9 @@ FLEET_STEP_S = 0.25  # fake seconds per fleet step
 
 
 class _Arrays:
-    def __init__(self, rng: random.Random) -> None:
+    def __init__(self, rng: random.Random, noise_std: float) -> None:
         self.np_rng = np.random.default_rng(rng.randrange(2**32))
+        self.noise_std = float(noise_std)
 
     def __call__(self, action: np.ndarray | None = None) -> dict[str, np.ndarray]:
         a = action if action is not None else self.np_rng.uniform(-1, 1, ACT_DIM)
@@ -35,7 +46,10 @@ class _Arrays:
             "obs": self.np_rng.normal(size=OBS_DIM).astype(np.float32),
             "action": np.asarray(a, dtype=np.float32),
             "executed": np.clip(
-                np.asarray(a, dtype=np.float64) + self.np_rng.normal(0, 0.02, ACT_DIM), -1, 1
+                np.asarray(a, dtype=np.float64)
+                + np.r_[self.np_rng.normal(0, self.noise_std, ACT_DIM - 1), 0.0],
+                -1,
+                1,
             ),
             "state": self.np_rng.normal(size=STATE_DIM),
         }
@@ -48,21 +62,21 @@ class _Concentration:
         self.emit, self.cards, self.rng = emit, cards, rng
         self.game = 0
         self.pairs = 0
-        self.emit("game_new", game=self.game, cards=cards)
+        self.emit(ev.GameNew(game=self.game, cards=cards))
 
     def play_turn(self) -> None:
         a, b = self.rng.sample(range(self.cards), 2)
-        self.emit("game_flip", card=a, face=a // 2, game=self.game)
-        self.emit("game_flip", card=b, face=b // 2, game=self.game)
+        self.emit(ev.GameFlip(card=a, face=a // 2, game=self.game))
+        self.emit(ev.GameFlip(card=b, face=b // 2, game=self.game))
         if self.rng.random() < 0.35:
             self.pairs += 1
-            self.emit("game_match", face=a // 2, pairs=self.pairs, game=self.game)
+            self.emit(ev.GameMatch(face=a // 2, pairs=self.pairs, game=self.game))
             if self.pairs == self.cards // 2:
                 self.game += 1
                 self.pairs = 0
-                self.emit("game_new", game=self.game, cards=self.cards)
+                self.emit(ev.GameNew(game=self.game, cards=self.cards))
         else:
-            self.emit("game_miss", cards=[a, b], game=self.game)
+            self.emit(ev.GameMiss(cards=[a, b], game=self.game))
 
 
 def run_fleet(
@@ -78,9 +92,10 @@ def run_fleet(
     p_help: float = 0.08,
     help_len: int = 4,
     max_episodes: int | None = None,
+    noise_std: float = 0.1414,
 ) -> None:
     """Emit ``steps`` fleet steps of ``robots`` robots (no condition_start/end)."""
-    arrays = _Arrays(rng)
+    arrays = _Arrays(rng, noise_std)
     game = _Concentration(emit, cards, rng) if cards and gating == "robot" else None
     waiting: deque[tuple[int, float]] = deque()
     queued: set[int] = set()
@@ -89,35 +104,31 @@ def run_fleet(
     ep_step = [0] * robots
     episodes = 0
     for r in range(robots):
-        emit("reset", robot=r, fleet_step=0, seed=rng.randrange(10_000))
+        emit(ev.Reset(robot=r, fleet_step=0, seed=rng.randrange(10_000)))
     for t in range(steps):
         for r in range(robots):
             if r in queued:
                 continue  # waits for help
             if human_on == r:
-                emit("human_action", robot=r, fleet_step=t, key="w", mode=1, arrays=arrays())
+                emit(ev.HumanAction(robot=r, fleet_step=t, key="w", arrays=arrays()))
                 human_left -= 1
                 if human_left <= 0:
                     how = "hand_back" if gating == "human" else "cede"
-                    emit(
-                        "help_ended" if gating == "robot" else "handback",
-                        robot=r,
-                        fleet_step=t,
-                        how=how,
-                        human_actions=help_len,
-                    )
+                    ended = ev.HelpEnded if gating == "robot" else ev.Handback
+                    emit(ended(robot=r, fleet_step=t, how=how, human_actions=help_len))
                     human_on = None
             else:
-                emit("robot_action", robot=r, fleet_step=t, mode=0, arrays=arrays())
+                emit(ev.RobotAction(robot=r, fleet_step=t, arrays=arrays()))
                 if gating == "robot" and rng.random() < p_help:
                     emit(
-                        "help_request",
-                        robot=r,
-                        fleet_step=t,
-                        reason="novelty",
-                        queue_position=len(waiting),
-                        novelty=rng.random(),
-                        risk=rng.random(),
+                        ev.HelpRequest(
+                            robot=r,
+                            fleet_step=t,
+                            reason="novelty",
+                            queue_position=len(waiting),
+                            novelty=rng.random(),
+                            risk=rng.random(),
+                        )
                     )
                     waiting.append((r, clock.monotonic()))
                     queued.add(r)
@@ -125,84 +136,113 @@ def run_fleet(
             if ep_step[r] >= episode_len and r not in queued:
                 success = rng.random() < 0.7
                 if success:
-                    emit("success", robot=r, fleet_step=t)
+                    emit(ev.Success(robot=r, fleet_step=t))
                 if human_on == r:
-                    emit(
-                        "help_ended" if gating == "robot" else "handback",
-                        robot=r,
-                        fleet_step=t,
-                        how="episode_end",
-                        human_actions=help_len - human_left,
-                    )
+                    ended = ev.HelpEnded if gating == "robot" else ev.Handback
+                    emit(ended(robot=r, fleet_step=t, how="episode_end", human_actions=help_len - human_left))
                     human_on = None
                 emit(
-                    "episode_end",
-                    robot=r,
-                    fleet_step=t,
-                    success=success,
-                    steps=ep_step[r],
-                    human_actions=0,
-                    robot_actions=ep_step[r],
+                    ev.EpisodeEnd(
+                        robot=r,
+                        fleet_step=t,
+                        success=success,
+                        steps=ep_step[r],
+                        human_actions=0,
+                        robot_actions=ep_step[r],
+                    )
                 )
                 episodes += 1
                 if max_episodes is not None and episodes >= max_episodes:
                     return
-                emit("reset", robot=r, fleet_step=t, seed=rng.randrange(10_000))
+                emit(ev.Reset(robot=r, fleet_step=t, seed=rng.randrange(10_000)))
                 ep_step[r] = 0
         if human_on is None:
             if gating == "robot" and waiting:
                 r, since = waiting.popleft()
                 queued.discard(r)
-                emit("help_served", robot=r, fleet_step=t, wait_s=clock.monotonic() - since)
-                emit("chime", robot=r, fleet_step=t)
+                emit(ev.HelpServed(robot=r, fleet_step=t, wait_s=clock.monotonic() - since))
+                emit(ev.Chime(robot=r, fleet_step=t))
                 human_on, human_left = r, help_len
             elif gating == "human" and rng.random() < 0.1:
                 r = rng.randrange(robots)
-                emit("takeover", robot=r, fleet_step=t, source="button")
+                emit(ev.Takeover(robot=r, fleet_step=t, source="button"))
                 human_on, human_left = r, help_len
             elif game is not None:
                 game.play_turn()
         clock.advance(FLEET_STEP_S)
 
 
-def run_step(study: Study, participant_id: str, step: Step, clock: FakeClock, rng: random.Random) -> None:
-    """Emit the events of one step (does not complete it)."""
-    emit = study.emitter(participant_id)
+def _practice_concentration(
+    study: Study, step: Step, emit: Emitter, clock: FakeClock, rng: random.Random
+) -> None:
+    game = _Concentration(emit, step.params["cards"], rng)
+    while game.game == 0:
+        game.play_turn()
+        clock.advance(1.0)
+
+
+def _practice_robot_gated(
+    study: Study, step: Step, emit: Emitter, clock: FakeClock, rng: random.Random
+) -> None:
+    noise = study.config.task.noise_std
+    run_fleet(
+        emit, clock, rng, steps=40, robots=1, gating="robot", cards=None, max_episodes=1, noise_std=noise
+    )
+
+
+def _practice_human_gated(
+    study: Study, step: Step, emit: Emitter, clock: FakeClock, rng: random.Random
+) -> None:
+    noise = study.config.task.noise_std
+    run_fleet(
+        emit, clock, rng, steps=10, robots=step.params["robots"], gating="human", cards=None, noise_std=noise
+    )
+
+
+def _condition(study: Study, step: Step, emit: Emitter, clock: FakeClock, rng: random.Random) -> None:
     p = step.params
-    if step.kind == "practice_concentration":
-        game = _Concentration(emit, p["cards"], rng)
-        while game.game == 0:
-            game.play_turn()
-            clock.advance(1.0)
-    elif step.kind in ("practice_operator_demo", "practice_robot_gated"):
-        run_fleet(emit, clock, rng, steps=40, robots=1, gating="robot", cards=None, max_episodes=1)
-    elif step.kind == "practice_human_gated":
-        run_fleet(emit, clock, rng, steps=10, robots=p["robots"], gating="human", cards=None)
-    elif step.kind == "condition":
-        emit(
-            "condition_start",
+    noise = study.config.task.noise_std
+    emit(
+        ev.ConditionStart(
             algorithm=step.algorithm,
-            condition=step.condition,
-            condition_index=step.position,
-            fleet_steps=p["fleet_steps"],
+            name=step.condition,
+            planned_steps=p["fleet_steps"],
             robots=p["robots"],
             env_kwargs={
                 "env_name": "NutAssemblyRound",
                 "action_scale": 2.0,
-                "noise_std": 0.02,
+                "noise_std": noise,
                 "horizon": 175,
             },
         )
-        run_fleet(
-            emit,
-            clock,
-            rng,
-            steps=p["fleet_steps"],
-            robots=p["robots"],
-            gating=step.gating or "robot",
-            cards=p.get("cards"),
-        )
-        emit("condition_end", reason="done", fleet_steps=p["fleet_steps"])
+    )
+    run_fleet(
+        emit,
+        clock,
+        rng,
+        steps=p["fleet_steps"],
+        robots=p["robots"],
+        gating=step.gating or "robot",
+        cards=p.get("cards"),
+        noise_std=noise,
+    )
+    emit(ev.ConditionEnd(reason="done", steps=p["fleet_steps"]))
+
+
+_RUNS = {
+    StepKind.PRACTICE_CONCENTRATION: _practice_concentration,
+    StepKind.PRACTICE_OPERATOR_DEMO: _practice_robot_gated,
+    StepKind.PRACTICE_ROBOT_GATED: _practice_robot_gated,
+    StepKind.PRACTICE_HUMAN_GATED: _practice_human_gated,
+    StepKind.CONDITION: _condition,
+}
+
+
+def run_step(study: Study, participant_id: str, step: Step, clock: FakeClock, rng: random.Random) -> None:
+    """Emit the events of one step (does not complete it; a TLX step emits nothing)."""
+    run = _RUNS.get(step.kind)
+    if run is not None:
+        run(study, step, study.emitter(participant_id), clock, rng)
 
 
 def fake_tlx_answers(
@@ -232,7 +272,7 @@ def drive_session(
         step = study.next(participant_id)
     n = 0
     while step is not None and (max_steps is None or n < max_steps):
-        if step.kind == "tlx":
+        if step.kind is StepKind.TLX:
             q = study.tlx_questionnaire(participant_id)
             if q is None:  # nothing to ask (the parts it rates did not complete)
                 study.complete(participant_id, note="not asked")

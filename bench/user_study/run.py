@@ -1,0 +1,124 @@
+"""The simulated user study (docs/RESULTS.md "User study, simulated"): one design at one pace,
+N simulated participants on the virtual clock, then export + report; the summaries (and the
+run's real and CPU seconds) go to bench/results/user_study_sim/<name>/.
+
+    nice -n 19 .venv/bin/python bench/user_study/run.py --name paper-pace \
+        --config bench/user_study/paper_pace.toml --participants 10
+    nice -n 19 .venv/bin/python bench/user_study/run.py --name real-time \
+        --config study/default_study.toml --participants 10
+
+is the replication (base policies prepared at the study's settings, cached in ./cache; 350
+fleet steps per condition). ``--steps K`` shortens each condition and ``--prepare tiny`` uses
+test-size base policies (2 demos, 60 training steps): a pilot only, whose numbers say nothing
+about the algorithms.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import resource
+import shutil
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[2]
+KEEP = ("conditions.csv", "participants.csv", "steps.csv", "study_config.json")
+
+
+def cpu_seconds() -> float:
+    s = resource.getrusage(resource.RUSAGE_SELF)
+    c = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return s.ru_utime + s.ru_stime + c.ru_utime + c.ru_stime
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--name", required=True)
+    ap.add_argument("--config", type=Path, required=True)
+    ap.add_argument("--participants", type=int, default=10)
+    ap.add_argument("--steps", type=int, default=None)
+    ap.add_argument("--prepare", choices=("full", "tiny"), default="full")
+    ap.add_argument("--no-practice", action="store_true", help="pilot: leave out the practice steps")
+    ap.add_argument("--cache", type=Path, default=None)
+    ap.add_argument("--out", type=Path, default=ROOT / "bench" / "results" / "user_study_sim")
+    a = ap.parse_args(argv)
+    sys.path.insert(0, str(ROOT))
+    from app.prepare import PrepareConfig
+    from app.simulate import simulate_study
+    from study.export import export_study
+    from study.protocol import Study
+    from study.report import write_report
+
+    prep = (
+        PrepareConfig()
+        if a.prepare == "full"
+        else PrepareConfig(demos=2, q_rollouts=1, policy_steps=60, q_steps=60)
+    )
+    cache = a.cache
+    if cache is None and a.prepare == "tiny":
+        cache = Path(tempfile.gettempdir()) / "thrifty-test-cache"
+    work = Path(tempfile.mkdtemp(prefix=f"user-study-{a.name}-"))
+    db = work / "study.db"
+    config = a.config
+    if a.no_practice:  # the same design without the practice steps (they are not in Table 7)
+        from study.config import config_from_dict, load_config
+
+        raw = load_config(a.config).to_dict()
+        raw["practice"].update(
+            concentration=False, operator_demo=False, robot_gated_episode=False, human_gated_exploration=False
+        )
+        config = config_from_dict(raw, source=f"{a.config} without practice")
+    Study.create(db, config).close()
+    t0, c0 = time.monotonic(), cpu_seconds()
+    res = simulate_study(
+        db,
+        a.participants,
+        steps=a.steps,
+        clock="virtual",
+        cache=cache,
+        prepare_config=prep,
+        log=lambda m: print(f"{time.monotonic() - t0:8.1f}s {m}", flush=True),
+    )
+    seconds, cpu = time.monotonic() - t0, cpu_seconds() - c0
+    export = export_study(db, work / "export")
+    report = write_report(db, work / "report")
+    dest = a.out / a.name
+    if dest.exists():
+        shutil.rmtree(dest)
+    dest.mkdir(parents=True)
+    for f in KEEP:
+        shutil.copy2(export / f, dest / f)
+    for f in ("report.md", "summary.csv"):
+        if (report / f).exists():
+            shutil.copy2(report / f, dest / f)
+    import csv
+
+    rows = list(csv.DictReader((export / "conditions.csv").open()))
+    steps = sum(int(r["fleet_steps"] or 0) for r in rows)
+    info = {
+        "name": a.name,
+        "config": str(a.config),
+        "participants": a.participants,
+        "steps_override": a.steps,
+        "prepare": a.prepare,
+        "practice": not a.no_practice,
+        "clock": "virtual",
+        "real_seconds": round(seconds, 1),
+        "cpu_seconds": round(cpu, 1),
+        "virtual_seconds": round(res.virtual_seconds or 0.0, 1),
+        "condition_fleet_steps": steps,
+        "cpu_seconds_per_condition_fleet_step": round(cpu / steps, 3) if steps else None,
+        "person_errors": res.person_errors[:5],
+        "people": {pid: p.as_dict() for pid, p in (res.params or {}).items()},
+        "study_file": str(db),
+    }
+    (dest / "run.json").write_text(json.dumps(info, indent=1) + "\n")
+    print(json.dumps({k: v for k, v in info.items() if k != "people"}, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
