@@ -14,7 +14,8 @@ carries a fresh random token per viser client; the script sends it when it opens
 and refuses (HTTP 403) pages without a valid token. Tokens die when their viser client
 disconnects (every reload is a new client and a new token).
 
-Messages (JSON text frames; binary frames, unknown types and bad fields are counted, dropped):
+Messages (JSON text frames, each a frozen dataclass of ``app/wire.py`` or a :class:`KeyEvent`;
+binary frames, unknown types and bad fields are counted, dropped):
 
 * page -> Python: ``{"t": "key", "k": "w", "d": 1, "r": 0, "y": 0, "s": 17, "ts": 1.7e12,
   "rb": 1, "v": 4}`` (key, down, auto-repeat, synthetic release after a window blur, page
@@ -68,6 +69,7 @@ from pathlib import Path
 from typing import Any
 from urllib.parse import parse_qs, urlsplit
 
+from app import wire
 from thrifty_core.errors import ThriftyError
 from thrifty_core.keys import TELEOP_KEYS
 
@@ -398,7 +400,7 @@ class KeyBridge:
             ws = self._sockets.pop(client_id, None)
             self._changed.notify_all()
         if ws is not None:
-            self._call_soon(self._close_socket(ws, 1000, "client gone", {"t": "close"}))
+            self._call_soon(self._close_socket(ws, 1000, "client gone", wire.Close()))
 
     def loader_html(self, client_id: int) -> str:
         """The HTML snippet that loads ``bridge.js`` into client ``client_id``'s page."""
@@ -454,7 +456,7 @@ class KeyBridge:
         with self._lock:
             page = self._pages.setdefault(client_id, PageState(client_id))
             page.armed = bool(armed)
-        return self._send_to(client_id, {"t": "arm", "armed": bool(armed)})
+        return self._send_to(client_id, wire.Arm(bool(armed)))
 
     def show_view(self, client_id: int, robot: int | None) -> int:
         """Tell the page its teleop view now shows ``robot`` (None: no robot). Returns the new
@@ -469,7 +471,7 @@ class KeyBridge:
             page.view += 1
             page.view_robot = robot
             seq = page.view
-        self._send_to(client_id, {"t": "view", "robot": robot, "v": seq})
+        self._send_to(client_id, wire.View(robot, seq))
         return seq
 
     def key_hold(self, client_id: int, event: KeyEvent, now: float | None = None) -> str | None:
@@ -493,7 +495,7 @@ class KeyBridge:
 
     def tell_dropped(self, client_id: int, served: int | None, shown: int | None) -> bool:
         """Tell the page a key was not applied (it says "Now: Robot N")."""
-        return self._send_to(client_id, {"t": "dropped", "served": served, "shown": shown})
+        return self._send_to(client_id, wire.Dropped(served, shown))
 
     def is_armed(self, client_id: int) -> bool:
         with self._lock:
@@ -508,7 +510,7 @@ class KeyBridge:
         """
         if not 0.0 < volume <= 1.0:
             raise BridgeError(f"chime volume must be in (0, 1], got {volume}")
-        msg = {"t": "chime", "volume": float(volume)}
+        msg = wire.Chime(float(volume))
         ids = self.connected_clients() if client_id is None else [client_id]
         n = 0
         for cid in ids:
@@ -529,13 +531,13 @@ class KeyBridge:
             json.dumps(message)
         except (TypeError, ValueError) as exc:
             raise BridgeError(f"bridge message must be JSON-serialisable: {exc}") from exc
-        wrapped = {"t": "msg", "data": dict(message)}
+        wrapped = wire.PageMsg(dict(message))
         ids = self.connected_clients() if client_id is None else [client_id]
         return sum(1 for cid in ids if self._send_to(cid, wrapped))
 
     def set_sound_prompt(self, client_id: int, show: bool) -> bool:
         """Show or hide the "click to enable sound" button on one page."""
-        return self._send_to(client_id, {"t": "prompt", "show": bool(show)})
+        return self._send_to(client_id, wire.Prompt(bool(show)))
 
     # ---------------------------------------------------------------- queries
     def connected_clients(self) -> list[int]:
@@ -595,29 +597,27 @@ class KeyBridge:
             coro.close()
             return False
 
-    def _send_to(self, client_id: int, msg: Mapping[str, Any]) -> bool:
+    def _send_to(self, client_id: int, msg: wire.ToPage) -> bool:
         with self._lock:
             ws = self._sockets.get(client_id)
         if ws is None:
             return False
         return self._call_soon(self._send_json(ws, msg))
 
-    async def _send_json(self, ws: Any, msg: Mapping[str, Any]) -> None:
+    async def _send_json(self, ws: Any, msg: wire.ToPage) -> None:
         from websockets.exceptions import ConnectionClosed
 
         try:
-            await ws.send(json.dumps(msg))
+            await ws.send(wire.encode(msg))
         except ConnectionClosed:
             pass
 
-    async def _close_socket(
-        self, ws: Any, code: int, reason: str, last: Mapping[str, Any] | None = None
-    ) -> None:
+    async def _close_socket(self, ws: Any, code: int, reason: str, last: wire.ToPage | None = None) -> None:
         from websockets.exceptions import ConnectionClosed
 
         try:
             if last is not None:
-                await ws.send(json.dumps(last))
+                await ws.send(wire.encode(last))
             await ws.close(code, reason)
         except ConnectionClosed:
             pass
@@ -663,7 +663,7 @@ class KeyBridge:
             with self._lock:
                 sockets = list(self._sockets.values())
             await asyncio.gather(
-                *(self._close_socket(ws, 1001, "bridge closed", {"t": "close"}) for ws in sockets),
+                *(self._close_socket(ws, 1001, "bridge closed", wire.Close()) for ws in sockets),
                 return_exceptions=True,
             )
 
@@ -812,17 +812,16 @@ class KeyBridge:
             await self._close_socket(old, 1000, "replaced by a newer page socket")
         await self._send_json(
             ws,
-            {
-                "t": "hello",
-                "client_id": client_id,
-                "keys": list(TELEOP_KEYS),
-                "armed": armed,
-                "prompt": self.sound_prompt,
-                "camera_locked": self.lock_camera_keys,
-            },
+            wire.Hello(
+                client_id=client_id,
+                keys=list(TELEOP_KEYS),
+                armed=armed,
+                prompt=self.sound_prompt,
+                camera_locked=self.lock_camera_keys,
+            ),
         )
         if view is not None:
-            await self._send_json(ws, {"t": "view", "robot": view[1], "v": view[0]})
+            await self._send_json(ws, wire.View(view[1], view[0]))
         self._notify_page(client_id, True)
         bucket = _TokenBucket(self._rate, self._burst)
         invalid_run = 0
@@ -897,56 +896,40 @@ class KeyBridge:
                 self.stats.key_events += 1
             self._deliver(client_id, event)
             return True
-        if kind == "ui":
-            name, value = msg.get("n"), msg.get("v")
-            ok_value = (
-                value is None
-                or (isinstance(value, int) and not isinstance(value, bool) and abs(value) < 1_000_000)
-                or (isinstance(value, str) and len(value) <= 64)
-            )
-            if not (isinstance(name, str) and 0 < len(name) <= 32 and ok_value):
-                with self._lock:
-                    self.stats.dropped_invalid += 1
-                return False
+        parsed = wire.parse_page_message(msg)
+        if isinstance(parsed, wire.UiInput):
             with self._lock:
                 self.stats.ui_events += 1
             cb = self.on_ui
             if cb is not None:
                 try:
-                    cb(client_id, name, value)
+                    cb(client_id, parsed.name, parsed.value)
                 except Exception:  # a callback bug must not kill the bridge
                     with self._lock:
                         self.stats.callback_errors += 1
                     log.exception("on_ui callback raised")
             return True
-        if kind == "audio":
+        if isinstance(parsed, wire.AudioState):
             with self._lock:
-                page.audio_unlocked = bool(msg.get("unlocked"))
+                page.audio_unlocked = parsed.unlocked
             return True
-        if kind == "view_ack":
-            v, rb = msg.get("v"), msg.get("rb", -1)
-            if not (
-                isinstance(v, int)
-                and not isinstance(v, bool)
-                and isinstance(rb, (int, type(None)))
-                and not isinstance(rb, bool)
-            ):
-                with self._lock:
-                    self.stats.dropped_invalid += 1
-                return False
-            robot = None if rb is None or rb < 0 else rb
+        if isinstance(parsed, wire.ViewAck):
             with self._lock:
-                ok = v == page.view and robot == page.view_robot and page.view_acked != v
+                ok = (
+                    parsed.view == page.view
+                    and parsed.robot == page.view_robot
+                    and page.view_acked != parsed.view
+                )
                 if ok:
-                    page.view_acked = v
+                    page.view_acked = parsed.view
                     page.view_acked_at = time.monotonic()
                     self.stats.view_acks += 1
-            if ok and robot is not None:  # tell the page when its keys count (a timer on the loop)
-                self._loop.call_later(self.lockout_s, self._send_ready, client_id, v)
+            if ok and parsed.robot is not None:  # tell the page when its keys count (a timer on the loop)
+                self._loop.call_later(self.lockout_s, self._send_ready, client_id, parsed.view)
             return True
-        if kind == "chime_ack":
+        if isinstance(parsed, wire.ChimeAck):
             with self._lock:
-                if _as_flag(msg.get("played")):
+                if parsed.played:
                     page.chimes_played += 1
                 else:
                     page.chimes_blocked += 1
@@ -961,7 +944,7 @@ class KeyBridge:
             if page is None or page.view != view or page.view_acked != view:
                 return  # a newer view came meanwhile
             page.ready_sent = view
-        self._send_to(client_id, {"t": "ready", "v": view})
+        self._send_to(client_id, wire.Ready(view))
 
     def _deliver(self, client_id: int, event: KeyEvent) -> None:
         cb = self.on_key

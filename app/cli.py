@@ -607,6 +607,63 @@ class Sweep:
         return 0
 
 
+@dataclass
+class FleetBench:
+    """N robots x M simulated operators for each allocation policy (Fleet-DAgger's metrics): DIR/metrics.csv, DIR/metrics.png."""
+
+    robots: int
+    """N: robots, each in its own simulator worker process (at most 32)."""
+    operators: int
+    """M: simulated operators (the scripted supervisor), 1 <= M <= N."""
+    out: Path
+    """Output folder (new or empty; --overwrite replaces an earlier fleet-bench folder)."""
+    policies: str = "fifo,fleet-thrifty,cur,random"
+    """Allocation policies, comma-separated: fifo, fleet-thrifty, cur, random."""
+    steps: int = 300
+    """Fleet steps per policy."""
+    task: str = "peg"
+    """peg, stack, or fake (a point on a line: no simulator, for tests and machinery benchmarks)."""
+    seed: int = 0
+    """Seed of the reset seeds and the allocation's tie breaks (the same for every policy)."""
+    reaction_s: float = 1.1
+    """Operator reaction time in seconds, rounded up to whole fleet steps (0.55 s each for peg)."""
+    min_intervention_steps: int = 3
+    """t_T: fleet steps an operator keeps a robot before a preemptive policy may move them."""
+    hard_reset_steps: int = 5
+    """t_R: fleet steps an operator spends resetting a robot that violated a constraint."""
+    checkpoint: Path | None = None
+    """A saved robot-gated agent (checkpoint folder) as the robot policy; default: a small ThriftyDAgger agent prepared from scripted demos and cached in --cache."""
+    cache: Path | None = None
+    """Cache folder for the prepared policy (default: serve's, cache/ or $THRIFTY_CACHE)."""
+    overwrite: bool = False
+    """Replace an earlier fleet-bench output folder."""
+
+    def run(self) -> int:
+        from app.fleet_bench import fleet_bench, print_table
+
+        results = fleet_bench(
+            robots=self.robots,
+            operators=self.operators,
+            policies=self.policies,
+            steps=self.steps,
+            out=self.out,
+            task=self.task,
+            seed=self.seed,
+            reaction_s=self.reaction_s,
+            min_intervention_steps=self.min_intervention_steps,
+            hard_reset_steps=self.hard_reset_steps,
+            checkpoint=self.checkpoint,
+            cache=self.cache,
+            overwrite=self.overwrite,
+            log=lambda m: print(m, file=sys.stderr),
+        )
+        print(print_table(results, self.reaction_s))
+        for r in results:
+            print(f"{r.policy}: {r.steps_per_s:.1f} fleet steps/s (N = {self.robots}, unpaced)")
+        print(f"metrics in {self.out}/metrics.csv, plot in {self.out}/metrics.png")
+        return 0
+
+
 Command = (
     Annotated[Serve, tyro.conf.subcommand("serve")]
     | Annotated[Demos, tyro.conf.subcommand("demos")]
@@ -614,6 +671,7 @@ Command = (
     | Annotated[Experiment, tyro.conf.subcommand("experiment")]
     | Annotated[Table, tyro.conf.subcommand("table")]
     | Annotated[Sweep, tyro.conf.subcommand("sweep")]
+    | Annotated[FleetBench, tyro.conf.subcommand("fleet-bench")]
     | Annotated[StudyCmd, tyro.conf.subcommand("study")]
     | Annotated[Export, tyro.conf.subcommand("export")]
     | Annotated[Report, tyro.conf.subcommand("report")]

@@ -260,3 +260,27 @@ def test_fleet_metrics_by_hand():
     assert m.operator_busy == 4 / 8
     assert m.rohe == (2 / 6) * 3 / (1 + 4) == rohe(3, 4, robots=6, operators=2)
     assert m.row()["rohe"] == 0.2
+
+
+def test_the_fleets_helpers_assign_pin_and_serve_requests():
+    alloc = Allocator(CurPolicy(), robots=3, operators=2, rng=rng(), serve_requests=True)
+    assert alloc.free_operators() == [0, 1]
+    alloc.assign(1, 2, step=0)
+    assert alloc.robot_of(1) == 2 and alloc.free_operators() == [0]
+    with pytest.raises(AllocationError, match="already holds"):
+        alloc.assign(1, 0, step=0)
+    with pytest.raises(AllocationError, match="already has operator"):
+        alloc.assign(0, 2, step=0)
+    # robot 0 asked but cur does not rank it (all zero): serve_requests puts it after the ranking
+    a = alloc.step(1, [Candidate(0, requested_seq=4), Candidate(1), Candidate(2, novelty=0.5)])
+    assert a.operator_of(0) == 0 and a.operator_of(2) == 1
+    # a pinned robot keeps its operator although the policy no longer wants it
+    alloc.pin(2, True)
+    a = alloc.step(2, [Candidate(0, requested_seq=4), Candidate(1, novelty=0.9), Candidate(2)])
+    assert a.operator_of(2) == 1 and not a.ended
+    alloc.pin(2, False)
+    a = alloc.step(3, [Candidate(0, requested_seq=4), Candidate(1, novelty=0.9), Candidate(2)])
+    assert a.operator_of(2) is None and a.operator_of(1) == 1
+    # without serve_requests the unranked request is not served
+    plain = Allocator(CurPolicy(), robots=2, operators=1, rng=rng())
+    assert plain.step(0, [Candidate(0, requested_seq=0), Candidate(1)]).assignments == ()

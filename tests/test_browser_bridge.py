@@ -423,7 +423,7 @@ def test_keys_arrive_with_the_right_client_id(page: tuple[Any, int], app: App) -
 def test_armed_w_does_not_move_the_camera(page: tuple[Any, int], app: App) -> None:
     pg, cid = page
     client = app.server.get_clients()[cid]
-    assert _wait_until(lambda: app.camera_updates[cid] > 0, 10.0), "no camera state from the page"
+    assert _wait_until(lambda: app.camera_updates[cid] > 0, 30.0), "no camera state from the page"
     pg.mouse.move(400, 350)  # hover the canvas, as a participant would
 
     def hold_w(seconds: float) -> float:

@@ -125,6 +125,7 @@ def test_help_has_text_on_every_option(capsys):
         "experiment": [cli.Experiment],
         "table": [cli.Table],
         "sweep": [cli.Sweep],
+        "fleet-bench": [cli.FleetBench],
         "export": [cli.Export],
         "report": [cli.Report],
         "simulate": [cli.Simulate],

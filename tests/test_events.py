@@ -66,6 +66,7 @@ SAMPLES: list[ev.Event] = [
     ev.GameMiss(cards=[3, 5], game=0),
     ev.GameNew(cards=12, game=1),
     ev.Chime(robot=2),
+    ev.ConstraintViolation(robot=1, constraint="object_off_table", episode=2, t=30, hard_reset_steps=5),
     ev.Note(text="hello"),
     ev.Error(message="RuntimeError: boom"),
     ev.WorkerRestarted(

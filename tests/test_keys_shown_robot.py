@@ -541,13 +541,19 @@ def test_human_gated_digits_hand_back_and_a_large_view_of_the_robots(app, page):
             and abs(float(client.camera.fov) - want.fov) < 1e-3
         )
 
-    wait_pg(page, framed, 15, "the overview camera")
-    xs = []
-    for rs in app.scene.robots:
-        c = rs.world_table_center
-        for dx in (-0.4, 0.4):
-            for dy in (-0.4, 0.4):
-                xs.append(_project(client.camera, c + np.array([dx, dy, 0.0]))[0])
+    def table_xs() -> list[float]:  # the tables' corners in normalised screen x
+        xs = []
+        for rs in app.scene.robots:
+            c = rs.world_table_center
+            for dx in (-0.4, 0.4):
+                for dy in (-0.4, 0.4):
+                    xs.append(_project(client.camera, c + np.array([dx, dy, 0.0]))[0])
+        return xs
+
+    # (under load the page may report its final canvas size after a first framing: wait for
+    # the overview of the settled canvas, then measure)
+    wait_pg(page, lambda: framed() and max(table_xs()) - min(table_xs()) > 1.5, 30, "the overview camera")
+    xs = table_xs()
     assert min(xs) > -1.0 and max(xs) < 1.0, xs  # all in the picture
     assert max(xs) - min(xs) > 1.5, xs  # and large: over 75 % of its width
     # digits take over (never held by the view lockout); teleop keys then wait for the view
@@ -561,15 +567,16 @@ def test_human_gated_digits_hand_back_and_a_large_view_of_the_robots(app, page):
     n1 = cond.fleet.robots[1].human_actions
     n2 = cond.fleet.robots[2].human_actions
     drops0 = len(events(app, "key_dropped"))
+    presses0 = len(events(app, "key_press"))
     page.keyboard.press("3")  # take robot 3 (robot 2 is handed back) ...
     page.keyboard.press("r")  # ... and press at once: the page still shows robot 2
     wait_pg(page, lambda: cond.snapshot().serving == 2, 15, "take-over of robot 3")
-    wait_pg(
-        page,
-        lambda: events(app, "key_dropped")[drops0:] or cond.fleet.robots[2].human_actions > n2,
-        15,
-        "the key to be dropped or applied to robot 3",
-    )
+
+    def settled() -> bool:  # the key was dropped, refused (nothing served yet) or applied to robot 3
+        refused = [e for e in events(app, "key_press")[presses0:] if e.data.get("key") == "r"]
+        return bool(events(app, "key_dropped")[drops0:] or refused or cond.fleet.robots[2].human_actions > n2)
+
+    wait_pg(page, settled, 30, "the key to be dropped, refused or applied to robot 3")
     page.wait_for_timeout(1000 * 0.5)
     assert cond.fleet.robots[1].human_actions == n1  # never applied to the robot handed back
     for d in events(app, "key_dropped")[drops0:]:

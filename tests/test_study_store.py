@@ -60,7 +60,8 @@ def test_event_round_trip_and_append_only(path):
         ev, note = list(st.iter_events(arrays=True))
         assert (ev.id, ev.type, ev.robot, ev.fleet_step, ev.t_mono) == (eid, "human_action", 2, 7, 3.5)
         assert ev.t_wall == 3.5 + 1_700_000_000.0
-        assert ev.data == {"mode": 1, "key": "w", "t": 3}  # optional fields left out while None
+        # optional fields left out while None; operator 0: the one person
+        assert ev.data == {"mode": 1, "key": "w", "t": 3, "operator": 0}
         assert note.data == {"text": {"value": None, "n": 3}}
         assert ev.arrays["obs"].dtype == np.float32
         np.testing.assert_array_equal(ev.arrays["obs"], obs)

@@ -140,10 +140,11 @@ class HelpRequest(Event):
 @dataclass(frozen=True, kw_only=True, eq=False)
 class HelpServed(Event):
     """The request reaches the head of the queue and the human takes control: `wait_s`,
-    `reason`, `queue_left`"""
+    `reason`, `queue_left`, `operator` (who serves it: 0 with one person, and in old rows)"""
 
     type: ClassVar[str] = "help_served"
     wait_s: float
+    operator: int = 0
     reason: str | None = optional()
     queue_left: int | None = optional()
 
@@ -159,23 +160,27 @@ class _ControlEnded(Event):
     served: bool | None = optional()
     first_action_delay_s: float | None = None
     wait_s: float | None = optional()
+    operator: int | None = 0  # who held the robot (None: an unserved request); old rows: 0
 
 
 @dataclass(frozen=True, kw_only=True, eq=False)
 class HelpEnded(_ControlEnded):
-    """Control returns to the robot: **`how`** (cede, hand_back, episode_end, condition_end),
-    `why`, `duration_s`, `human_actions`, `served` (false: a queued request withdrawn unserved,
-    then `wait_s`), `first_action_delay_s`"""
+    """Control returns to the robot: **`how`** (cede, hand_back, episode_end, condition_end;
+    with several operators also preempted, hard_reset), `why`, `duration_s`, `human_actions`,
+    `served` (false: a queued request withdrawn unserved, then `wait_s`),
+    `first_action_delay_s`, `operator` (who held it, 0 with one person; null if unserved)"""
 
     type: ClassVar[str] = "help_ended"
 
 
 @dataclass(frozen=True, kw_only=True, eq=False)
 class Takeover(Event):
-    """Human-gated: the person takes a robot (`source`: button or key)"""
+    """Human-gated: the person takes a robot (`source`: button or key; `operator`: who, 0 with
+    one person)"""
 
     type: ClassVar[str] = "takeover"
     source: str
+    operator: int = 0
 
 
 @dataclass(frozen=True, kw_only=True, eq=False)
@@ -183,6 +188,19 @@ class Handback(_ControlEnded):
     """Human-gated: the person returns a robot (fields as `help_ended`)"""
 
     type: ClassVar[str] = "handback"
+
+
+@dataclass(frozen=True, kw_only=True, eq=False)
+class ConstraintViolation(Event):
+    """The robot's state violates a constraint (`constraint`: object_off_table,
+    out_of_workspace; `episode`, `t`): it holds still until an operator comes, who spends a
+    hard reset of `hard_reset_steps` fleet steps on it; then the episode is reset"""
+
+    type: ClassVar[str] = "constraint_violation"
+    constraint: str
+    episode: int | None = optional()
+    t: int | None = optional()
+    hard_reset_steps: int | None = optional()
 
 
 # ---------------------------------------------------------------------------- actions and keys
@@ -209,11 +227,13 @@ class RobotAction(_Action):
 
 @dataclass(frozen=True, kw_only=True, eq=False)
 class HumanAction(_Action):
-    """Teleop step: `key`, **`mode`** = 1, `episode`, `t`, `success`, `done`; arrays **`obs`**,
-    **`action`**, **`executed`**, **`state`**"""
+    """Teleop step: `key`, **`mode`** = 1, `episode`, `t`, `success`, `done`, `operator` (whose
+    action: 0 with one person, and in old rows); arrays **`obs`**, **`action`**, **`executed`**,
+    **`state`**"""
 
     type: ClassVar[str] = "human_action"
     mode: int = 1
+    operator: int = 0
 
 
 @dataclass(frozen=True, kw_only=True, eq=False)

@@ -1,4 +1,5 @@
-"""The fleet: N robots, a gating controller, a FIFO help queue, and drivers that run them."""
+"""The fleet: N robots, a gating controller, M operators (an allocator; FIFO by default), a help
+queue, and drivers that run them."""
 
 from thrifty_core.fleet.core import (
     Command,

@@ -263,6 +263,7 @@ class Allocator:
         hard_reset_steps: int = 0,
         rng: np.random.Generator,
         max_robots: int = 64,
+        serve_requests: bool = False,
     ) -> None:
         check_fleet_size(robots, operators, max_robots=max_robots)
         if min_intervention_steps < 0 or hard_reset_steps < 0:
@@ -273,7 +274,11 @@ class Allocator:
         self.t_T = min_intervention_steps
         self.t_R = hard_reset_steps
         self.rng = rng
+        # rank every robot that asked for help: robots the policy leaves out follow its ranking
+        # in the order they asked (the fleet's setting, so no request waits for ever)
+        self.serve_requests = serve_requests
         self._held: dict[int, Assignment] = {}  # operator -> assignment
+        self._pinned: set[int] = set()  # robots whose operator must stay (the fleet's hard resets)
         self._reset_left: dict[int, int] = {}  # robot -> steps of hard reset left
         self._away: set[int] = set()  # operators not at their seat (a closed tab)
 
@@ -292,6 +297,32 @@ class Allocator:
                 return o
         return None
 
+    def robot_of(self, operator: int) -> int | None:
+        a = self._held.get(operator)
+        return None if a is None else a.robot
+
+    def free_operators(self) -> list[int]:
+        """Operators at their seat who hold no robot, lowest id first."""
+        return [o for o in range(self.operators) if o not in self._held and o not in self._away]
+
+    def assign(self, operator: int, robot: int, step: int) -> Assignment:
+        """Give ``robot`` to the free ``operator`` now (FIFO serving, human-gated take-overs)."""
+        self._check_operator(operator)
+        if operator in self._held:
+            raise AllocationError(f"operator {operator} already holds robot {self._held[operator].robot}")
+        if self.operator_of(robot) is not None:
+            raise AllocationError(f"robot {robot} already has operator {self.operator_of(robot)}")
+        a = Assignment(operator=operator, robot=robot, since_step=step)
+        self._held[operator] = a
+        return a
+
+    def pin(self, robot: int, pinned: bool) -> None:
+        """While pinned, the robot's operator is not moved (a hard reset run by the fleet)."""
+        if pinned:
+            self._pinned.add(robot)
+        else:
+            self._pinned.discard(robot)
+
     # -- events from the fleet ---------------------------------------------------------------
     def release(self, robot: int, step: int) -> Assignment | None:
         """The robot no longer needs its operator (cede, hand back, episode end)."""
@@ -299,6 +330,7 @@ class Allocator:
         if o is None:
             return None
         self._reset_left.pop(robot, None)
+        self._pinned.discard(robot)
         return self._held.pop(o)
 
     def set_away(self, operator: int, away: bool) -> None:
@@ -317,6 +349,12 @@ class Allocator:
             raise AllocationError(f"step {step}: expected one candidate per robot 0..{self.robots - 1}")
         by_robot = {c.robot: c for c in candidates}
         ranked = self.policy.rank(candidates, operators=self.operators, rng=self.rng)
+        if self.serve_requests:
+            asked = sorted(
+                (c for c in candidates if c.requested_seq is not None and c.robot not in ranked),
+                key=lambda c: (c.requested_seq, c.robot),
+            )
+            ranked = ranked + [c.robot for c in asked]
         ended: list[Assignment] = []
         # hard resets count down; a finished reset frees the robot (the caller resets the sim)
         for robot in list(self._reset_left):
@@ -324,7 +362,9 @@ class Allocator:
         # who may be moved
         locked: set[int] = set()
         for o, a in self._held.items():
-            in_reset = a.robot in self._reset_left and self._reset_left[a.robot] > 0
+            in_reset = a.robot in self._pinned or (
+                a.robot in self._reset_left and self._reset_left[a.robot] > 0
+            )
             young = step - a.since_step < self.t_T
             if in_reset or young or not self.policy.preemptive:
                 locked.add(o)

@@ -70,34 +70,50 @@ def run_headless(
 ) -> Fleet:
     """Run a whole condition synchronously.
 
-    Between fleet time steps the responder serves the robot at the head of the queue until the
-    controller cedes or the episode ends (robot-gated), or takes over / hands back robots when
-    its gate says so (human-gated). With one robot this is exactly Algorithm 1 of the paper.
+    Between fleet time steps the responder serves each operator's robot in turn (operator 0
+    first) until the controller cedes or the episode ends (robot-gated), or, for each free
+    operator, takes over / hands back robots when its gate says so (human-gated). With one
+    robot and one operator this is exactly Algorithm 1 of the paper. A robot in a hard reset
+    needs no action: the fleet steps on.
     """
     backend.execute(fleet, fleet.start())
     while not fleet.finished:
-        if responder is not None and fleet.human_gated and fleet.serving is None:
-            for r in fleet.robots:
-                if r.mode is Mode.AUTONOMOUS and not r.busy and responder.wants_take_over(fleet, r.id):
-                    backend.execute(fleet, fleet.take_over(r.id, source="simulated"))
-                    break
-        if fleet.serving is None or responder is None:
+        if responder is not None and fleet.human_gated:
+            for op in fleet.allocator.free_operators():
+                for r in fleet.robots:
+                    if (
+                        r.mode is Mode.AUTONOMOUS
+                        and not r.busy
+                        and fleet.operator_of(r.id) is None
+                        and responder.wants_take_over(fleet, r.id)
+                    ):
+                        backend.execute(fleet, fleet.take_over(r.id, source="simulated", operator=op))
+                        break
+        if responder is None or not _teleoperated(fleet):
             backend.execute(fleet, fleet.tick())
         if responder is not None:
-            _serve(fleet, backend, responder)
+            for op in range(fleet.operators):
+                _serve(fleet, backend, responder, op)
         if on_tick is not None:
             on_tick(fleet)
     return fleet
 
 
-def _serve(fleet: Fleet, backend: LocalBackend, responder: Responder) -> None:
-    while fleet.serving is not None and not fleet.finished:
-        robot = fleet.serving
+def _teleoperated(fleet: Fleet) -> bool:
+    """Some operator holds a robot under human control (it waits for their actions)."""
+    return any(fleet.robots[robot].mode is Mode.HUMAN for robot in fleet.held().values())
+
+
+def _serve(fleet: Fleet, backend: LocalBackend, responder: Responder, operator: int) -> None:
+    while not fleet.finished:
+        robot = fleet.robot_of(operator)
+        if robot is None or fleet.robots[robot].mode is not Mode.HUMAN:
+            return
         if fleet.human_gated and responder.wants_hand_back(fleet, robot):
             backend.execute(fleet, fleet.hand_back(robot))
             return
         action = responder.act(fleet, robot)
-        cmds, outcome = fleet.human_action(robot, action)
+        cmds, outcome = fleet.human_action(robot, action, operator=operator)
         if outcome not in ("ok", "queued"):
             raise RuntimeError(f"the responder's action was refused: {outcome}")
         backend.execute(fleet, cmds)

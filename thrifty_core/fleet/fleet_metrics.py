@@ -7,8 +7,8 @@ into :class:`FleetMetrics`:
 ``violations``      constraint violations (each needs a hard reset)
 ``human_actions``   robot steps executed with an operator's action (teleoperation)
 ``idle_s``          robot time spent waiting: steps a robot stood still because it needed an
-                    operator (a violation with none assigned, or a hard reset running), times
-                    the fleet step's simulated seconds
+                    operator (a help request or a violation with none assigned yet, or a hard
+                    reset running), times the fleet step's simulated seconds
 ``operator_busy``   the fraction of operator-steps in which the operator held a robot
 ``rohe``            return on human effort, as Fleet-DAgger defines it:
                     ``(M / N) * successes / (1 + human effort)``, where the human effort is the

@@ -25,6 +25,10 @@ def make_task(name: str, **options: Any) -> Task:
         from thrifty_core.tasks.stack import BlockStackingTask
 
         return BlockStackingTask(**options)
+    if name == "fake":  # no simulator: tests and fleet benchmarks (thrifty_core/tasks/line.py)
+        from thrifty_core.tasks.line import LineTask
+
+        return LineTask(**options)
     raise UnknownNameError(f"unknown task {name!r}; choose one of: {', '.join(TASK_NAMES)}")
 
 

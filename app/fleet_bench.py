@@ -1,0 +1,184 @@
+"""``thrifty-study fleet-bench``: the headless N-robot, M-operator benchmark (thrifty_core/fleet/bench.py)
+with a robot policy, the scripted supervisor as the operators, and an output folder.
+
+The robot policy: ``--checkpoint DIR`` (a saved robot-gated agent, e.g. a prepared ThriftyDAgger
+checkpoint), or for ``peg``/``stack`` a small ThriftyDAgger agent prepared from scripted key-press
+demos by ``app/prepare.py`` and cached in ``--cache`` (the same cache as ``serve``), or for the
+``fake`` task its scripted gated policy (no learning, no simulator; tests and machinery
+benchmarks).
+
+Everything is checked before anything runs or is written; the folder is written under a temp
+name and renamed at the end (``study/outdir.py``): ``metrics.csv``, ``metrics.png``,
+``config.json`` and, per policy, ``events-<policy>.jsonl.gz`` (every event without its arrays).
+"""
+
+from __future__ import annotations
+
+import gzip
+import json
+import math
+from dataclasses import asdict
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from thrifty_core.errors import ThriftyError
+from thrifty_core.fleet.bench import BenchConfig, PolicyResult, metrics_csv, plot_metrics, reaction_steps
+
+STUDY_TASK_OPTIONS = {"action_scale": 2.0, "noise_std": 0.1414}  # the user study's settings
+FAKE_TASK_OPTIONS = {"noise_std": 1.5, "horizon": 40}
+
+
+def parse_policies(text: str) -> tuple[str, ...]:
+    return tuple(p.strip() for p in text.split(",") if p.strip())
+
+
+def check_out(out: Path, overwrite: bool) -> None:
+    from study.outdir import check_output_folder
+
+    check_output_folder(out, overwrite=overwrite, kind="fleet-bench")
+
+
+def _robot_policy(task: str, checkpoint: Path | None, cache: Path | None, seed: int, log: Any):
+    """(controller, task options) for the run."""
+    if task == "fake":
+        if checkpoint is not None:
+            raise ThriftyError("--checkpoint: the fake task has its own scripted policy")
+        from thrifty_core.tasks.line import LineController
+
+        return LineController(), dict(FAKE_TASK_OPTIONS)
+    from thrifty_core.agent_controller import AgentController
+
+    if checkpoint is not None:
+        from thrifty_core.learning.checkpoint import load_agent
+
+        agent = load_agent(checkpoint)
+        opts = dict(STUDY_TASK_OPTIONS)
+    else:
+        from app.prepare import PrepareConfig, prepare
+
+        # a small agent: 6 demos, 400 gradient steps per network, 2 Q-risk rollouts
+        cfg = PrepareConfig(
+            task=task,
+            seed=seed,
+            algorithms=("thrifty",),
+            workers=2,
+            demos=6,
+            q_rollouts=2,
+            policy_steps=400,
+            q_steps=400,
+        )
+        log(f"preparing a small ThriftyDAgger policy for {task} (cached under {cache or 'cache/'}) ...")
+        agent = prepare(cfg, cache_dir=cache).load_agent("thrifty")
+        opts = cfg.task_options()
+    if not agent.spec.robot_gated:
+        raise ThriftyError(
+            f"--checkpoint {checkpoint}: {agent.spec.name} is human-gated; fleet-bench needs a robot-gated agent"
+        )
+    return AgentController(agent, learn=False), opts
+
+
+def _supervisor_and_constraints(task: str, action_scale: float):
+    if task == "fake":
+        from thrifty_core.tasks.line import LineSupervisor, line_violation
+
+        return LineSupervisor, line_violation
+    from thrifty_core.supervisors import default_spec, make_supervisor
+    from thrifty_core.tasks.constraints import CONSTRAINTS
+
+    spec = default_spec(task, action_scale=action_scale)
+    slices = spec.obs_slices()
+    c = CONSTRAINTS[task]
+
+    def constraints(obs: np.ndarray) -> str | None:
+        return c.violation(obs, slices)
+
+    return (lambda: make_supervisor(spec)), constraints
+
+
+def _event_line(e: Any) -> str:
+    def plain(v: Any) -> Any:
+        if isinstance(v, (np.floating, np.integer, np.bool_)):
+            return v.item()
+        if isinstance(v, float) and not math.isfinite(v):
+            return None
+        return v
+
+    row = {"type": e.type, "robot": e.robot, "fleet_step": e.fleet_step, "t_mono": e.t_mono}
+    row.update({k: plain(v) for k, v in e.data.items() if not isinstance(v, (dict, list, np.ndarray))})
+    return json.dumps(row, sort_keys=True)
+
+
+def write_results(out: Path, overwrite: bool, config: BenchConfig, results: list[PolicyResult]) -> None:
+    from study.outdir import atomic_folder
+
+    with atomic_folder(out, overwrite, kind="fleet-bench") as tmp:
+        (tmp / "metrics.csv").write_text(metrics_csv(results), encoding="utf-8")
+        meta = asdict(config)
+        meta["policies"] = list(config.policies)
+        meta["fleet_steps_per_s"] = {r.policy: round(r.steps_per_s, 2) for r in results}
+        (tmp / "config.json").write_text(json.dumps(meta, indent=2) + "\n", encoding="utf-8")
+        for r in results:
+            with gzip.open(tmp / f"events-{r.policy}.jsonl.gz", "wt", encoding="utf-8") as fh:
+                for e in r.events:
+                    fh.write(_event_line(e) + "\n")
+        title = f"{config.task}: N = {config.robots} robots, M = {config.operators} operators, {config.steps} fleet steps"
+        plot_metrics(results, tmp / "metrics.png", title)
+
+
+def fleet_bench(
+    *,
+    robots: int,
+    operators: int,
+    policies: str,
+    steps: int,
+    out: Path,
+    task: str = "peg",
+    seed: int = 0,
+    reaction_s: float = 1.1,
+    min_intervention_steps: int = 3,
+    hard_reset_steps: int = 5,
+    checkpoint: Path | None = None,
+    cache: Path | None = None,
+    overwrite: bool = False,
+    log: Any = print,
+) -> list[PolicyResult]:
+    from thrifty_core.fleet.bench import run_bench
+
+    config = BenchConfig(
+        robots=robots,
+        operators=operators,
+        policies=parse_policies(policies),
+        steps=steps,
+        task=task,
+        seed=seed,
+        reaction_s=reaction_s,
+        min_intervention_steps=min_intervention_steps,
+        hard_reset_steps=hard_reset_steps,
+    )
+    config.validate()  # every flag and the out folder before any work
+    if seed < 0:
+        raise ThriftyError(f"--seed must be >= 0, got {seed}")
+    if checkpoint is not None and not checkpoint.is_dir():
+        raise ThriftyError(f"--checkpoint {checkpoint}: no such folder")
+    check_out(out, overwrite)
+    controller, opts = _robot_policy(task, checkpoint, cache, seed, log)
+    config = BenchConfig(**{**asdict(config), "policies": config.policies, "task_options": opts})
+    make_sup, constraints = _supervisor_and_constraints(task, float(opts.get("action_scale", 1.0)))
+    results = run_bench(config, controller, make_sup, constraints, log=log)
+    write_results(out, overwrite, config, results)
+    return results
+
+
+def print_table(results: list[PolicyResult], reaction: float) -> str:
+    step_s = results[0].step_s
+    cols = ("policy", "successes", "violations", "human_actions", "idle_s", "operator_busy", "rohe")
+    lines = ["| " + " | ".join(cols) + " | fleet steps/s |", "|" + "---|" * (len(cols) + 1)]
+    for r in results:
+        row = r.row()
+        lines.append("| " + " | ".join(str(row[c]) for c in cols) + f" | {r.steps_per_s:.1f} |")
+    lines.append(
+        f"(reaction time {reaction} s = {reaction_steps(reaction, step_s)} fleet steps of {step_s:.2f} s)"
+    )
+    return "\n".join(lines)
