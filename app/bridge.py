@@ -14,6 +14,9 @@ carries a fresh random token per viser client; the script sends it when it opens
 and refuses (HTTP 403) pages without a valid token. Tokens die when their viser client
 disconnects (every reload is a new client and a new token).
 
+Operator seats: the socket URL may carry ``seat=K`` (``bridge.js`` takes it from the page
+URL's ``?seat=``); it is kept as :attr:`PageState.seat_request` for the app (app.roles).
+
 Messages (JSON text frames, each a frozen dataclass of ``app/wire.py`` or a :class:`KeyEvent`;
 binary frames, unknown types and bad fields are counted, dropped):
 
@@ -78,7 +81,7 @@ log = logging.getLogger("thrifty.bridge")
 WEB_ASSETS = Path(__file__).resolve().parent.parent / "web_assets"
 DIGIT_KEYS: tuple[str, ...] = tuple(str(d) for d in range(1, 10))
 BRIDGE_KEYS: frozenset[str] = frozenset(TELEOP_KEYS) | frozenset(DIGIT_KEYS)
-ASSET_VERSION = "3"
+ASSET_VERSION = "4"
 
 _CONTENT_TYPES = {
     ".js": "text/javascript; charset=utf-8",
@@ -142,6 +145,7 @@ class PageState:
     view_acked_at: float | None = None  # time.monotonic() of that confirmation
     ready_sent: int = 0  # the last view number told "ready" (lockout over)
     camera_locked: bool = False  # W/A/S/D never reach viser's camera on this page
+    seat_request: str | None = None  # the ?seat= its socket carried (app.roles: the seat it asks for)
 
 
 @dataclass
@@ -787,7 +791,9 @@ class KeyBridge:
     async def _handle_socket(self, ws: Any) -> None:
         from websockets.exceptions import ConnectionClosed
 
-        tokens = parse_qs(urlsplit(ws.request.path).query).get("token", [])
+        query = parse_qs(urlsplit(ws.request.path).query)
+        tokens = query.get("token", [])
+        seats = query.get("seat", [])
         with self._lock:
             client_id = self._tokens.get(tokens[0]) if len(tokens) == 1 else None
             if client_id is None:
@@ -798,6 +804,8 @@ class KeyBridge:
                 page = self._pages.setdefault(client_id, PageState(client_id))
                 page.connected = True
                 page.connects += 1
+                # the seat this tab asks for (app.roles); at most 8 characters are kept
+                page.seat_request = seats[0][:8] if len(seats) == 1 else None
                 page.last_seq = 0
                 armed = page.armed
                 view = (page.view, page.view_robot) if page.view else None

@@ -8,7 +8,9 @@ One error path (:func:`main`): a user's error — a bad flag (tyro's parse error
 bad path, :class:`ThriftyError`, ``OSError``, SQLite, HDF5 or TOML errors — prints exactly one
 line ``thrifty-study: error: ...`` on stderr and exits with status 2. An unexpected internal
 error exits with status 1 and one line naming the file that holds the full traceback (or the
-traceback itself with ``--debug``).
+traceback itself with ``--debug``). Ctrl-C exits 130 ("interrupted"); SIGTERM (``kill PID``)
+unwinds the same way and exits 143 ("terminated"), after ending the worker processes the
+command still runs (none is left running on its own).
 """
 
 from __future__ import annotations
@@ -17,9 +19,11 @@ import contextlib
 import io
 import os
 import re
+import signal
 import sqlite3
 import sys
 import tempfile
+import threading
 import time
 import tomllib
 import traceback
@@ -30,7 +34,7 @@ from typing import TYPE_CHECKING, Annotated, Any, Literal
 import tyro
 
 from app.bot_cli import Bot  # light (numpy); Playwright is imported when the bot runs
-from thrifty_core.errors import ThriftyError
+from thrifty_core.errors import Terminated, ThriftyError
 from thrifty_core.learning.gating import ALGORITHM_NAMES
 
 PROG = "thrifty-study"
@@ -328,7 +332,7 @@ class Serve:
     token: str | None = None
     """Access token required from every page when not bound to loopback (?token=...)."""
     robots: int = 3
-    """Robots in the fleet (1..6; the paper's study used 3)."""
+    """Robots in the fleet (1..12; the paper's study used 3)."""
     speed: float = 1.0
     """Simulation speed: 1 = real time, 0 = as fast as the simulators go."""
     cache: Path | None = None
@@ -342,6 +346,10 @@ class Serve:
     page has confirmed it shows the new robot."""
     side_view: bool = True
     """Show a side view of the served robot in the teleop view (to judge depth)."""
+    operators: int = 1
+    """Demo: operator seats, one browser tab each (?seat=K); a study sets them per condition."""
+    allocation: str = "fifo"
+    """Demo: the allocation policy of the seats (fifo, fleet-thrifty, cur, random)."""
 
     def run(self) -> int:
         import logging
@@ -367,6 +375,8 @@ class Serve:
             debug_endpoint=self.debug_endpoint,
             key_lockout_s=self.key_lockout_s,
             side_view=self.side_view,
+            operators=self.operators,
+            allocation=self.allocation,
         )
         return ThriftyApp(cfg).run()
 
@@ -567,44 +577,59 @@ class Table:
 
 @dataclass
 class Sweep:
-    """Run a grid of experiments (tasks x algorithms x seeds) on Ray: locally one run per core, or on a cluster."""
+    """Run a grid of experiments (tasks x algorithms x seeds), or of fleet-bench runs (robots x operators x seeds), on Ray: locally or on a cluster."""
 
     config: tyro.conf.Positional[Path]
-    """Sweep config (TOML): [sweep] tasks, algorithms, seeds, out; optional [overrides] of `experiment` options (see README)."""
+    """Sweep config (TOML): [sweep] tasks, algorithms, seeds, out; optional [overrides] of `experiment` options; or a [fleet] table of fleet-bench runs (see README)."""
     address: str | None = None
     """An existing Ray cluster (HOST:PORT, ray://HOST:PORT or auto) instead of a local Ray; its nodes need this package and the out folder (a shared filesystem)."""
 
     def run(self) -> int:
-        from thrifty_core.sweep import check_address, check_out, load_sweep, ray_available, run_sweep
+        from thrifty_core.sweep import FleetSweepConfig, check_fleet_out, check_out, load_sweep, run_sweep
 
         cfg = load_sweep(self.config)  # everything is checked before Ray starts or a folder is made
-        _, todo = check_out(cfg)
-        if self.address is not None:
-            check_address(self.address)
-        if todo:
-            ray_available()
-        bar = _progress_bar(len(cfg.cells()), "sweep", "run")
-        try:
-            res = run_sweep(cfg, address=self.address, log=lambda m: bar.write(m, file=sys.stderr), bar=bar)
-        finally:
-            bar.close()
-        if res.table:
-            print(res.table, end="")
-            print(f"table in {cfg.out}/table.md and {cfg.out}/table.csv")
-        n = len(cfg.cells())
-        print(
-            f"sweep: {len(res.finished)} of {n} runs finished ({len(res.skipped)} before this sweep), "
-            f"{len(res.failed)} failed, in {res.seconds:.0f} s"
-        )
-        if res.failed:
-            first = res.failed[0]
-            print(
-                f"{PROG}: {len(res.failed)} run(s) failed; first: {first[0]}: {first[1]} "
-                "(re-run the sweep to retry them)",
-                file=sys.stderr,
+        if isinstance(cfg, FleetSweepConfig):  # a [fleet] grid of fleet-bench runs
+            from app.fleet_bench import run_fleet_sweep
+
+            return _run_grid(
+                cfg, self.address, check_fleet_out, run_fleet_sweep, "fleet sweep", "fleet-bench runs"
             )
-            return 1
-        return 0
+        return _run_grid(cfg, self.address, check_out, run_sweep, "sweep", "runs")
+
+
+def _run_grid(cfg: Any, address: str | None, check: Any, runner: Any, label: str, noun: str) -> int:
+    """A sweep's whole run: check its out folder and the address (one line, exit 2, nothing
+    started), run the grid with one progress bar, print its table and a summary line; exit 1
+    when a run failed (the others went on)."""
+    from thrifty_core.sweep import check_address, ray_available
+
+    _, todo = check(cfg)
+    if address is not None:
+        check_address(address)
+    if todo:
+        ray_available()
+    bar = _progress_bar(len(cfg.cells()), label, "run")
+    try:
+        res = runner(cfg, address=address, log=lambda m: bar.write(m, file=sys.stderr), bar=bar)
+    finally:
+        bar.close()
+    if res.table:
+        print(res.table, end="")
+        print(f"table in {cfg.out}/table.md and {cfg.out}/table.csv")
+    n = len(cfg.cells())
+    print(
+        f"sweep: {len(res.finished)} of {n} {noun} finished ({len(res.skipped)} before this sweep), "
+        f"{len(res.failed)} failed, in {res.seconds:.0f} s"
+    )
+    if res.failed:
+        first = res.failed[0]
+        print(
+            f"{PROG}: {len(res.failed)} run(s) failed; first: {first[0]}: {first[1]} "
+            "(re-run the sweep to retry them)",
+            file=sys.stderr,
+        )
+        return 1
+    return 0
 
 
 @dataclass
@@ -841,8 +866,19 @@ def main(argv: list[str] | None = None) -> int:
     except BrokenPipeError:  # help piped into `head`
         _quiet_stdout()
         return 0
+    previous = _on_sigterm()
     try:
         return int(cmd.run() or 0)
+    except Terminated:
+        # the command's own finally blocks have run; what is still running (a preparation
+        # thread's process pool, simulator workers) is ended here: a SIGTERM reaches only this
+        # process, and its workers would otherwise go on alone after it exits
+        import multiprocessing
+
+        for child in multiprocessing.active_children():
+            child.terminate()
+        print(f"{PROG}: terminated", file=sys.stderr)
+        return 143
     except KeyboardInterrupt:
         print(f"{PROG}: interrupted", file=sys.stderr)
         return 130
@@ -865,6 +901,20 @@ def main(argv: list[str] | None = None) -> int:
         raise
     except Exception as exc:  # noqa: BLE001 - an internal error: exit 1, traceback to a file
         return _internal(exc, debug)
+    finally:
+        if previous is not None:
+            signal.signal(signal.SIGTERM, previous)
+
+
+def _raise_terminated(signum: int, frame: Any) -> None:
+    raise Terminated  # thrifty_core.errors: unwinds like Ctrl-C; main() exits 143
+
+
+def _on_sigterm() -> Any:
+    """Install the SIGTERM handler (main thread only); returns the handler it replaced."""
+    if threading.current_thread() is not threading.main_thread():
+        return None
+    return signal.signal(signal.SIGTERM, _raise_terminated)
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -22,7 +22,7 @@ from typing import Any, Protocol
 
 from app.session import SessionController
 from app.snapshot import AppSnapshot, ConditionSnapshot, PracticeProgress
-from app.ui import counters_md
+from app.ui import counters_md, operators_md
 from study.protocol import Study
 from thrifty_core.counters import SLOW_REALTIME_FACTOR
 from thrifty_core.errors import ThriftyError
@@ -229,7 +229,10 @@ class ExperimenterPage:
             text = f"**{snap.participant_id}** · {a.title} ({a.kind})"
             if cond is not None:
                 text += "\n\n" + counters_md(cond.counters, cond.fleet_step, cond.steps)
-                if cond.serving is not None:
+                if cond.operators > 1:  # every operator seat: the robot it holds, its tab there or not
+                    text += "\n\n" + operators_md(cond.holding, cond.away, cond.allocation)
+                    text += f"; queue: {[r + 1 for r in cond.queue]}"
+                elif cond.serving is not None:
                     text += f"\n\nRobot {cond.serving + 1} under human control; queue: {[r + 1 for r in cond.queue]}"
                 text += "\n\n" + pace_md(cond)
             if snap.practice is not None:

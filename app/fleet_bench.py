@@ -24,7 +24,14 @@ from typing import Any
 import numpy as np
 
 from thrifty_core.errors import ThriftyError
-from thrifty_core.fleet.bench import BenchConfig, PolicyResult, metrics_csv, plot_metrics, reaction_steps
+from thrifty_core.fleet.bench import (
+    METRIC_COLUMNS,
+    BenchConfig,
+    PolicyResult,
+    metrics_csv,
+    plot_metrics,
+    reaction_steps,
+)
 
 STUDY_TASK_OPTIONS = {"action_scale": 2.0, "noise_std": 0.1414}  # the user study's settings
 FAKE_TASK_OPTIONS = {"noise_std": 1.5, "horizon": 40}
@@ -56,19 +63,9 @@ def _robot_policy(task: str, checkpoint: Path | None, cache: Path | None, seed: 
         agent = load_agent(checkpoint)
         opts = dict(STUDY_TASK_OPTIONS)
     else:
-        from app.prepare import PrepareConfig, prepare
+        from app.prepare import prepare
 
-        # a small agent: 6 demos, 400 gradient steps per network, 2 Q-risk rollouts
-        cfg = PrepareConfig(
-            task=task,
-            seed=seed,
-            algorithms=("thrifty",),
-            workers=2,
-            demos=6,
-            q_rollouts=2,
-            policy_steps=400,
-            q_steps=400,
-        )
+        cfg = small_agent_config(task, seed)
         log(f"preparing a small ThriftyDAgger policy for {task} (cached under {cache or 'cache/'}) ...")
         agent = prepare(cfg, cache_dir=cache).load_agent("thrifty")
         opts = cfg.task_options()
@@ -182,3 +179,231 @@ def print_table(results: list[PolicyResult], reaction: float) -> str:
         f"(reaction time {reaction} s = {reaction_steps(reaction, step_s)} fleet steps of {step_s:.2f} s)"
     )
     return "\n".join(lines)
+
+
+# ---------------------------------------------------------------------------- sweeps of N x M
+
+SWEEP_COLUMNS = ("cell", "task", "robots", "operators", "seed", *METRIC_COLUMNS, "fleet_steps_per_s")
+
+
+def small_agent_config(task: str, seed: int) -> Any:
+    """The small ThriftyDAgger agent fleet-bench prepares when no --checkpoint is given: 6
+    scripted key-press demos, 400 gradient steps per network, 2 Q-risk rollouts (app.prepare)."""
+    from app.prepare import PrepareConfig
+
+    return PrepareConfig(
+        task=task,
+        seed=seed,
+        algorithms=("thrifty",),
+        workers=2,
+        demos=6,
+        q_rollouts=2,
+        policy_steps=400,
+        q_steps=400,
+    )
+
+
+def prepare_small_agent(task: str, seed: int, cache: Path | None, log: Any) -> Path:
+    """The small agent for ``task`` prepared (or found in the cache); its checkpoint folder."""
+    from app.prepare import prepare
+
+    log(f"preparing a small ThriftyDAgger policy for {task} (cached under {cache or 'cache/'}) ...")
+    return prepare(small_agent_config(task, seed), cache_dir=cache).agents["thrifty"]
+
+
+def run_fleet_cell(
+    name: str, folder: str, settings: dict[str, Any], log_path: str, checkpoint: str | None
+) -> dict[str, Any]:
+    """One cell of a fleet grid (in a Ray worker): a fleet-bench run into ``folder``, its log in
+    ``log_path``; never raises (a failure is returned)."""
+    import shutil
+    import time
+
+    t0 = time.time()
+    result: dict[str, Any] = {"name": name, "folder": folder, "ok": False, "error": None}
+    try:
+        if (
+            checkpoint is not None
+        ):  # a learned policy: one torch thread per cell, as the workers use the cores
+            import torch
+
+            torch.set_num_threads(1)
+        out = Path(folder)
+        for stale in out.parent.glob(f".{name}.tmp-*"):  # left by an interrupted run of this cell
+            shutil.rmtree(stale, ignore_errors=True)
+        with open(log_path, "a", encoding="utf-8") as logf:
+
+            def log(msg: str) -> None:
+                logf.write(f"{time.strftime('%H:%M:%S')} {msg}\n")
+                logf.flush()
+
+            log(f"start {name} in {folder}")
+            try:
+                fleet_bench(
+                    robots=settings["robots"],
+                    operators=settings["operators"],
+                    policies=",".join(settings["policies"]),
+                    steps=settings["steps"],
+                    out=out,
+                    task=settings["task"],
+                    seed=settings["seed"],
+                    reaction_s=settings["reaction_s"],
+                    min_intervention_steps=settings["min_intervention_steps"],
+                    hard_reset_steps=settings["hard_reset_steps"],
+                    checkpoint=None if checkpoint is None else Path(checkpoint),
+                    log=log,
+                )
+            except BaseException:
+                import traceback
+
+                logf.write(traceback.format_exc())
+                raise
+            log(f"done {name}")
+        result["ok"] = True
+    except BaseException as e:  # noqa: BLE001 - a failed cell is reported, the grid goes on
+        result["error"] = " ".join(f"{type(e).__name__}: {e}".split())[:500]
+    result["seconds"] = time.time() - t0
+    return result
+
+
+def fleet_table_rows(cells: list[Any]) -> list[dict[str, Any]]:
+    """One row per (finished cell, policy), in grid order: the cell's metrics.csv and its fleet steps/s."""
+    import csv
+
+    rows = []
+    for c in cells:
+        meta = json.loads((c.folder / "config.json").read_text(encoding="utf-8"))
+        speed = meta.get("fleet_steps_per_s", {})
+        with (c.folder / "metrics.csv").open(encoding="utf-8", newline="") as fh:
+            for r in csv.DictReader(fh):
+                rows.append(
+                    {
+                        "cell": c.name,
+                        "task": meta["task"],
+                        "robots": meta["robots"],
+                        "operators": meta["operators"],
+                        "seed": meta["seed"],
+                        **{k: r[k] for k in METRIC_COLUMNS},
+                        "fleet_steps_per_s": speed.get(r["policy"], ""),
+                    }
+                )
+    return rows
+
+
+def fleet_table_markdown(rows: list[dict[str, Any]]) -> str:
+    cols = SWEEP_COLUMNS[1:]
+    lines = ["| " + " | ".join(cols) + " |", "|" + "---|" * len(cols)]
+    lines += ["| " + " | ".join(str(r[c]) for c in cols) + " |" for r in rows]
+    return "\n".join(lines) + "\n"
+
+
+def fleet_table_csv(rows: list[dict[str, Any]]) -> str:
+    lines = [",".join(SWEEP_COLUMNS)] + [",".join(str(r[c]) for c in SWEEP_COLUMNS) for r in rows]
+    return "\n".join(lines) + "\n"
+
+
+def run_fleet_sweep(
+    cfg: Any,
+    *,
+    address: str | None = None,
+    num_cpus: int | None = None,
+    log: Any = print,
+    bar: Any = None,
+) -> Any:
+    """Run a ``[fleet]`` grid's unfinished cells (thrifty_core.sweep.FleetSweepConfig) as Ray tasks.
+
+    Before Ray starts: the out folder is checked, and for peg/stack without a ``checkpoint``
+    the small policy is prepared once per seed (cached), so the cells only load it. Each cell
+    asks Ray for min(N, the largest node's CPUs) CPUs, as its N simulator workers use them."""
+    import time
+
+    from thrifty_core.sweep import (
+        SweepResult,
+        _init_ray,
+        check_address,
+        check_fleet_out,
+        ray_available,
+        ray_cpus_per_node,
+    )
+
+    finished, todo = check_fleet_out(cfg)
+    if address is not None:
+        check_address(address)
+    if todo:
+        ray_available()
+    t0 = time.time()
+    cells = cfg.cells()
+    done_names = {c.name for c in finished}
+    failed: list[tuple[str, str]] = []
+    for c in finished:
+        log(f"skip {c.folder} (finished)")
+    if bar is not None:
+        bar.total = len(cells)
+        bar.update(len(finished))
+    if todo:
+        checkpoints: dict[int, str | None] = {}
+        for seed in sorted({c.config.seed for c in todo}):
+            if cfg.checkpoint is not None:
+                checkpoints[seed] = str(cfg.checkpoint)
+            elif cfg.task == "fake":
+                checkpoints[seed] = None
+            else:
+                checkpoints[seed] = str(prepare_small_agent(cfg.task, seed, cfg.cache, log))
+        cfg.out.mkdir(parents=True, exist_ok=True)
+        (cfg.out / "logs").mkdir(exist_ok=True)
+        (cfg.out / "sweep.json").write_text(json.dumps(cfg.record(), indent=2, sort_keys=True))
+        _init_ray(address, num_cpus)
+        import ray
+
+        pending: dict[Any, Any] = {}
+        try:
+            per_node = ray_cpus_per_node()
+            remote = ray.remote(max_calls=1, max_retries=0)(run_fleet_cell)
+            for c in todo:
+                ref = remote.options(num_cpus=max(1, min(c.config.robots, per_node))).remote(
+                    c.name,
+                    str(c.folder),
+                    c.settings(),
+                    str(cfg.out / "logs" / f"{c.name}.log"),
+                    checkpoints[c.config.seed],
+                )
+                pending[ref] = c
+            log(
+                f"sweep: {len(todo)} fleet-bench run(s) on Ray ({len(finished)} finished before), "
+                f"{int(ray.cluster_resources().get('CPU', 0))} CPU(s)"
+            )
+            while pending:
+                ready, _ = ray.wait(list(pending), num_returns=1, timeout=2.0)
+                for ref in ready:
+                    cell = pending.pop(ref)
+                    try:
+                        res = ray.get(ref)
+                    except Exception as e:  # noqa: BLE001 - a worker died (memory, signal)
+                        res = {"ok": False, "error": " ".join(f"{type(e).__name__}: {e}".split())[:500]}
+                    if res["ok"]:
+                        done_names.add(cell.name)
+                        log(f"done {cell.folder} ({res['seconds']:.0f} s)")
+                    else:
+                        failed.append((str(cell.folder), res["error"]))
+                        log(
+                            f"FAILED {cell.folder}: {res['error']} (log: {cfg.out / 'logs' / (cell.name + '.log')})"
+                        )
+                    if bar is not None:
+                        bar.update(1)
+        finally:  # interrupted: stop what still runs (the next sweep runs those cells again)
+            for ref in pending:
+                try:
+                    ray.cancel(ref, force=True)
+                except Exception:  # noqa: BLE001 - already finished or gone
+                    pass
+            ray.shutdown()
+    ok = [c for c in cells if c.name in done_names]
+    table = ""
+    if ok:
+        rows = fleet_table_rows(ok)
+        table = fleet_table_markdown(rows)
+        (cfg.out / "table.md").write_text(table, encoding="utf-8")
+        (cfg.out / "table.csv").write_text(fleet_table_csv(rows), encoding="utf-8")
+    return SweepResult(
+        [str(c.folder) for c in ok], [str(c.folder) for c in finished], failed, table, time.time() - t0
+    )

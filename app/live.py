@@ -140,6 +140,11 @@ class LiveCondition:
         on_error: Callable[[str], None] | None = None,
         pace_s: float | None = None,
         clock: RealClock | VirtualClock | None = None,
+        operators: int = 1,
+        allocation: str = "fifo",
+        min_intervention_steps: int = 3,
+        hard_reset_steps: int = 0,
+        constraints: Callable[[np.ndarray], str | None] | None = None,
     ) -> None:
         self.name = name
         self.algorithm = algorithm
@@ -159,7 +164,17 @@ class LiveCondition:
             human_noise_std=spec.supervisor_noise_std,
             rng=np.random.default_rng(seed),
             on_label=online.add if online is not None else None,
+            operators=operators,
+            allocation=allocation,
+            min_intervention_steps=min_intervention_steps,
+            hard_reset_steps=hard_reset_steps,
+            constraints=constraints,
+            allocation_rng=np.random.default_rng([seed, 14]),
         )
+        self.operators = self.fleet.operators
+        self.allocation = self.fleet.allocator.policy.name
+        self.away: frozenset[int] = frozenset()  # operators whose seat has no page (set_away)
+        self._away_lock = threading.Lock()
         self.clock = clock if clock is not None else RealClock()
         self.pace_s = pace_s  # the study's seconds per fleet step (None: real time)
         self.driver = RealtimeDriver(
@@ -254,15 +269,19 @@ class LiveCondition:
         hold: str | None = None,
         view: int | None = None,
         on_dropped: Callable[[int | None, int | None], None] | None = None,
+        operator: int = 0,
     ) -> None:
-        """A teleop key from the participant's page, which showed robot ``shown`` when it was
-        pressed. Applied only if ``shown`` is still the robot under human control (checked on
-        the driver thread, atomically with the fleet) and ``hold`` is None; otherwise recorded
-        as ``key_dropped`` and ``on_dropped(served, shown)`` is called (driver thread)."""
+        """A teleop key from ``operator``'s page (their seat; 0: the participant), which showed
+        robot ``shown`` when it was pressed. Applied only if ``shown`` is still the robot this
+        operator holds (checked on the driver thread, atomically with the fleet) and ``hold`` is
+        None; otherwise recorded as ``key_dropped`` and ``on_dropped(served, shown)`` is called
+        (driver thread)."""
 
         def apply(fleet: Fleet):
-            served = fleet.serving
-            cmds, outcome = fleet.shown_key(shown, key, hold=hold, view=view)
+            if not 0 <= operator < fleet.operators:
+                return []  # a seat this condition does not have: the page's key counts for nobody
+            served = fleet.robot_of(operator)
+            cmds, outcome = fleet.shown_key(shown, key, hold=hold, view=view, operator=operator)
             if outcome == "dropped" and on_dropped is not None:
                 try:
                     on_dropped(served, shown)
@@ -272,13 +291,30 @@ class LiveCondition:
 
         self.driver.submit(apply)
 
-    def take_over(self, robot: int, source: str = "button") -> None:
+    def take_over(self, robot: int, source: str = "button", operator: int = 0) -> None:
         self.driver.submit(
-            lambda fleet: fleet.take_over(robot, source) if 0 <= robot < len(fleet.robots) else []
+            lambda fleet: (
+                fleet.take_over(robot, source, operator=operator)
+                if 0 <= robot < len(fleet.robots) and 0 <= operator < fleet.operators
+                else []
+            )
         )
 
-    def hand_back(self) -> None:
-        self.driver.submit(lambda fleet: fleet.hand_back(fleet.serving) if fleet.serving is not None else [])
+    def hand_back(self, operator: int = 0) -> None:
+        def apply(fleet: Fleet):
+            held = fleet.robot_of(operator) if 0 <= operator < fleet.operators else None
+            return fleet.hand_back(held) if held is not None else []
+
+        self.driver.submit(apply)
+
+    def set_away(self, operator: int, away: bool) -> None:
+        """``operator``'s seat lost its page (a closed tab) or has one again (app.server): the
+        fleet's :meth:`~thrifty_core.fleet.Fleet.set_away`, on the driver thread."""
+        if not 0 <= operator < self.operators:
+            return
+        with self._away_lock:  # swapped, never changed in place: snapshot reads it unlocked
+            self.away = self.away | {operator} if away else self.away - {operator}
+        self.driver.submit(lambda fleet: fleet.set_away(operator, away))
 
     # ------------------------------------------------------------------ learning
     def _on_event(self, ev: Event) -> None:
@@ -367,6 +403,10 @@ class LiveCondition:
                 recent_realtime_factor=recent,
                 driver=driver,
                 human_step_latency_ms=latency,
+                operators=f.operators,
+                allocation=self.allocation,
+                holding=[f.robot_of(o) for o in range(f.operators)],
+                away=sorted(self.away),
             )
         if detail and snap.human_gated:
             agent = self.controller.agent

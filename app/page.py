@@ -1,9 +1,10 @@
 """The GUI of one page of the participant server (the participant's or an observer's).
 
-Rebuilt when the activity changes (its version bumps) or the page's role changes; refreshed
-from the UI loop's :class:`~app.snapshot.AppSnapshot` (only what changed is sent). A page that
-has not shown the access token gets only a modal (``Role.PENDING`` / ``Role.DENIED``,
-app.roles). The NASA-TLX form is app.tlx_form.
+Rebuilt when the activity changes (its version bumps) or the page's role or operator seat
+changes (app.roles); refreshed from the UI loop's :class:`~app.snapshot.AppSnapshot` (only
+what changed is sent). A seat of a fleet with several operators shows its own robot, banner and
+Concentration game. A page that has not shown the access token gets only a modal
+(``Role.PENDING`` / ``Role.DENIED``, app.roles). The NASA-TLX form is app.tlx_form.
 """
 
 from __future__ import annotations
@@ -14,11 +15,12 @@ from typing import TYPE_CHECKING, Any
 from app.roles import Role
 from app.session import DEMO_ALGORITHMS, Activity, DemoController
 from app.snapshot import AppSnapshot
-from app.ui import cards_html, counters_md, keymap_html, teleop_banner_html
+from app.ui import cards_html, counters_md, keymap_html, seat_md, teleop_banner_html
 
 if TYPE_CHECKING:
     from app.server import ThriftyApp
     from app.tlx_form import TLXForm
+    from study.concentration import Concentration
 
 
 class ClientUI:
@@ -30,6 +32,7 @@ class ClientUI:
         self.handles: list[Any] = []
         self.version = -1  # the activity version built; -1: rebuild on the next refresh
         self.role_built: Role | None = None  # the role the GUI was built for
+        self.built_for: tuple[Any, ...] | None = None  # role, seat, acting, note (_built_for)
         self.banner: Any = None
         self.counters: Any = None
         self.cards: Any = None
@@ -44,6 +47,27 @@ class ClientUI:
     def role(self) -> Role:
         """This page's role now (app.roles.Seats); a page already gone reads as pending."""
         return self.app.seats.role(self.client.client_id) or Role.PENDING
+
+    @property
+    def seat(self) -> int | None:
+        """This page's operator seat (app.roles), None for an observer."""
+        return self.app.seats.seat_of(self.client.client_id)
+
+    def _acting(self, activity: Activity) -> bool:
+        """Its keys and clicks count now: the participant (seat 0), or another seat while the
+        running condition has that many operators."""
+        seat = self.seat
+        if self.role is not Role.PARTICIPANT or seat is None:
+            return False
+        cond = activity.condition
+        return seat == 0 or (cond is not None and seat < cond.operators)
+
+    def _game(self, activity: Activity) -> Concentration | None:
+        """The Concentration game this page shows: its seat's own one, else the session's."""
+        seat = self.seat
+        if seat and self._acting(activity):
+            return self.app.seat_game(seat, activity)
+        return activity.game
 
     # ------------------------------------------------------------ building
     def clear(self) -> None:
@@ -68,24 +92,35 @@ class ClientUI:
         self.handles.append(h)
         return h
 
+    def _built_for(self, activity: Activity) -> tuple[Any, ...]:
+        """What the GUI depends on besides the activity's version: role, seat, acting or not."""
+        return (self.role, self.seat, self._acting(activity), self.app.seats.note(self.client.client_id))
+
     def rebuild(self, activity: Activity) -> None:
         gui = self.client.gui
         self.clear()
         self.version = activity.version
         role = self.role_built = self.role
+        self.built_for = self._built_for(activity)
         if role.gated:
             self._build_gate()
             return
-        participant = role is Role.PARTICIPANT
+        seat = self.seat
+        participant = self._acting(activity)  # its keys and clicks count (app.roles)
+        cond = activity.condition
         head = f"### {activity.title}"
-        if not participant:
+        line = seat_md(
+            seat, cond.operators if cond is not None else 1, self.app.seats.note(self.client.client_id)
+        )
+        if line:
+            head += f"\n\n{line}"
+        if role is not Role.PARTICIPANT:
             head += "\n\n*Observer view: you can watch; only the participant's page controls the robots.*"
-        elif activity.instructions:
+        elif participant and activity.instructions:
             head += f"\n\n{activity.instructions}"
         self.status = self._add(gui.add_markdown(head, order=0))
-        cond = activity.condition
         demo = self.app.controller
-        if isinstance(demo, DemoController) and participant:
+        if isinstance(demo, DemoController) and participant and seat == 0:
             names = list(DEMO_ALGORITHMS)
             current = next((k for k, v in DEMO_ALGORITHMS.items() if v == demo.algorithm), names[0])
             dd = self._add(gui.add_dropdown("Algorithm", names, initial_value=current, order=1))
@@ -116,11 +151,12 @@ class ClientUI:
             self.counters = self._add(gui.add_markdown("", order=5))
             if participant:
                 self._add(gui.add_html(keymap_html(), order=9))
-        if activity.game is not None:
+        game = self._game(activity)
+        if game is not None:
             # the game on the left, like the paper's interface (game | teleop view | controls)
             panel = self._add(gui.add_panel())
             with panel.add_tab("Concentration"):
-                self.cards = self._add(gui.add_html(cards_html(activity.game, enabled=participant)))
+                self.cards = self._add(gui.add_html(cards_html(game, enabled=participant)))
             panel.dock_left()
             panel.set_width(350)
         if activity.kind == "tlx" and participant:
@@ -156,15 +192,22 @@ class ClientUI:
 
     # ------------------------------------------------------------ refreshing
     def refresh(self, activity: Activity, snap: AppSnapshot) -> None:
-        if self.version != activity.version or self.role_built is not self.role:
+        if (
+            self.version != activity.version
+            or self.role_built is not self.role
+            or self.built_for != self._built_for(activity)
+        ):
             self.rebuild(activity)
         c = snap.condition
         if c is not None and self.banner is not None:
+            # the robot this page's operator holds (the participant's: the served one)
+            seat = self.seat
+            mine = c.robot_of(seat) if seat is not None and seat < c.operators else c.serving
             self._set(
                 "banner",
                 self.banner,
                 "content",
-                teleop_banner_html(c.serving, c.queue, c.human_gated, c.finished),
+                teleop_banner_html(mine, c.queue, c.human_gated, c.finished),
             )
             extra = " · retraining…" if c.retraining else ""
             self._set(
@@ -174,19 +217,20 @@ class ClientUI:
                 counters_md(c.counters, c.fleet_step, c.steps) + extra,
             )
             if self.hand_back_btn is not None:
-                self._set("hb", self.hand_back_btn, "disabled", c.serving is None)
+                self._set("hb", self.hand_back_btn, "disabled", mine is None)
                 self._set(
                     "hbl",
                     self.hand_back_btn,
                     "label",
-                    "Hand back" if c.serving is None else f"Hand back Robot {c.serving + 1}",
+                    "Hand back" if mine is None else f"Hand back Robot {mine + 1}",
                 )
-        if activity.game is not None and self.cards is not None:
+        game = self._game(activity)
+        if game is not None and self.cards is not None:
             self._set(
                 "cards",
                 self.cards,
                 "content",
-                cards_html(activity.game, enabled=self.role is Role.PARTICIPANT),
+                cards_html(game, enabled=self._acting(activity)),
             )
 
     def _set(self, key: str, handle: Any, attr: str, value: Any) -> None:

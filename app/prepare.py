@@ -17,13 +17,14 @@ within seconds of the start rather than only when a demonstration is finished.
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import json
 import os
 import queue
 import shutil
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from dataclasses import asdict, dataclass, field
 from multiprocessing import get_context
@@ -277,6 +278,28 @@ def is_prepared(config: PrepareConfig, cache_dir: Path | None = None) -> Prepare
     return Prepared(folder, config, agents, folder / "demos.hdf5")
 
 
+@contextlib.contextmanager
+def _worker_pool(workers: int, ctx: Any, reports: Any) -> Iterator[ProcessPoolExecutor]:
+    """A process pool for the collection and rollout chunks that, when the block fails or is
+    interrupted (Ctrl-C, ``kill`` = SIGTERM: app.cli), cancels what has not started and ends
+    its worker processes at once: the executor's own exit would wait for every submitted chunk
+    (minutes), and a SIGTERM reaches only this process, so its workers would go on alone."""
+    pool = ProcessPoolExecutor(
+        max_workers=workers, mp_context=ctx, initializer=_init_progress, initargs=(reports,)
+    )
+    try:
+        yield pool
+    except BaseException:
+        procs = list((getattr(pool, "_processes", None) or {}).values())  # no public API in 3.11
+        pool.shutdown(wait=False, cancel_futures=True)
+        for proc in procs:
+            proc.terminate()
+        for proc in procs:
+            proc.join(5)
+        raise
+    pool.shutdown(wait=True)
+
+
 def prepare(
     config: PrepareConfig, cache_dir: Path | None = None, progress: Progress | None = None
 ) -> Prepared:
@@ -322,9 +345,7 @@ def prepare(
         tally = _DemoProgress(sizes)
         plan("demos", 0.0, "demos", f"collecting {config.demos} demonstrations with the scripted supervisor")
         reports = ctx.Queue()
-        with ProcessPoolExecutor(
-            max_workers=config.workers, mp_context=ctx, initializer=_init_progress, initargs=(reports,)
-        ) as pool:
+        with _worker_pool(config.workers, ctx, reports) as pool:
             futs = [
                 pool.submit(
                     _collect_chunk,
@@ -399,9 +420,7 @@ def prepare(
                 )
 
             reports = ctx.Queue()
-            with ProcessPoolExecutor(
-                max_workers=config.workers, mp_context=ctx, initializer=_init_progress, initargs=(reports,)
-            ) as pool:
+            with _worker_pool(config.workers, ctx, reports) as pool:
                 futs = [
                     pool.submit(_rollout_chunk, config.task, config.task_options(), blob, h, i)
                     for i, h in enumerate(halves)

@@ -47,12 +47,13 @@ from app.session import Activity, ActivityKind, DemoController, SessionControlle
 from app.snapshot import ActivityView, AppSnapshot, PracticeProgress, TaskInfo
 from app.startup import StartupProgress, create_study_if_missing, start_up
 from app.ui_loop import UILoop
-from thrifty_core.errors import ThriftyError
+from thrifty_core.errors import Terminated, ThriftyError
 
 if TYPE_CHECKING:
     from app.bridge import KeyBridge
     from app.experimenter import ExperimenterPage
     from app.scene import FleetScene
+    from study.concentration import Concentration
     from study.person import SimulatedPerson
     from study.protocol import Study
 
@@ -81,6 +82,10 @@ class ServeConfig:
     # the new robot, plus this many seconds (app.bridge.KeyBridge.key_hold)
     key_lockout_s: float = 0.3
     side_view: bool = True  # the teleop view adds a side view of the served robot (app.scene)
+    # serve --demo --operators M --allocation P: M operator seats (one tab each, app.roles); a study
+    # sets both per condition in its config
+    operators: int = 1
+    allocation: str = "fifo"
     # algorithm -> threshold values set on every agent loaded for it (demos of a rule, tests)
     threshold_overrides: dict[str, dict[str, float]] = field(default_factory=dict)
     prepare: PrepareConfig = field(default_factory=PrepareConfig)
@@ -92,8 +97,23 @@ class ServeConfig:
                 raise ThriftyError(f"--{name.replace('_', '-')} must be 0..65535, got {v}")
         if len({self.port, self.experimenter_port, self.bridge_port} - {0}) < 3:
             raise ThriftyError("the participant, experimenter and bridge ports must differ")
-        if not 1 <= self.robots <= 6:
-            raise ThriftyError(f"--robots must be 1..6, got {self.robots}")
+        from study.config import MAX_ROBOTS  # the study config's maximum: one constant
+
+        if not 1 <= self.robots <= MAX_ROBOTS:
+            raise ThriftyError(f"--robots must be 1..{MAX_ROBOTS}, got {self.robots}")
+        if not 1 <= self.operators <= self.robots:
+            raise ThriftyError(
+                f"--operators must be 1..{self.robots} (at most --robots), got {self.operators}"
+            )
+        from thrifty_core.fleet.allocation import POLICIES
+
+        if self.allocation not in POLICIES:
+            raise ThriftyError(f"unknown --allocation {self.allocation!r}; choose from {', '.join(POLICIES)}")
+        if (self.operators != 1 or self.allocation != "fifo") and not self.demo:
+            raise ThriftyError(
+                "--operators and --allocation are for --demo; a study sets them per condition "
+                "(operators and allocation in its config)"
+            )
         if self.speed < 0:
             raise ThriftyError(f"--speed must be >= 0 (0 = as fast as possible), got {self.speed}")
         if not 0 <= self.key_lockout_s <= 5:
@@ -206,7 +226,12 @@ class ThriftyApp:
         self.server.gui.main_panel.set_width(360)
         self.lock = threading.RLock()
         self.access_token = cfg.token or None  # pages must show it (?token=) when set
-        self.seats = Seats(needs_token=self.access_token is not None)
+        # operator seats (app.roles): the demo's --operators; a study opens its condition's seats
+        # while the condition runs (sync_seats)
+        self.seats = Seats(
+            needs_token=self.access_token is not None, open_seats=cfg.operators if cfg.demo else 1
+        )
+        self._chime_operator: dict[int, int] = {}  # robot -> the operator its last help_served went to
         self.clients: dict[int, ClientUI] = {}
         self.ready = threading.Event()
         self.stopping = threading.Event()
@@ -275,6 +300,8 @@ class ThriftyApp:
                 speed=cfg.speed,
                 threshold_overrides=cfg.threshold_overrides,
                 event_hooks=[self._on_fleet_event],
+                operators=cfg.operators,
+                allocation=cfg.allocation,
             )
         elif cfg.study is not None:
             from app.experimenter import ExperimenterPage
@@ -321,10 +348,17 @@ class ThriftyApp:
             )
 
     def _on_fleet_event(self, ev: Any) -> None:
-        """Every event of the live condition (fleet thread): the chime calls the participant."""
-        pid = self.participant
-        if ev.type == "chime" and self.bridge is not None and pid is not None:
-            self.bridge.chime(pid)
+        """Every event of the live condition (fleet thread): the chime calls the operator the
+        request was served to (the participant with one operator), on that seat's page only."""
+        if ev.type == "help_served":  # the fleet emits the request's chime right after it
+            self._chime_operator[int(ev.robot)] = int(getattr(ev, "operator", 0) or 0)
+            return
+        if ev.type != "chime" or self.bridge is None:
+            return
+        op = self._chime_operator.pop(int(ev.robot), 0) if ev.robot is not None else 0
+        page = self.seats.holder(op)
+        if page is not None:
+            self.bridge.chime(page)
 
     # ------------------------------------------------------------ participant input
     @property
@@ -335,9 +369,24 @@ class ThriftyApp:
     def is_participant(self, client_id: int) -> bool:
         return self.seats.is_participant(client_id)
 
+    def seat_of(self, client_id: int) -> int | None:
+        """The operator seat of this page (app.roles), None for an observer."""
+        return self.seats.seat_of(client_id)
+
+    def _operator(self, client_id: int) -> int | None:
+        """The operator this page acts as in the running condition: its seat, when the
+        condition has that many operators (seat 0, the participant, always); else None."""
+        seat = self.seats.seat_of(client_id)
+        if seat is None or seat == 0:
+            return seat
+        ctrl = self.controller
+        cond = ctrl.activity.condition if ctrl is not None else None
+        return seat if cond is not None and seat < cond.operators else None
+
     def _on_key(self, client_id: int, ev: Any) -> None:
         ctrl = self.controller
-        if not ev.down or ev.repeat or not self.is_participant(client_id) or ctrl is None:
+        op = self._operator(client_id)
+        if not ev.down or ev.repeat or op is None or ctrl is None:
             return
         if ev.key in "123456789" and len(ev.key) == 1:
             self.take_over(client_id, int(ev.key) - 1, "key")  # not a teleop key: never held
@@ -353,24 +402,66 @@ class ThriftyApp:
             bridge.tell_dropped(client_id, served, shown)
 
         cond.shown_key(
-            ev.key, ev.shown_robot, hold=bridge.key_hold(client_id, ev), view=ev.view, on_dropped=dropped
+            ev.key,
+            ev.shown_robot,
+            hold=bridge.key_hold(client_id, ev),
+            view=ev.view,
+            on_dropped=dropped,
+            operator=op,
         )
 
     def _on_ui(self, client_id: int, name: str, value: Any) -> None:
         if name == "flip" and self.is_participant(client_id) and self.controller is not None:
             self.controller.flip(value)
+        elif name == "flip" and (seat := self._operator(client_id)) is not None:
+            self.seat_flip(seat, value)
         elif name == "tlx" and self.controller is not None:
             from app import tlx_form
 
             tlx_form.on_ui(self, client_id, value)
 
     def take_over(self, client_id: int, robot: int, source: str) -> None:
-        if self.is_participant(client_id) and self.controller is not None:
-            self.controller.take_over(robot, source)
+        op = self._operator(client_id)
+        if op is not None and self.controller is not None:
+            self.controller.take_over(robot, source, operator=op)
 
     def hand_back(self, client_id: int) -> None:
-        if self.is_participant(client_id) and self.controller is not None:
-            self.controller.hand_back()
+        op = self._operator(client_id)
+        if op is not None and self.controller is not None:
+            self.controller.hand_back(operator=op)
+
+    # ------------------------------------------------------------ operator seats (app.roles)
+    def seat_game(self, seat: int, activity: Activity) -> Concentration | None:
+        """The Concentration game seat ``seat`` plays (the session's for seat 0, each other seat
+        of a robot-gated part its own, recorded with its operator: app.session)."""
+        if seat == 0:
+            return activity.game
+        ctl = self.controller
+        return ctl.seat_game(seat, activity) if ctl is not None else None
+
+    def seat_flip(self, seat: int, card: Any) -> None:
+        if seat != 0 and self.controller is not None:
+            self.controller.seat_flip(seat, card)
+
+    def sync_seats(self, activity: Activity | None = None) -> None:
+        """The running condition's seats: as many open as it has operators, and each of its
+        operators away while their seat has no page (the fleet's ``set_away``: a robot held by
+        a closed tab waits, its request keeps its place). One operator: nothing changes, as in
+        the one-person study. Called by the UI loop and when a page comes or goes."""
+        a = activity if activity is not None else self.current_activity()
+        cond = a.condition
+        running = cond is not None and not cond.finished
+        if self.demo or running:
+            self.seats.set_open(cond.operators if cond is not None else self.cfg.operators)
+        else:
+            self.seats.set_open(1)
+        if cond is None or not running or cond.operators <= 1:
+            return
+        holders = self.seats.holders()
+        for op in range(cond.operators):
+            away = op not in holders
+            if away != (op in cond.away):
+                cond.set_away(op, away)
 
     def submit_tlx(
         self, client_id: int, answers: dict[str, dict[str, int]] | None = None, pairwise: Any = None
@@ -423,10 +514,24 @@ class ThriftyApp:
     def _on_page(self, client_id: int, connected: bool) -> None:
         # the page has loaded (its camera is live now): re-apply the view and the camera
         if connected:
-            role = self.seats.page_ok(client_id)  # the bridge accepted its access token
+            # the bridge accepted its access token; its URL may ask for an operator seat
+            page = self.bridge.page(client_id) if self.bridge is not None else None
+            role = self.seats.page_ok(client_id, page.seat_request if page is not None else None)
             if role is not None:
-                log.info("client %s passed the access check: %s", client_id, role)
+                log.info(
+                    "client %s passed the access check: %s (seat %s)",
+                    client_id,
+                    role,
+                    self.seats.seat_of(client_id),
+                )
+                self._sync_seats_now()
             self._reapply_view()
+
+    def _sync_seats_now(self) -> None:
+        try:
+            self.sync_seats()
+        except Exception:  # the UI loop tries again on its next tick
+            log.debug("seat sync failed", exc_info=True)
 
     def _on_denied(self, client_id: int) -> None:
         """The bridge refused this page: it did not show the access token."""
@@ -438,10 +543,12 @@ class ThriftyApp:
             self.clients.pop(client.client_id, None)
             # an observer becomes the participant only by reconnecting (a reload); the seat
             # stays free until then, so nobody answers for the participant
-            self.seats.disconnect(client.client_id)
+            seat = self.seats.disconnect(client.client_id)
         if self.ui_loop is not None:
             self.ui_loop.view.forget(client.client_id)
         log.info("client %s disconnected", client.client_id)
+        if seat is not None:
+            self._sync_seats_now()  # with several operators: this seat's operator is away
 
     # ------------------------------------------------------------ the snapshot (app.snapshot)
     def current_activity(self) -> Activity:
@@ -484,6 +591,7 @@ class ThriftyApp:
             participant_id=session.pid if session is not None else None,
             participant_client=self.participant,
             clients={str(cid): str(role) for cid, role in self.seats.roles().items()},
+            seats={str(cid): seat for seat, cid in self.seats.holders().items()},
             stats=dict(self.stats),
             bridge=dict(vars(self.bridge.stats)) if self.bridge is not None else None,
             activity=activity_view,
@@ -537,15 +645,18 @@ class ThriftyApp:
                 f"thrifty-study: experimenter page http://{self.experimenter_host}:{self.cfg.experimenter_port}",
                 flush=True,
             )
+        interrupted: BaseException | None = None
         try:
             while not self.stopping.is_set():
                 if self.ready.is_set() and (self.cfg.prepare_only or self.startup_error is not None):
                     break  # prepared, or start-up failed: the process ends (non-zero on failure)
                 time.sleep(0.5)
-        except KeyboardInterrupt:
-            pass
+        except KeyboardInterrupt as stop_exc:  # Ctrl-C: stop quietly; SIGTERM: re-raised below
+            interrupted = stop_exc
         finally:
             self.stop()
+        if isinstance(interrupted, Terminated):
+            raise interrupted  # app.cli ends the workers still running (a preparation's pool)
         exc = self.startup_error
         if exc is not None:
             if self._created_study is not None:  # a study this start made, still empty: removed

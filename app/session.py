@@ -63,16 +63,18 @@ class Activity:
 class GameRecorder:
     """Concentration flips -> events."""
 
-    def __init__(self, game: Concentration, emit: Callable[..., Any]) -> None:
+    def __init__(self, game: Concentration, emit: Callable[..., Any], operator: int | None = None) -> None:
         self.game = game
         self.emit = emit
-        emit(events.GameNew(cards=game.n_cards, game=game.game))
+        self.operator = operator  # None: the participant's game (operator 0); k: seat k+1's own
+        emit(events.GameNew(cards=game.n_cards, game=game.game, operator=operator))
 
     def flip(self, card: Any) -> FlipResult:
         r = self.game.flip(card)
         if r.kind == "ignored":
             return r
-        self.emit(events.GameFlip(card=r.card, face=r.face, game=self.game.game))
+        op = self.operator
+        self.emit(events.GameFlip(card=r.card, face=r.face, game=self.game.game, operator=op))
         if r.kind == "match":
             self.emit(
                 events.GameMatch(
@@ -80,15 +82,16 @@ class GameRecorder:
                     pairs=self.game.pairs,
                     total_pairs=self.game.stats.total_pairs,
                     game=self.game.game,
+                    operator=op,
                 )
             )
         elif r.kind == "miss":
-            self.emit(events.GameMiss(cards=[r.other, r.card], game=self.game.game))
+            self.emit(events.GameMiss(cards=[r.other, r.card], game=self.game.game, operator=op))
         return r
 
     def new_game_if_finished(self) -> bool:
         if self.game.new_game_if_finished():
-            self.emit(events.GameNew(cards=self.game.n_cards, game=self.game.game))
+            self.emit(events.GameNew(cards=self.game.n_cards, game=self.game.game, operator=self.operator))
             return True
         return False
 
@@ -124,6 +127,9 @@ class _Base:
         self.activity = Activity(ActivityKind.WAITING, "Please wait")
         self.recorder: GameRecorder | None = None
         self._new_game_at: float | None = None  # when a finished Concentration game is replaced
+        # operator seats 2..M of a robot-gated condition: their own games, stored through the
+        # condition's emitter with `operator` (seat -> (activity version, recorder))
+        self._seat_recorders: dict[int, tuple[int, GameRecorder]] = {}
         self.message = ""
         self._version = 0
         self._rng = np.random.default_rng(seed)
@@ -143,20 +149,56 @@ class _Base:
                 self._game_finished()
             return r
 
+    def seat_game(self, seat: int, activity: Activity | None = None) -> Concentration | None:
+        """The Concentration game operator seat ``seat`` plays: the session's for seat 0; for
+        the other seats of a robot-gated part with a game, one of their own (as many cards),
+        dealt when first shown and recorded like the participant's, with ``operator = seat``."""
+        activity = self.activity if activity is None else activity
+        if seat == 0:
+            return activity.game
+        cond = activity.condition
+        if activity.game is None or cond is None or cond.finished or not 0 < seat < cond.operators:
+            return None
+        with self.lock:
+            have = self._seat_recorders.get(seat)
+            if have is None or have[0] != activity.version:
+                game = Concentration(
+                    activity.game.n_cards,
+                    rng=np.random.default_rng([activity.version, seat]),
+                    clock=self.clock.monotonic,
+                )
+                have = self._seat_recorders[seat] = (
+                    activity.version,
+                    GameRecorder(game, cond.fleet.emit, operator=seat),
+                )
+            return have[1].game
+
+    def seat_flip(self, seat: int, card: Any) -> FlipResult | None:
+        """A flip on seat ``seat``'s page (seat 0: the participant's :meth:`flip`)."""
+        if seat == 0:
+            return self.flip(card)
+        if self.seat_game(seat) is None:
+            return None
+        with self.lock:
+            have = self._seat_recorders.get(seat)
+            if have is None or have[0] != self.activity.version:
+                return None
+            return have[1].flip(card)
+
     def key(self, key: str) -> None:
         cond = self.activity.condition
         if cond is not None and not cond.finished:
             cond.key(key)
 
-    def take_over(self, robot: int, source: str = "button") -> None:
+    def take_over(self, robot: int, source: str = "button", operator: int = 0) -> None:
         cond = self.activity.condition
         if cond is not None and cond.fleet.human_gated and not cond.finished:
-            cond.take_over(robot, source)
+            cond.take_over(robot, source, operator=operator)
 
-    def hand_back(self) -> None:
+    def hand_back(self, operator: int = 0) -> None:
         cond = self.activity.condition
         if cond is not None and cond.fleet.human_gated and not cond.finished:
-            cond.hand_back()
+            cond.hand_back(operator=operator)
 
     def _game_finished(self) -> None:
         """A Concentration game was finished: a new one replaces it (after a short pause)."""
@@ -171,6 +213,10 @@ class _Base:
                 if due is not None and self.clock.monotonic() >= due:
                     self._new_game_at = None
                     self.recorder.new_game_if_finished()
+            for version, rec in list(self._seat_recorders.values()):
+                if version == self.activity.version:  # seats' games: a miss turns back; dealt again
+                    rec.game.tick()
+                    rec.new_game_if_finished()
             cond = self.activity.condition
             if cond is not None:
                 cond.poll_learning()
@@ -183,8 +229,20 @@ class _Base:
         return game
 
     def _condition(
-        self, *, name: str, algorithm: str, emitter: Emitter, steps: int, robots: int, online: bool, seed: int
+        self,
+        *,
+        name: str,
+        algorithm: str,
+        emitter: Emitter,
+        steps: int,
+        robots: int,
+        online: bool,
+        seed: int,
+        fleet: dict[str, Any] | None = None,
     ) -> LiveCondition:
+        """A live condition on the shared workers. ``fleet``: the step's operator seats and
+        allocation (``operators``, ``allocation``, ``min_intervention_steps``,
+        ``hard_reset_steps``; study.protocol.build_plan); absent: one operator, FIFO."""
         agent = self.prepared.load_agent(algorithm)
         if algorithm in self.threshold_overrides:
             agent.set_thresholds(**self.threshold_overrides[algorithm])
@@ -201,6 +259,14 @@ class _Base:
             learner = OnlineLearner(obs, act)
         if robots > len(self.workers):
             raise ThriftyError(f"the condition needs {robots} robots; the server runs {len(self.workers)}")
+        f = fleet or {}
+        operators = int(f.get("operators", 1))
+        allocation = str(f.get("allocation", "fifo"))
+        constraints = None
+        if operators > 1 or allocation != "fifo":
+            # Fleet-DAgger's constraint violations (hard resets) come with the fleet setting; one
+            # operator with FIFO is the paper's study, unchanged
+            constraints = self._constraints()
         for hook in self.event_hooks:
             emitter.add_listener(hook)
         return LiveCondition(
@@ -216,7 +282,28 @@ class _Base:
             n_robots=robots,
             pace_s=self.pace_s,
             clock=self.clock,
+            operators=operators,
+            allocation=allocation,
+            min_intervention_steps=int(f.get("min_intervention_steps", 3)),
+            hard_reset_steps=int(f.get("hard_reset_steps", 0)),
+            constraints=constraints,
         ).start()
+
+    def _constraints(self) -> Callable[[np.ndarray], str | None] | None:
+        """The task's constraint check on a flat observation (thrifty_core.tasks.constraints),
+        None for a task without constraints."""
+        from thrifty_core.tasks.constraints import CONSTRAINTS
+
+        spec = self.workers[0].spec if self.workers else None
+        task = CONSTRAINTS.get(self.prepared.config.task)
+        if spec is None or task is None:
+            return None
+        slices = spec.obs_slices()
+
+        def violation(obs: np.ndarray) -> str | None:
+            return task.violation(obs, slices)
+
+        return violation
 
     def close(self) -> None:
         cond = self.activity.condition
@@ -373,6 +460,7 @@ class SessionController(_Base):
                     robots=int(p.get("robots", 3)),
                     online=bool(p.get("online_learning", False)),
                     seed=seed,
+                    fleet=p,
                 )
                 game = None
                 if not human and p.get("cards"):
@@ -621,14 +709,27 @@ class DemoController(_Base):
         cards: int = 24,
         threshold_overrides: dict[str, dict[str, float]] | None = None,
         event_hooks: list[Callable[[Any], None]] | None = None,
+        operators: int = 1,
+        allocation: str = "fifo",
     ) -> None:
         super().__init__(
             prepared, robots, speed=speed, threshold_overrides=threshold_overrides, event_hooks=event_hooks
         )
+        # serve --demo --operators M: M operator seats (app.roles), FIFO unless --allocation
+        self.fleet_params: dict[str, Any] = {"operators": int(operators), "allocation": str(allocation)}
         self.sink = ListSink()
         self.cards = cards
         self.algorithm = algorithm
         self.switch(algorithm)
+
+    def _fleet_params(self, algorithm: str) -> dict[str, Any]:
+        """The demo's seats and allocation; a human-gated algorithm is served FIFO (the only
+        allocation a human-gated fleet has)."""
+        p = dict(self.fleet_params)
+        spec = ALGORITHMS.get(algorithm)
+        if spec is not None and spec.gating == "human":
+            p["allocation"] = "fifo"
+        return p
 
     def switch(self, algorithm: str) -> None:
         with self.lock:
@@ -647,6 +748,7 @@ class DemoController(_Base):
                 robots=len(self.workers),
                 online=False,
                 seed=int(self._rng.integers(1000)),
+                fleet=self._fleet_params(algorithm),
             )
             game = None
             if cond.fleet.human_gated:

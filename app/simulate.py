@@ -13,6 +13,12 @@ with the person's delays divided by S). ``virtual`` runs the same code on a
 by ``speed``, default 1), the person's delays last what was drawn, and nothing sleeps, so a
 condition takes only the simulators' compute time; every time in the study file (event times,
 step start/end) is virtual time.
+
+Operators: a condition with ``operators`` = M > 1 has M simulated people, one per operator
+seat, each drawn from the person model (seat 0 is the participant, who also plays
+Concentration and answers the questionnaire; the others only serve robots). Seat k sees the
+robot operator k holds as the one it serves (:class:`SeatView`) and its keys, take-overs and
+hand-backs are operator k's, as a browser tab of that seat sends them.
 """
 
 from __future__ import annotations
@@ -31,6 +37,7 @@ from thrifty_core.errors import ThriftyError
 from thrifty_core.fleet.clock import RealClock, VirtualClock
 
 CLOCKS = ("real", "virtual")
+SEAT_DRAW = 100_000  # operator seat j's person is the model's draw SEAT_DRAW * j + participant index
 
 
 @dataclass
@@ -47,6 +54,97 @@ def check_clock(clock: object) -> str:
     if clock not in CLOCKS:
         raise ThriftyError(f"--clock must be real or virtual, got {clock!r}")
     return str(clock)
+
+
+class _SeatFleet:
+    """The fleet as operator ``k`` sees it: ``serving`` is the robot that operator holds."""
+
+    def __init__(self, fleet: Any, operator: int) -> None:
+        self._fleet = fleet
+        self._operator = operator
+
+    @property
+    def serving(self) -> int | None:
+        return self._fleet.robot_of(self._operator)
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self._fleet, name)
+
+
+class _SeatCondition:
+    """A live condition as operator ``k`` sees it (its fleet: :class:`_SeatFleet`)."""
+
+    def __init__(self, cond: Any, operator: int) -> None:
+        self._cond = cond
+        self.fleet = _SeatFleet(cond.fleet, operator)
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self._cond, name)
+
+
+class _SeatActivity:
+    def __init__(self, activity: Any, condition: _SeatCondition | None) -> None:
+        self._activity = activity
+        self.condition = condition
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self._activity, name)
+
+
+class SeatView:
+    """What the simulated person in operator seat ``operator`` (>= 1) sees and does, as the
+    session controller ``ctrl`` the participant's person uses: the activity, with the robot
+    this operator holds as the one served (no condition while the running one has fewer
+    seats); keys, take-overs and hand-backs as this operator's (``LiveCondition.shown_key``:
+    a key counts only for the robot the seat still holds when it arrives)."""
+
+    def __init__(self, ctrl: Any, operator: int) -> None:
+        self.ctrl = ctrl
+        self.operator = operator
+        self._seat: tuple[int, _SeatCondition] | None = None  # (id of the condition, its view)
+
+    def _condition(self) -> Any:
+        cond = self.ctrl.activity.condition
+        return cond if cond is not None and self.operator < cond.operators else None
+
+    @property
+    def activity(self) -> _SeatActivity:
+        a = self.ctrl.activity
+        cond = self._condition()
+        view = None
+        if cond is not None:
+            if self._seat is None or self._seat[0] != id(cond):  # one view per condition
+                self._seat = (id(cond), _SeatCondition(cond, self.operator))
+            view = self._seat[1]
+        return _SeatActivity(a, view)
+
+    def key(self, key: str) -> None:
+        cond = self._condition()
+        if cond is not None and not cond.finished:
+            cond.shown_key(key, cond.fleet.robot_of(self.operator), operator=self.operator)
+
+    def take_over(self, robot: int, source: str = "button") -> None:
+        if self._condition() is not None:
+            self.ctrl.take_over(robot, source, operator=self.operator)
+
+    def hand_back(self) -> None:
+        if self._condition() is not None:
+            self.ctrl.hand_back(operator=self.operator)
+
+
+def _seat_person(
+    ctrl: Any, operator: int, params: PersonParams, clock: RealClock | VirtualClock
+) -> SimulatedPerson:
+    """The simulated person of operator seat ``operator`` (>= 1), started: robots only."""
+    view = SeatView(ctrl, operator)
+    return SimulatedPerson(
+        lambda: view, play_cards=False, answer_tlx=False, params=params, clock=clock
+    ).start()
+
+
+def seats_needed(config: Any) -> int:
+    """Simulated people a participant needs: the most operators of any condition."""
+    return max([1, *(c.operators for c in config.conditions)])
 
 
 def person_for(model: PersonModel, index: int, seed: int, speed: float, clock: str) -> PersonParams:
@@ -135,6 +233,8 @@ def simulate_study(
                 log(f"prepare: {stage} {100 * frac:.0f}% {detail}")
 
         prepared = prepare(pcfg, cache, progress)
+        # as many simulators as the study's largest fleet needs (at least ``robots``)
+        robots = max([robots, study.config.practice.robots, *(c.robots for c in study.config.conditions)])
         workers = start_robots(pcfg.task, robots, pcfg.task_options())
         errors: list[str] = []
         keeper: RealClock | VirtualClock = vclock if vclock is not None else RealClock()
@@ -144,6 +244,11 @@ def simulate_study(
                 pid = study.add_participant()
                 person = person_for(model, first_index + k, study.config.seed, speed, clock)
                 params[pid] = person
+                # the other operator seats' people (drawn apart from every participant's)
+                helpers = [
+                    person_for(model, SEAT_DRAW * j + first_index + k, study.config.seed, speed, clock)
+                    for j in range(1, seats_needed(study.config))
+                ]
                 log(f"participant {pid} ({k + 1}/{participants})")
                 keeper.attach()  # virtual time waits for this loop while it works
                 try:
@@ -159,6 +264,7 @@ def simulate_study(
                         log,
                         errors,
                         threshold_overrides,
+                        helpers,
                     )
                 finally:
                     keeper.detach()
@@ -193,6 +299,7 @@ def _run_participant(
     log: Callable[[str], None],
     errors: list[str],
     threshold_overrides: dict[str, dict[str, float]] | None = None,
+    helpers: list[PersonParams] | None = None,
 ) -> None:
     ctrl = SessionController(
         study,
@@ -206,6 +313,7 @@ def _run_participant(
         practice_max_steps=max(100, 4 * (steps or 30)),
     )
     bot = SimulatedPerson(lambda: ctrl, params=person, clock=keeper).start()
+    seats = [_seat_person(ctrl, j, p, keeper) for j, p in enumerate(helpers or [], start=1)]
     try:
         shown = None
         while ctrl.activity.kind != "done":
@@ -220,8 +328,9 @@ def _run_participant(
                 raise ThriftyError(f"participant {pid}: {a.condition.error}")
             keeper.sleep(0.05)
     finally:
-        bot.stop()
-        errors.extend(bot.errors)
+        for b in [bot, *seats]:
+            b.stop()
+            errors.extend(b.errors)
         ctrl.close()
 
 

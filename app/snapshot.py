@@ -73,12 +73,22 @@ class ConditionSnapshot:
     recent_realtime_factor: float | None = None
     driver: DriverStats = field(default_factory=DriverStats)
     human_step_latency_ms: list[float] = field(default_factory=list)  # detail only: the latest 20
+    # operator seats (issue 14): the robot each operator holds (None: none), the operators whose
+    # seat has no page, the allocation policy
+    operators: int = 1
+    allocation: str = "fifo"
+    holding: list[int | None] = field(default_factory=lambda: [None])
+    away: list[int] = field(default_factory=list)
 
     @property
     def slow(self) -> bool:
         """Running below 0.9x real time: recently (while running), overall (once finished)."""
         f = self.realtime_factor if self.finished else self.recent_realtime_factor
         return f is not None and f < SLOW_REALTIME_FACTOR
+
+    def robot_of(self, operator: int) -> int | None:
+        """The robot ``operator`` holds (None: none, or no such operator)."""
+        return self.holding[operator] if 0 <= operator < len(self.holding) else None
 
 
 @dataclass(frozen=True)
@@ -125,6 +135,7 @@ class AppSnapshot:
     participant_id: str | None = None  # the session's participant
     participant_client: int | None = None  # the viser client that holds the participant role
     clients: dict[str, str] = field(default_factory=dict)  # client id -> its role (app.roles.Role)
+    seats: dict[str, int] = field(default_factory=dict)  # client id -> its operator seat (0-based)
     stats: dict[str, float] = field(default_factory=dict)  # the UI loop's counters
     bridge: dict[str, int] | None = None  # app.bridge.BridgeStats
     activity: ActivityView | None = None

@@ -74,6 +74,21 @@ def study_task_options(study: Path | None) -> dict[str, Any] | None:
         st.close()
 
 
+def robots_needed(cfg: ServeConfig) -> int:
+    """The simulators this start runs: ``--robots``, or more when the study has a condition
+    (or practice) with more robots (a fleet with several operator seats, issue 14)."""
+    if cfg.study is None or cfg.demo or not Path(cfg.study).exists():
+        return cfg.robots
+    from study.protocol import Study
+
+    st = Study.open(cfg.study, readonly=True)
+    try:
+        c = st.config
+        return max([cfg.robots, c.practice.robots, *(x.robots for x in c.conditions)])
+    finally:
+        st.close()
+
+
 def prepare_config(cfg: ServeConfig) -> PrepareConfig:
     """The preparation this start needs: the study's task, the algorithms it uses."""
     pcfg = cfg.prepare
@@ -158,9 +173,10 @@ def start_up(app: ThriftyApp) -> None:
     boot: SimulatorBoot | None = None
     try:
         pcfg = prepare_config(cfg)
-        boot = SimulatorBoot(pcfg, cfg.robots)
+        n_robots = robots_needed(cfg)
+        boot = SimulatorBoot(pcfg, n_robots)
         if not cfg.prepare_only:  # the simulators start while the policies are prepared
-            progress("simulators", 0.0, f"starting {cfg.robots} robot simulators")
+            progress("simulators", 0.0, f"starting {n_robots} robot simulators")
             boot.start()
         app.prepared = prepare(pcfg, cfg.cache or default_cache_dir(), progress)
         robots = boot.result()
@@ -175,7 +191,9 @@ def start_up(app: ThriftyApp) -> None:
         app.ready.set()
         loop.start()
     except BaseException as exc:  # any start-up failure is reported to run() and the log
-        if isinstance(exc, (ThriftyError, OSError)):
+        if app.stopping.is_set():  # the server is stopping (Ctrl-C, SIGTERM): its workers were ended
+            log.info("start-up stopped: the server is stopping")
+        elif isinstance(exc, (ThriftyError, OSError)):
             log.error("start-up failed: %s", exc)  # a user's problem: one line, no traceback
         else:
             log.exception("start-up failed")
@@ -193,6 +211,7 @@ __all__ = [
     "algorithms_needed",
     "create_study_if_missing",
     "prepare_config",
+    "robots_needed",
     "start_up",
     "study_task_options",
 ]

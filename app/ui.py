@@ -166,3 +166,24 @@ def counters_md(counters: dict[str, int], fleet_step: int, steps: int) -> str:
         "pairs_found",
     )
     return f"**{step}** · " + " · ".join(f"{COUNTER_LABELS[k]} {c.get(k, 0)}" for k in shown)
+
+
+def operators_md(holding: list[int | None], away: list[int], allocation: str) -> str:
+    """Every operator seat of a condition with M > 1 operators (the experimenter page): which
+    robot each holds and whether its tab is there. Seats are numbered from 1 (``?seat=K``)."""
+    parts = []
+    for op, robot in enumerate(holding):
+        what = f"Robot {robot + 1}" if robot is not None else "no robot"
+        parts.append(f"Seat {op + 1}: {what}" + (" (away: no tab)" if op in away else ""))
+    return f"**Operators ({len(holding)}, {allocation})** · " + " · ".join(parts)
+
+
+def seat_md(seat: int | None, operators: int, note: str | None = None) -> str:
+    """The seat line of a page in a fleet with several operator seats (empty with one)."""
+    if note:
+        return f"*{note}*"
+    if seat is None or (operators <= 1 and seat == 0):
+        return ""
+    if seat >= operators:
+        return f"*Operator seat {seat + 1}: this part needs {operators} operator(s); please wait.*"
+    return f"**Operator seat {seat + 1} of {operators}**"

@@ -29,6 +29,7 @@ log = logging.getLogger(__name__)
 
 UI_HZ = 20.0
 DEFAULT_ASPECT = 16.0 / 9.0
+_NONE = object()  # no view told yet
 
 
 class PoseReader:
@@ -73,13 +74,24 @@ class SceneView:
         self.black: bool | None = None
         self.idle_text = False
         self._idle_label: Any = None
+        self.seat_focus: dict[int, int | None] = {}  # seated page -> the robot its camera frames
 
     def invalidate(self) -> None:
         """Apply the view again on the next tick (a page connected or loaded)."""
         self.shown = None
 
-    def apply(self, cond: Any, uis: list[ClientUI], participant: ClientUI | None, *, blackout: bool) -> None:
-        """Labels, status plates, which robots show, the black teleop view, the cameras."""
+    def apply(
+        self,
+        cond: Any,
+        uis: list[ClientUI],
+        participant: ClientUI | None,
+        *,
+        blackout: bool,
+        seats: dict[int, int | None] | None = None,
+    ) -> None:
+        """Labels, status plates, which robots show, the black teleop view, the cameras.
+        ``seats``: each seated page's client id -> its operator's robot; with several operators
+        each seated page's camera frames its own robot (the overview while it holds none)."""
         scene = self.scene
         for i, label in enumerate(robot_labels(cond)):
             if i < len(scene.robots) and self.labels[i] != label:
@@ -87,6 +99,8 @@ class SceneView:
                 scene.robots[i].set_label(label.text)
                 scene.robots[i].set_status_color(label.color)
         view = view_state(cond, len(scene.robots), blackout=blackout, side_view=self.side_view)
+        per_seat = cond is not None and getattr(cond, "operators", 1) > 1 and not cond.human_gated
+        seat_focus = dict(seats or {}) if per_seat else {}
         # the cameras and the side view are framed for the participant's canvas: again when its
         # shape changes (the page reports it after it loaded, and on every resize)
         aspect = _aspect(participant) or DEFAULT_ASPECT
@@ -95,8 +109,10 @@ class SceneView:
             self.shown = None
         if view == self.shown:
             self._reframe_resized(uis, view.focus)
+            self._frame_seats(uis, seat_focus)
             return
         self.shown = view
+        self.seat_focus = {}
         for rs, vis in zip(scene.robots, view.visible):
             rs.root_frame.visible = vis
             rs.label.visible = vis
@@ -105,8 +121,21 @@ class SceneView:
         scene.show_side(view.side, aspect=aspect)
         # every page's camera frames what the view shows: observers see what the participant sees
         for ui in uis:
-            if ui.role.watches:
+            if ui.role.watches and ui.client.client_id not in seat_focus:
                 self.frame(ui, view.focus)
+        self._frame_seats(uis, seat_focus)
+
+    def _frame_seats(self, uis: list[ClientUI], seat_focus: dict[int, int | None]) -> None:
+        """Several operators: each seated page's camera on its own robot, when that changes."""
+        for ui in uis:
+            cid = ui.client.client_id
+            if cid not in seat_focus:
+                continue
+            focus = seat_focus[cid]
+            if cid in self.seat_focus and self.seat_focus[cid] == focus:
+                continue
+            self.seat_focus[cid] = focus
+            self.frame(ui, focus)
 
     def frame(self, ui: ClientUI, focus: int | None) -> None:
         self.framed[ui.client.client_id] = _aspect(ui)
@@ -117,6 +146,7 @@ class SceneView:
 
     def forget(self, client_id: int) -> None:
         self.framed.pop(client_id, None)
+        self.seat_focus.pop(client_id, None)
 
     def _reframe_resized(self, uis: list[ClientUI], focus: int | None) -> None:
         """An observer's canvas changed shape (it loaded, or was resized): frame it again."""
@@ -163,8 +193,8 @@ class UILoop:
         self.scene = scene
         self.view = SceneView(app.server, scene, side_view=app.cfg.side_view)
         self.poses = [PoseReader(r) for r in robots]
-        self._view_sent: tuple[int | None, int | None] | None = None  # (participant, robot) told
-        self._view_next: tuple[int | None, int | None] | None = None  # ... to tell next tick
+        self._view_sent: dict[int, int | None] = {}  # seated page -> the robot its view was told
+        self._view_next: dict[int, int | None] = {}  # ... to tell next tick
 
     def start(self) -> UILoop:
         threading.Thread(target=self._run, name="thrifty-ui", daemon=True).start()
@@ -192,6 +222,7 @@ class UILoop:
         if ctrl is not None:
             ctrl.tick()
         activity = app.current_activity()
+        app.sync_seats(activity)  # the condition's open seats, and its operators away or not
         snap = app.snapshot(activity)
         cond = snap.condition
         # scene: poses of the robots in use
@@ -209,41 +240,63 @@ class UILoop:
             app.stats["scene_updates"] += 1
             app.stats["last_scene_ms"] = 1000 * self.scene.last_update_seconds
         uis = app.pages()
-        participant = next((ui for ui in uis if ui.role is Role.PARTICIPANT), None)
-        self.view.apply(cond, uis, participant, blackout=app.blackout)
+        participant = next((ui for ui in uis if ui.client.client_id == app.participant), None)
+        self.view.apply(cond, uis, participant, blackout=app.blackout, seats=self._seat_robots(snap))
         self._sync_page_view(snap)
         for ui in uis:
             try:
                 ui.refresh(activity, snap)
             except Exception:  # a client that went away mid-refresh
                 log.debug("refresh failed for client %s", ui.client.client_id, exc_info=True)
-        bridge, pid = app.bridge, app.participant
-        if bridge is not None and pid is not None:
-            armed = snap.serving is not None
-            if bridge.is_armed(pid) != armed:
-                bridge.arm(pid, armed)
+        bridge = app.bridge
+        if bridge is not None:
+            for cid, robot in self._seat_robots(snap).items():
+                armed = robot is not None
+                if bridge.is_armed(cid) != armed:
+                    bridge.arm(cid, armed)
         if app.experimenter is not None:
             app.experimenter.refresh(snap)
 
+    def _seat_robots(self, snap: AppSnapshot) -> dict[int, int | None]:
+        """Each seated page's client id -> the robot its operator holds now (None: none). With
+        one operator: the participant's page and the served robot, as in the one-person study."""
+        cond = snap.condition
+        out: dict[int, int | None] = {}
+        pid = self.app.participant
+        if pid is not None:
+            out[pid] = snap.serving
+        if cond is None or cond.operators <= 1:
+            return out
+        for seat, cid in self.app.seats.holders().items():
+            if seat > 0:
+                out[cid] = cond.robot_of(seat) if not cond.finished else None
+        return out
+
     def _sync_page_view(self, snap: AppSnapshot) -> None:
-        """Tell the participant's page which robot its teleop view shows (after the scene
-        messages for that view went out): its keys count only for that robot, once the page has
-        confirmed it (app.bridge.KeyBridge.show_view / key_hold)."""
-        bridge, pid = self.app.bridge, self.app.participant
+        """Tell each seated page (the participant's; with several operators every seat's) which
+        robot its teleop view shows (after the scene messages for that view went out): its keys
+        count only for that robot, once the page has confirmed it
+        (app.bridge.KeyBridge.show_view / key_hold)."""
+        bridge = self.app.bridge
         if bridge is None:
             return
-        want = (pid, snap.serving)
-        if pid is None or want == self._view_sent:
-            self._view_next = None
-            return
-        if self._view_next != want:  # one UI tick later: viser has flushed the scene's messages
-            self._view_next = want
-            return
-        try:
-            bridge.show_view(pid, snap.serving)
-            self._view_sent = want
-        except Exception:  # the page is gone or not ready: tried again next tick
-            log.debug("show_view failed", exc_info=True)
+        seats = self._seat_robots(snap)
+        for cid in list(self._view_sent):
+            if cid not in seats:  # gone, or no longer seated: its next seat starts afresh
+                self._view_sent.pop(cid, None)
+                self._view_next.pop(cid, None)
+        for cid, robot in seats.items():
+            if self._view_sent.get(cid, _NONE) == robot:
+                self._view_next.pop(cid, None)
+                continue
+            if self._view_next.get(cid, _NONE) != robot:  # one UI tick later: viser has flushed the scene
+                self._view_next[cid] = robot
+                continue
+            try:
+                bridge.show_view(cid, robot)
+                self._view_sent[cid] = robot
+            except Exception:  # the page is gone or not ready: tried again next tick
+                log.debug("show_view failed", exc_info=True)
 
 
 __all__ = ["PoseReader", "SceneView", "UILoop"]

@@ -6,6 +6,9 @@
 * Human-gated parts: every robot in use, framed by the overview camera.
 * The demo (no blackout): every robot in use, the served one framed.
 * Outside a condition: black, no text.
+* Several operator seats (robot-gated, M > 1): every robot in use (one scene for all the
+  seats' pages), each seat's camera on the robot its operator holds; a seat with none reads
+  "No robot currently needs help" in its banner.
 
 :class:`ViewState` is what ``app.ui_loop.SceneView`` applies to the scene and the pages'
 cameras (again only when it changes, or when the participant's canvas changes shape); the
@@ -50,6 +53,11 @@ def view_state(
     if cond is None:
         return ViewState(ViewKind.NONE, (False,) * n_robots, None, None, black=True, idle_text=False)
     n_used = len(cond.robots)
+    if cond.operators > 1 and not cond.human_gated:
+        # several operator seats share one scene (viser broadcasts it): every robot in use shows;
+        # each seated page's camera frames its own robot (app.ui_loop.SceneView), no side view
+        visible = tuple(i < n_used for i in range(n_robots))
+        return ViewState(ViewKind.ALL, visible, None, None, black=False, idle_text=False)
     if cond.human_gated or not blackout:
         # watch every robot; the demo frames the served one
         focus = None if cond.human_gated else cond.serving

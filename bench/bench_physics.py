@@ -119,6 +119,8 @@ def main(argv: list[str] | None = None) -> int:
         "--episodes", type=int, default=20, help="supervisor episodes per config and mode (0: skip)"
     )
     ap.add_argument("--seed-start", type=int, default=0)
+    ap.add_argument("--tasks", nargs="+", default=["peg", "stack"], choices=["peg", "stack"])
+    ap.add_argument("--modes", nargs="+", default=["continuous", "keys"], choices=["continuous", "keys"])
     ap.add_argument("--json", type=Path, default=None)
     args = ap.parse_args(argv)
     out = {
@@ -128,7 +130,7 @@ def main(argv: list[str] | None = None) -> int:
         "speed": [],
         "supervisors": [],
     }
-    for task in ("peg", "stack"):
+    for task in args.tasks if args.rounds > 0 else ():  # --rounds 0: skip the speed part
         s = speed(task, args.rounds, args.steps)
         out["speed"].append(s)
         print(
@@ -140,8 +142,8 @@ def main(argv: list[str] | None = None) -> int:
             flush=True,
         )
     if args.episodes > 0:
-        for task in ("peg", "stack"):
-            for mode in ("continuous", "keys"):
+        for task in args.tasks:
+            for mode in args.modes:
                 r = supervisors(task, mode, args.episodes, args.seed_start)
                 out["supervisors"].append(r)
                 print(

@@ -140,6 +140,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--horizon", type=int, default=None, help="default: the task's (175)")
     ap.add_argument("--json", type=Path, default=None, help="write all results here")
     ap.add_argument("--verbose", action="store_true", help="print every episode")
+    ap.add_argument("--physics", choices=["lite", "classic"], default="lite", help="robosuite's lite_physics")
     args = ap.parse_args(argv)
     if args.episodes < 1:
         ap.error("--episodes must be >= 1")
@@ -158,6 +159,7 @@ def main(argv: list[str] | None = None) -> int:
                     args.noise_std,
                     args.horizon,
                     args.verbose,
+                    physics=args.physics,
                 )
             except ThriftyError as exc:
                 print(f"error: {exc}", file=sys.stderr)

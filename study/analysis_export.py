@@ -90,6 +90,7 @@ INTERVENTIONS_COLUMNS = [
     "duration_s",
     "how_ended",
     "human_actions",
+    "operator",
 ]
 START = ("help_served", "takeover")
 END = ("help_ended", "handback")
@@ -147,6 +148,7 @@ def intervention_rows(study: Study, keep: set[str] | None = None) -> list[dict[s
                     "start_fleet_step": e["fleet_step"],
                     "start_wall": e["t_wall"],
                     "human_actions": 0,
+                    "operator": data.get("operator", 0),  # who began it (rows before the field: 0)
                     "_t0": e["t_mono"],
                 }
                 open_[robot] = row

@@ -21,6 +21,7 @@ FILES = (
     "events.csv",
     "tlx.csv",
     "interventions.csv",
+    "operators.csv",
     "transitions.hdf5",
 )
 _ROW = re.compile(r"\| (`[^|]+`(?:, `[^|]+`)*) \| (.*) \|$")
@@ -207,6 +208,16 @@ CODEBOOK: tuple[tuple[str, str, str], ...] = (
         "withdrawn",
         "1 when the participant withdrew (their rows stay in the export; the report leaves them out)",
     ),
+    (
+        "conditions.csv",
+        "operators",
+        "M: operator seats of the condition (the config's `operators`; 1 for studies written before it)",
+    ),
+    (
+        "conditions.csv",
+        "allocation",
+        'the allocation policy: `fifo` (the paper\'s queue), `fleet-thrifty`, `cur` or `random` (docs/DATA.md, "The study config")',
+    ),
     ("events.csv", "event_id", "the event's id (increasing in recording order)"),
     ("events.csv", "participant_id", "the participant (empty for events outside any session)"),
     ("events.csv", "run_id", "the step attempt it belongs to (empty between steps)"),
@@ -317,6 +328,42 @@ CODEBOOK: tuple[tuple[str, str, str], ...] = (
         "the end event's `how` (`cede`, `hand_back`, `episode_end`, `condition_end`, …)",
     ),
     ("interventions.csv", "human_actions", "`human_action` events of that robot during the period"),
+    (
+        "interventions.csv",
+        "operator",
+        "the operator who began the period (0-based seat; the `help_served` / `takeover` event's `operator`, 0 with one person and in rows written before it)",
+    ),
+    ("operators.csv", "participant_id", "the participant"),
+    ("operators.csv", "participant_index", "the participant's 0-based index"),
+    ("operators.csv", "position", "1-based position of the condition in the participant's order"),
+    ("operators.csv", "condition", "condition name from the config"),
+    ("operators.csv", "algorithm", "its algorithm"),
+    ("operators.csv", "gating", "`robot` or `human`"),
+    ("operators.csv", "status", "status of the latest attempt (as in `conditions.csv`)"),
+    ("operators.csv", "run_id", "the latest attempt's `condition_run.id`"),
+    ("operators.csv", "robots", "N: robots in the fleet"),
+    ("operators.csv", "operators", "M: operator seats of the condition"),
+    ("operators.csv", "allocation", "the allocation policy (`fifo`, `fleet-thrifty`, `cur`, `random`)"),
+    ("operators.csv", "operator", "the operator (0-based seat)"),
+    (
+        "operators.csv",
+        "interventions",
+        "control periods this operator began (`help_served` / `takeover` with this `operator`)",
+    ),
+    ("operators.csv", "human_actions", "`human_action` events with this `operator`"),
+    (
+        "operators.csv",
+        "human_seconds",
+        "the length of this operator's control periods, s (one still open closes at `condition_end`)",
+    ),
+    ("operators.csv", "robots_served", "distinct robots this operator held"),
+    (
+        "operators.csv",
+        "pairs_found",
+        "Concentration pairs in this operator's game (`game_match`; operator 0: the participant's, "
+        "seats 2..M: their own games, `operator` set)",
+    ),
+    ("operators.csv", "withdrawn", "1 when the participant withdrew"),
     (
         "transitions.hdf5",
         "data@env_args",

@@ -18,6 +18,7 @@ from pathlib import Path
 from typing import Any
 
 from study.errors import ConfigError
+from thrifty_core.fleet.allocation import POLICIES
 from thrifty_core.learning.gating import (
     ALGORITHM_NAMES,
     HUMAN_GATED_ALGORITHMS,
@@ -34,6 +35,9 @@ GATINGS = ("robot", "human")
 ORDERINGS = ("latin", "random")
 TLX_MODES = ("paper", "per_condition", "full")
 TLX_PAIRWISE_WHEN = ("session", "each_part")
+# the allocation policies (thrifty_core.fleet.allocation; fifo is the paper's queue)
+ALLOCATIONS: tuple[str, ...] = tuple(POLICIES)
+MAX_ROBOTS = 12  # the most robots a condition may have: what `serve --robots` can start (1..12)
 
 DEFAULT_CONFIG_PATH = Path(__file__).with_name("default_study.toml")
 
@@ -59,6 +63,26 @@ class ConditionConfig:
     robots: int = 3
     online_learning: bool = False
     cards: int = 24  # Concentration game size during the condition (robot-gated)
+    # M operators (participant seats), each holding at most one robot; who serves which robot
+    # is the allocation policy's (thrifty_core.fleet.allocation; fifo: the paper's queue)
+    operators: int = 1
+    allocation: str = "fifo"
+    # t_T: a preemptive policy leaves an operator on a robot at least this many fleet steps;
+    # t_R: fleet steps an operator spends on a robot that violated a constraint (hard reset)
+    min_intervention_steps: int = 3
+    hard_reset_steps: int = 5
+
+    def to_dict(self) -> dict[str, Any]:
+        """The condition's fields; the fleet keys only where they differ from their defaults."""
+        return {k: v for k, v in asdict(self).items() if FLEET_DEFAULTS.get(k, _NO_DEFAULT) != v}
+
+
+# the fleet keys of a condition, with their defaults; ``to_dict`` leaves them out at these
+# values, so a study written before they existed is stored and exported as it was
+FLEET_DEFAULTS: dict[str, Any] = {
+    k: getattr(ConditionConfig, k)
+    for k in ("operators", "allocation", "min_intervention_steps", "hard_reset_steps")
+}
 
 
 @dataclass(frozen=True)
@@ -141,7 +165,7 @@ class StudyConfig:
             "concentration": asdict(self.concentration),
             "practice": asdict(self.practice),
             "tlx": asdict(self.tlx),
-            "conditions": [asdict(c) for c in self.conditions],
+            "conditions": [c.to_dict() for c in self.conditions],
         }
 
 
@@ -204,10 +228,34 @@ class _Reader:
 
 
 _REQUIRED = object()
+_NO_DEFAULT = object()
 
 
 def default_gating(algorithm: str) -> str:
     return get_algorithm(algorithm).gating
+
+
+def _robots(r: _Reader, d: dict[str, Any], default: int, prefix: str) -> int:
+    """``robots``: 1 up to :data:`MAX_ROBOTS`."""
+    n = r.positive(d, "robots", default, prefix)
+    if n > MAX_ROBOTS:
+        raise r.fail(prefix + "robots", f"robots = {n} is above the server's maximum of {MAX_ROBOTS}")
+    return n
+
+
+def _fleet_keys(r: _Reader, d: dict[str, Any], defaults: dict[str, Any], prefix: str) -> dict[str, Any]:
+    """``operators`` (>= 1), ``allocation`` (ALLOCATIONS), ``min_intervention_steps`` and
+    ``hard_reset_steps`` (>= 0) of a condition or of ``[defaults]``."""
+    return {
+        "operators": r.positive(d, "operators", defaults["operators"], prefix),
+        "allocation": r.choice(d, "allocation", ALLOCATIONS, defaults["allocation"], prefix),
+        "min_intervention_steps": r.positive(
+            d, "min_intervention_steps", defaults["min_intervention_steps"], prefix, minimum=0
+        ),
+        "hard_reset_steps": r.positive(
+            d, "hard_reset_steps", defaults["hard_reset_steps"], prefix, minimum=0
+        ),
+    }
 
 
 def config_from_dict(raw: dict[str, Any], source: str = "<dict>") -> StudyConfig:
@@ -257,10 +305,11 @@ def config_from_dict(raw: dict[str, Any], source: str = "<dict>") -> StudyConfig
     )
 
     df = r.table(raw, "defaults", "")
-    r.check_keys(df, {"fleet_steps", "robots", "online_learning"}, "defaults.")
+    r.check_keys(df, {"fleet_steps", "robots", "online_learning", *FLEET_DEFAULTS}, "defaults.")
     d_steps = r.positive(df, "fleet_steps", ConditionConfig.fleet_steps, "defaults.")
-    d_robots = r.positive(df, "robots", ConditionConfig.robots, "defaults.")
+    d_robots = _robots(r, df, ConditionConfig.robots, "defaults.")
     d_online = r.get(df, "online_learning", bool, ConditionConfig.online_learning, "defaults.")
+    d_fleet = _fleet_keys(r, df, dict(FLEET_DEFAULTS), "defaults.")
 
     pr = r.table(raw, "practice", "")
     r.check_keys(
@@ -298,7 +347,7 @@ def config_from_dict(raw: dict[str, Any], source: str = "<dict>") -> StudyConfig
             pr, "human_gated_exploration", bool, PracticeConfig.human_gated_exploration, "practice."
         ),
         human_gated_algorithm=p_hg_alg,
-        robots=r.positive(pr, "robots", d_robots, "practice."),
+        robots=_robots(r, pr, d_robots, "practice."),
         robot_gated_min_human_actions=r.positive(
             pr,
             "robot_gated_min_human_actions",
@@ -331,7 +380,18 @@ def config_from_dict(raw: dict[str, Any], source: str = "<dict>") -> StudyConfig
         if not isinstance(c, dict):
             raise r.fail(f"conditions[{i}]", "must be a table")
         r.check_keys(
-            c, {"name", "algorithm", "gating", "fleet_steps", "robots", "online_learning", "cards"}, pre
+            c,
+            {
+                "name",
+                "algorithm",
+                "gating",
+                "fleet_steps",
+                "robots",
+                "online_learning",
+                "cards",
+                *FLEET_DEFAULTS,
+            },
+            pre,
         )
         alg = r.choice(c, "algorithm", ALGORITHMS, _REQUIRED, pre)
         cname = r.get(c, "name", str, alg, pre)
@@ -345,15 +405,31 @@ def config_from_dict(raw: dict[str, Any], source: str = "<dict>") -> StudyConfig
             raise r.fail(pre + "gating", f"{alg} is a robot-gated algorithm")
         if gating == "robot" and alg in HUMAN_GATED_ALGORITHMS:
             raise r.fail(pre + "gating", f"{alg} is a human-gated algorithm")
+        robots = _robots(r, c, d_robots, pre)
+        fleet = _fleet_keys(r, c, d_fleet, pre)
+        where = {k: (pre if k in c else "defaults.") + k for k in fleet}  # where the value was set
+        if fleet["operators"] > robots:
+            raise r.fail(
+                where["operators"],
+                f"operators = {fleet['operators']} is more than robots = {robots} "
+                "(each operator holds at most one robot)",
+            )
+        if gating == "human" and POLICIES[fleet["allocation"]].preemptive:
+            raise r.fail(
+                where["allocation"],
+                f"allocation {fleet['allocation']!r} needs a robot-gated condition "
+                "(a human-gated condition allocates fifo: each operator takes over the robot they choose)",
+            )
         conditions.append(
             ConditionConfig(
                 name=cname,
                 algorithm=alg,
                 gating=gating,
                 fleet_steps=r.positive(c, "fleet_steps", d_steps, pre),
-                robots=r.positive(c, "robots", d_robots, pre),
+                robots=robots,
                 online_learning=r.get(c, "online_learning", bool, d_online, pre),
                 cards=r.positive(c, "cards", study_cards, pre, even=True, minimum=2),
+                **fleet,
             )
         )
     return StudyConfig(

@@ -3,7 +3,8 @@
 ``export_study(db_path, out_dir)`` writes, into a new (or empty) folder:
 
 * ``participants.csv``, ``steps.csv``, ``conditions.csv``, ``events.csv``, ``tlx.csv``, with an
-  ISO 8601 column beside every Unix time, and ``interventions.csv`` (``study.analysis_export``)
+  ISO 8601 column beside every Unix time, ``interventions.csv`` (``study.analysis_export``) and
+  ``operators.csv`` (one row per participant x condition x operator)
 * ``codebook.csv``: every column's meaning (``study.codebook``)
 * ``transitions.hdf5``: every robot/human transition of the conditions, one demo per robot
   episode, in robomimic's layout (``thrifty_core.datasets``; ``load_dataset`` reads it) plus
@@ -20,7 +21,7 @@ from __future__ import annotations
 import csv
 import json
 import time
-from collections.abc import Iterator, Sequence
+from collections.abc import Container, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -36,7 +37,7 @@ from study.analysis_export import (
     with_iso,
 )
 from study.errors import ExportError
-from study.metrics import ConditionMetrics, condition_metrics
+from study.metrics import ConditionMetrics, OperatorMetrics, condition_metrics, operator_metrics
 from study.outdir import atomic_folder  # re-exported for older imports
 from study.protocol import Study
 from study.store import SOFTWARE, StoredEvent
@@ -143,6 +144,29 @@ TLX_COLUMNS = [
 # analysis columns (docs/DATA.md): withdrawal marks, and an ISO 8601 time beside every Unix one
 PARTICIPANTS_COLUMNS += ["withdrawn", "withdrawn_reason"]
 CONDITIONS_COLUMNS += ["withdrawn"]
+# the fleet's shape (issue 14): M operators and the allocation policy (1 and fifo before them)
+CONDITIONS_COLUMNS += ["operators", "allocation"]
+# one row per participant x condition (latest attempt) x operator
+OPERATORS_COLUMNS = [
+    "participant_id",
+    "participant_index",
+    "position",
+    "condition",
+    "algorithm",
+    "gating",
+    "status",
+    "run_id",
+    "robots",
+    "operators",
+    "allocation",
+    "operator",
+    "interventions",
+    "human_actions",
+    "human_seconds",
+    "robots_served",
+    "pairs_found",
+    "withdrawn",
+]
 PARTICIPANTS_COLUMNS, STEPS_COLUMNS, CONDITIONS_COLUMNS, EVENTS_COLUMNS, TLX_COLUMNS = (
     with_iso(c)
     for c in (PARTICIPANTS_COLUMNS, STEPS_COLUMNS, CONDITIONS_COLUMNS, EVENTS_COLUMNS, TLX_COLUMNS)
@@ -154,6 +178,7 @@ CSV_COLUMNS = {
     "events.csv": EVENTS_COLUMNS,
     "tlx.csv": TLX_COLUMNS,
     "interventions.csv": INTERVENTIONS_COLUMNS,
+    "operators.csv": OPERATORS_COLUMNS,
 }
 TRANSITIONS_FILE = "transitions.hdf5"
 ACTION_MODES = {"robot_action": 0, "human_action": 1}  # -1: offline (mode given in data)
@@ -210,6 +235,9 @@ class ConditionRow:
     steps_run: int | None = None
     ended_by: str | None = None
     end_reason: str = ""
+    operators: int = 1  # the step's params (1 and fifo for studies written before them)
+    allocation: str = "fifo"
+    operator_metrics: list[OperatorMetrics] | None = None  # None for a condition that never started
 
     @property
     def ended_early(self) -> bool:
@@ -234,6 +262,8 @@ class ConditionRow:
                 "ended_wall",
                 "ended_by",
                 "end_reason",
+                "operators",
+                "allocation",
             )
         }
         if self.metrics is not None:
@@ -272,9 +302,13 @@ def collect_condition_rows(study: Study) -> list[ConditionRow]:
     out = []
     for key, r in latest.items():
         params = json.loads(r["params"])
+        operators = int(params.get("operators", 1))
         metrics = None
+        per_operator = None
         if r["started_wall"] is not None:
-            metrics = condition_metrics(list(study.store.iter_events(r["id"])))
+            events = list(study.store.iter_events(r["id"]))
+            metrics = condition_metrics(events)
+            per_operator = operator_metrics(events, operators)
         out.append(
             ConditionRow(
                 participant_id=r["pid"],
@@ -295,9 +329,41 @@ def collect_condition_rows(study: Study) -> list[ConditionRow]:
                 steps_run=r.get("steps_run"),
                 ended_by=r.get("ended_by"),
                 end_reason=r["reason"] if r["status"] in ("ended_early", "aborted") else "",
+                operators=operators,
+                allocation=str(params.get("allocation", "fifo")),
+                operator_metrics=per_operator,
             )
         )
     out.sort(key=lambda c: (c.participant_index, c.position))
+    return out
+
+
+def operator_rows(rows: Sequence[ConditionRow], withdrawn: Container[str]) -> list[dict[str, Any]]:
+    """operators.csv: per condition row, one row per operator 0..M-1 (figures empty for a
+    condition that never started)."""
+    out: list[dict[str, Any]] = []
+    for c in rows:
+        per = c.operator_metrics
+        ops: list[OperatorMetrics | None] = list(per) if per is not None else [None] * max(1, c.operators)
+        for k, m in enumerate(ops):
+            row: dict[str, Any] = {
+                "participant_id": c.participant_id,
+                "participant_index": c.participant_index,
+                "position": c.position,
+                "condition": c.condition,
+                "algorithm": c.algorithm,
+                "gating": c.gating,
+                "status": c.status,
+                "run_id": c.run_id,
+                "robots": c.robots,
+                "operators": c.operators,
+                "allocation": c.allocation,
+                "operator": k if m is None else m.operator,
+                "withdrawn": c.participant_id in withdrawn,
+            }
+            if m is not None:
+                row.update(m.as_dict(), human_seconds=_seconds(m.human_seconds))
+            out.append(row)
     return out
 
 
@@ -643,12 +709,12 @@ def export_study(
             )
         counts["steps.csv"] = _write_csv(tmp / "steps.csv", STEPS_COLUMNS, srows)
 
-        crow = [
-            {**c.as_csv(), "withdrawn": c.participant_id in gone}
-            for c in collect_condition_rows(study)
-            if kept(c.participant_id)
-        ]
+        crows = [c for c in collect_condition_rows(study) if kept(c.participant_id)]
+        crow = [{**c.as_csv(), "withdrawn": c.participant_id in gone} for c in crows]
         counts["conditions.csv"] = _write_csv(tmp / "conditions.csv", CONDITIONS_COLUMNS, crow)
+        counts["operators.csv"] = _write_csv(
+            tmp / "operators.csv", OPERATORS_COLUMNS, operator_rows(crows, gone)
+        )
 
         def event_rows() -> Iterator[dict[str, Any]]:
             for e in study.store.iter_events():

@@ -14,8 +14,8 @@ from collections.abc import Iterable, Sequence
 from dataclasses import asdict, dataclass
 from typing import Any
 
-from thrifty_core.counters import SLOW_REALTIME_FACTOR, Counters, HasEvent
-from thrifty_core.events import Event
+from thrifty_core.counters import CONTROL_END, CONTROL_START, SLOW_REALTIME_FACTOR, Counters, HasEvent
+from thrifty_core.events import ConditionEnd, Event, GameMatch, HumanAction
 
 # the events of a run: typed events, or stored rows (study.store.StoredEvent: read as .event)
 _Ev = Event | HasEvent
@@ -107,6 +107,72 @@ def condition_metrics(events: Sequence[_Ev]) -> ConditionMetrics:
         pace_s=c.pace_s,
         clock=c.clock,
     )
+
+
+@dataclass(frozen=True)
+class OperatorMetrics:
+    """One operator's share of a run (``operators.csv``; docs/DATA.md "Metric definitions")."""
+
+    operator: int
+    interventions: int  # control periods this operator began
+    human_actions: int  # ``human_action`` events with this operator
+    human_seconds: float  # the length of this operator's control periods
+    robots_served: int  # distinct robots this operator held
+    pairs_found: int = 0  # Concentration pairs in this operator's own game (seat 0: the participant's)
+
+    def as_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+
+def operator_metrics(events: Sequence[_Ev], operators: int = 1) -> list[OperatorMetrics]:
+    """Per operator 0..``operators``-1 (and any other operator the events name): the control
+    periods (as :class:`~thrifty_core.counters.Counters` defines them) that operator began,
+    their length, the robots they were on, and the operator's human actions. A period belongs
+    to the operator of the event that began it (``help_served`` / ``takeover``; rows written
+    before the field read as operator 0); one still open closes at the end of the run."""
+    begun: dict[int, int] = {}
+    actions: dict[int, int] = {}
+    pairs: dict[int, int] = {}
+    spans: dict[int, list[tuple[float, float]]] = {}
+    robots: dict[int, set[Any]] = {}
+    open_: dict[Any, tuple[int, float]] = {}  # robot -> (operator, start)
+    end: float | None = None
+    last: float | None = None
+    for x in events:
+        e = x if isinstance(x, Event) else x.event
+        t = float(e.t_mono)
+        last = t
+        if isinstance(e, CONTROL_START):
+            if e.robot not in open_:
+                op = int(e.operator)
+                open_[e.robot] = (op, t)
+                begun[op] = begun.get(op, 0) + 1
+                robots.setdefault(op, set()).add(e.robot)
+        elif isinstance(e, CONTROL_END):
+            if e.robot in open_:
+                op, t0 = open_.pop(e.robot)
+                spans.setdefault(op, []).append((t0, t))
+        elif isinstance(e, HumanAction):
+            actions[int(e.operator)] = actions.get(int(e.operator), 0) + 1
+        elif isinstance(e, GameMatch):
+            pairs[int(e.operator or 0)] = pairs.get(int(e.operator or 0), 0) + 1
+        elif isinstance(e, ConditionEnd):
+            end = t
+    stop = end if end is not None else last
+    for op, t0 in open_.values():
+        spans.setdefault(op, []).append((t0, max(t0, stop if stop is not None else t0)))
+    ids = sorted(set(range(max(1, int(operators)))) | set(begun) | set(actions) | set(pairs))
+    return [
+        OperatorMetrics(
+            operator=op,
+            interventions=begun.get(op, 0),
+            human_actions=actions.get(op, 0),
+            human_seconds=union_length(spans.get(op, [])),
+            robots_served=len(robots.get(op, ())),
+            pairs_found=pairs.get(op, 0),
+        )
+        for op in ids
+    ]
 
 
 def mean_sd(values: Sequence[float]) -> tuple[float | None, float | None]:

@@ -188,6 +188,12 @@ def build_plan(config: StudyConfig, order: list[int], participant_id: str = "") 
         params = {
             "fleet_steps": c.fleet_steps,
             "robots": c.robots,
+            # the fleet's shape (app.session passes them to app.live.LiveCondition): M operator
+            # seats, the allocation policy, t_T and t_R (docs/DATA.md "The study config")
+            "operators": c.operators,
+            "allocation": c.allocation,
+            "min_intervention_steps": c.min_intervention_steps,
+            "hard_reset_steps": c.hard_reset_steps,
             "online_learning": c.online_learning,
             "task": task,
             "of": len(order),
@@ -254,6 +260,15 @@ def _tlx_title(step: Step) -> str:
     return f"NASA-TLX ({p.get('mode')}): {what}"
 
 
+def _fleet_title(step: Step) -> str:
+    """``, 6 robots, 2 operators, cur`` for a fleet other than one operator with FIFO."""
+    p = step.params
+    ops, alloc = int(p.get("operators", 1)), str(p.get("allocation", "fifo"))
+    if ops == 1 and alloc == "fifo":
+        return ""
+    return f", {p.get('robots')} robots, {ops} operator{'s' if ops > 1 else ''}, {alloc}"
+
+
 _TITLES: dict[StepKind, Callable[[Step], str]] = {
     StepKind.PRACTICE_CONCENTRATION: lambda s: f"Practice: Concentration ({s.params.get('cards')} cards)",
     StepKind.PRACTICE_OPERATOR_DEMO: lambda s: (
@@ -265,7 +280,7 @@ _TITLES: dict[StepKind, Callable[[Step], str]] = {
     StepKind.PRACTICE_HUMAN_GATED: lambda s: "Practice: explore the human-gated interface",
     StepKind.CONDITION: lambda s: (
         f"Condition {s.position}/{s.params.get('of')}: {s.condition} "
-        f"({s.algorithm}, {s.gating}-gated, {s.params.get('fleet_steps')} fleet steps)"
+        f"({s.algorithm}, {s.gating}-gated, {s.params.get('fleet_steps')} fleet steps{_fleet_title(s)})"
     ),
     StepKind.TLX: _tlx_title,
 }

@@ -9,7 +9,9 @@ before their fleet steps) are listed in their own section and left out of Table 
 and the statistics unless ``include_ended_early=True`` (then they are marked). Each run's
 real-time factor is shown; runs below 0.9x real time are flagged (their times are inflated).
 The "Statistics (within-subject)" section and ``stats.csv`` hold the Friedman and pairwise
-Wilcoxon tests of the counted runs (``study.stats``). Withdrawn participants
+Wilcoxon tests of the counted runs (``study.stats``). "Operators" gives each operator's share
+of each condition (``operators.csv``) and "Allocation policies" the counted runs grouped by
+gating, allocation policy and number of operators. Withdrawn participants
 (``study.withdrawal``) are left out of everything and listed under "Withdrawn".
 """
 
@@ -96,6 +98,66 @@ def _rtf_cell(runs: list) -> str:
     lo, hi = min(f), max(f)
     cell = f"{lo:.2f}x" if abs(hi - lo) < 0.005 else f"{lo:.2f}-{hi:.2f}x"
     return cell + (" ⚠️" if lo < SLOW_REALTIME_FACTOR else "")
+
+
+OPERATOR_METRICS = (
+    ("interventions", "Interventions"),
+    ("human_actions", "Human actions"),
+    ("human_seconds", "Human time (s)"),
+    ("robots_served", "Robots served"),
+)
+POLICY_METRICS = (
+    "robot_successes",
+    "interventions",
+    "human_actions",
+    "human_teleop_s",
+    "queue_wait_mean_s",
+)
+
+
+def _operator_lines(cfg: Any, done: list, vals: dict[str, dict[str, list[float]]]) -> list[str]:
+    """The "Operators" table (each operator's share of each condition, mean ± sd over the
+    counted runs) and the "Allocation policies" table (the counted runs by gating, policy and M)."""
+    lines = ["## Operators", ""]
+    lines.append(
+        "Each operator is one participant seat; a control period belongs to the operator who "
+        "began it (operators.csv; docs/DATA.md). With one operator these are the task scores above."
+    )
+    lines.append("")
+    rows = []
+    for c in cfg.conditions:
+        per: dict[int, dict[str, list[float]]] = {
+            k: {m: [] for m, _ in OPERATOR_METRICS} for k in range(c.operators)
+        }
+        for r in done:
+            if r.condition != c.name or r.operator_metrics is None:
+                continue
+            for om in r.operator_metrics:
+                d = om.as_dict()
+                for m, _ in OPERATOR_METRICS:
+                    per.setdefault(om.operator, {x: [] for x, _ in OPERATOR_METRICS})[m].append(float(d[m]))
+        for k in sorted(per):
+            rows.append([c.name, str(k)] + [fmt_mean_sd(per[k][m]) for m, _ in OPERATOR_METRICS])
+    lines += _table(["Condition", "Operator"] + [label for _, label in OPERATOR_METRICS], rows)
+    lines += ["", "## Allocation policies", ""]
+    lines.append(
+        "The counted runs grouped by gating, allocation policy and number of operators (mean ± sd over runs)."
+    )
+    lines.append("")
+    label = dict(METRICS)
+    groups: dict[tuple[str, str, int], list[str]] = {}
+    for c in cfg.conditions:
+        groups.setdefault((c.gating, c.allocation, c.operators), []).append(c.name)
+    prow = []
+    for (gating, alloc, ops), conds in groups.items():
+        runs = [r for r in done if r.condition in conds]
+        cells = [fmt_mean_sd([v for n in conds for v in vals[n][k]]) for k in POLICY_METRICS]
+        prow.append([gating, alloc, str(ops), ", ".join(conds), str(len(runs))] + cells)
+    lines += _table(
+        ["Gating", "Allocation", "Operators", "Conditions", "Runs"] + [label[k] for k in POLICY_METRICS], prow
+    )
+    lines.append("")
+    return lines
 
 
 def write_report(
@@ -210,6 +272,8 @@ def write_report(
                 "Gating",
                 "Fleet steps",
                 "Robots",
+                "Operators",
+                "Allocation",
                 "Completed runs",
                 "Ended early",
                 "Real-time factor",
@@ -221,6 +285,8 @@ def write_report(
                     c.gating,
                     _steps_cell(c.fleet_steps, [r for r in done if r.status == "completed"], c.name),
                     str(c.robots),
+                    str(c.operators),
+                    c.allocation,
                     str(len([r for r in done if r.condition == c.name and r.status == "completed"])),
                     str(len([r for r in early if r.condition == c.name]))
                     + (" (counted)" if include_ended_early and c.name in early_in else ""),
@@ -260,6 +326,7 @@ def write_report(
             [[n] + [fmt_mean_sd(vals[n][k]) for k in score_keys] for n in names],
         )
         lines += ["", "![Scores](scores.png)", "", "![Interventions](interventions.png)", ""]
+        lines += _operator_lines(cfg, done, vals)
         rng = "1 (very low) - 5 (very high)" if tlx_mode != "full" else "0-100"
         lines += [f"## NASA-TLX ({tlx_mode}; {rng})", ""]
         if tlx_mode == "full":

@@ -63,10 +63,12 @@ SAMPLES: list[ev.Event] = [
     ev.PolicySwap(version=2, swaps=1),
     ev.GameFlip(card=3, face=1, game=0),
     ev.GameMatch(face=1, pairs=1, total_pairs=4, game=0),
+    ev.GameMatch(face=2, pairs=1, game=0, operator=1),
     ev.GameMiss(cards=[3, 5], game=0),
     ev.GameNew(cards=12, game=1),
     ev.Chime(robot=2),
     ev.ConstraintViolation(robot=1, constraint="object_off_table", episode=2, t=30, hard_reset_steps=5),
+    ev.OperatorAway(fleet_step=7, operator=1, away=True),
     ev.Note(text="hello"),
     ev.Error(message="RuntimeError: boom"),
     ev.WorkerRestarted(

@@ -9,7 +9,7 @@ import pytest
 
 from thrifty_core.errors import ThriftyError
 from thrifty_core.experiment import Experiment, ExperimentConfig, RunState, summarize
-from thrifty_core.tables import aggregate, csv_text, markdown
+from thrifty_core.tables import aggregate, csv_text, markdown, wilson
 
 
 def ep(success, human, robot, ints):
@@ -48,11 +48,38 @@ def test_summary_is_computed_as_in_the_appendix_tables():
     rows = aggregate([s, dict(s, seed=1, auto_success=48)])
     assert rows[0]["seeds"] == 2 and rows[0]["auto_success"] == 100 and rows[0]["auto_episodes"] == 200
     md = markdown(rows)
-    assert "| Ours: ThriftyDAgger | 2.00 ± 1.00 | 40.0 ± 10.0 | 30.0 ±" in md and "100/200" in md
+    assert "| Ours: ThriftyDAgger | 2.00 ± 1.00 | 40.0 ± 10.0 | 30.0 ±" in md
+    # success pooled over seeds with its Wilson interval; totals as mean ± sd over the seeds
+    assert "| 100/200 [0.43, 0.57] | 6 ± 0 | 2777 ± 0 | 225 ± 0 | 4/6 [0.30, 0.90] |" in md
+    assert rows[0]["auto_rate_sd"] == pytest.approx(np.std([0.52, 0.48], ddof=1))
     assert csv_text(rows).splitlines()[0].startswith("algo,task,seeds,ints_mean")
     # no execution phase / classifier in this state: N/A, not zeros
     assert s["exec_t_ints"] is None and s["unsafe_fraction_initial"] is None
     assert "| Ours: ThriftyDAgger | N/A | N/A | N/A | N/A | N/A | N/A | 2 |" in md
+
+
+def test_wilson_interval_and_spread_over_seeds():
+    # Wilson score interval, checked against its closed form at the edges and a textbook value
+    lo, hi = wilson(0, 10)
+    assert lo == 0.0 and hi == pytest.approx(1.959964**2 / 10 / (1 + 1.959964**2 / 10), abs=1e-6)
+    assert wilson(10, 10)[1] == pytest.approx(1.0) and wilson(10, 10)[0] == pytest.approx(1 - hi, abs=1e-9)
+    assert wilson(52, 100) == pytest.approx((0.4231, 0.6153), abs=1e-4)
+    assert wilson(3, 0) == (None, None) and wilson(None, 5) == (None, None)
+    # one seed: no sd, the cell is the plain total; three seeds: sample sd (ddof 1)
+    base = summarize(
+        ExperimentConfig(algo="thrifty"),
+        RunState(iteration=1, env_steps=10, auto_success=5, auto_episodes=10, robot_mode_steps=10,
+                 phase="complete", episodes=[ep(True, 3, 4, 1)]),
+    )  # fmt: skip
+    one = aggregate([base])[0]
+    assert one["t_ints_sd"] is None and one["auto_rate_sd"] is None
+    three = aggregate(
+        [dict(base, seed=i, t_ints=v, auto_success=a) for i, (v, a) in enumerate([(1, 2), (4, 5), (7, 8)])]
+    )
+    assert three[0]["t_ints"] == 4 and three[0]["t_ints_sd"] == pytest.approx(3.0)
+    assert three[0]["auto_rate_sd"] == pytest.approx(0.3)
+    assert (three[0]["auto_ci_lo"], three[0]["auto_ci_hi"]) == wilson(15, 30)
+    assert "| 15/30 [" in markdown(three) and "| 4 ± 3 |" in markdown(three)
 
 
 def test_execution_metrics_and_unsafe_fraction_in_the_summary_and_table():
@@ -79,7 +106,7 @@ def test_execution_metrics_and_unsafe_fraction_in_the_summary_and_table():
     assert s["unsafe_fraction_initial"] == pytest.approx(0.19985, abs=1e-4)
     assert s["unsafe_fraction_last"] == 0.05
     md = markdown(aggregate([s]))
-    assert "| SafeDAgger | 3 | 32 | 315 | 2/3 | 0.0095 | 0.200 → 0.050 | 1 |" in md
+    assert "| SafeDAgger | 3 | 32 | 315 | 2/3 [0.21, 0.94] | 0.0095 | 0.200 → 0.050 | 1 |" in md
     assert "exec_t_ints" in csv_text(aggregate([s])).splitlines()[0]
 
 

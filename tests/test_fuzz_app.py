@@ -460,7 +460,7 @@ def run_bot_cli(argv: list[str]) -> tuple[int, str]:
         (["serve", "--port", "-5", "--demo"], "--port must be 0..65535"),
         (["serve", "--port", "99999", "--demo"], "--port must be 0..65535"),
         (["serve", "--port", "abc", "--demo"], ""),
-        (["serve", "--robots", "0", "--demo"], "--robots must be 1..6"),
+        (["serve", "--robots", "0", "--demo"], "--robots must be 1..12"),
         (["serve", "--speed", "-1", "--demo"], "--speed must be >= 0"),
         (["serve", "--speed", "nan-ish", "--demo"], ""),
         (["serve", "--host", "0.0.0.0", "--demo"], "--token"),

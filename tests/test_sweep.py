@@ -272,3 +272,145 @@ def test_a_grid_runs_on_an_existing_ray_cluster(tmp_path):
     finally:
         head.terminate()
         head.wait(timeout=60)
+
+
+# ---------------------------------------------------------------------------- [fleet] grids
+
+
+def write_fleet_config(
+    path: Path,
+    *,
+    task="fake",
+    robots=(2, 3),
+    operators=(1, 2),
+    policies=("fifo", "cur"),
+    steps=20,
+    out="fgrid",
+    extra="",
+) -> Path:
+    lines = [
+        "[fleet]",
+        f"task = {json.dumps(task)}",
+        f"robots = {json.dumps(list(robots))}",
+        f"operators = {json.dumps(list(operators))}",
+        f"policies = {json.dumps(list(policies))}",
+        f"steps = {json.dumps(steps)}",
+        f"out = {json.dumps(out)}",
+    ]
+    path.write_text("\n".join(lines) + "\n" + extra)
+    return path
+
+
+@pytest.mark.parametrize(
+    "kwargs, expected",
+    [
+        ({"robots": [2], "operators": [1, 3]}, "run fake-n2-m3-seed0: operators = 3 is more than robots = 2"),
+        ({"operators": [0, 1]}, "[fleet] operators must be >= 1, got 0"),
+        ({"robots": [33]}, "run fake-n33-m1-seed0: robots = 33 is above the configured maximum of 32"),
+        ({"policies": ["fifo", "lifo"]}, "unknown allocation 'lifo'"),
+        ({"policies": ["cur", "cur"]}, "[fleet] policies lists a name twice"),
+        ({"policies": []}, "[fleet] policies is empty"),
+        ({"robots": [2, 2]}, "[fleet] robots lists a value twice"),
+        ({"robots": "4"}, "[fleet] robots must be a list of integers"),
+        ({"task": "cube"}, "[fleet] task: 'cube'; choose one of peg, stack, fake"),
+        ({"steps": 0}, "[fleet] steps must be an integer >= 1, got 0"),
+        ({"extra": "reaction_s = -1\n"}, "[fleet] reaction_s must be a number of seconds >= 0"),
+        ({"extra": "hard_reset_steps = -2\n"}, "[fleet] hard_reset_steps must be an integer >= 0"),
+        ({"extra": "robot = 3\n"}, "[fleet] unknown key 'robot'"),
+        ({"extra": 'checkpoint = "ckpt"\n'}, "the fake task has its own scripted policy"),
+        ({"task": "peg", "extra": 'checkpoint = "ckpt"\n'}, "ckpt: no such folder"),
+        ({"extra": "[sweep]\nseeds = [0]\n"}, "unknown table or key 'sweep' next to [fleet]"),
+    ],
+)
+def test_bad_fleet_configs_are_refused_with_one_line_and_nothing_made(tmp_path, capsys, kwargs, expected):
+    cfg = write_fleet_config(tmp_path / "fleet.toml", **kwargs)
+    before = snapshot(tmp_path)
+    line = refused(capsys, ["sweep", str(cfg)])
+    assert expected in line and "fleet.toml" in line
+    assert snapshot(tmp_path) == before  # no out folder, no Ray, no policy prepared
+
+
+def test_a_fleet_grid_has_a_cell_per_robots_operators_and_seed(tmp_path):
+    cfg = load_sweep(write_fleet_config(tmp_path / "fleet.toml", extra="seeds = [1, 2]\nreaction_s = 0.5\n"))
+    names = [c.name for c in cfg.cells()]
+    assert names == [f"fake-n{n}-m{m}-seed{s}" for n in (2, 3) for m in (1, 2) for s in (1, 2)]
+    c = cfg.cells()[-1]
+    assert c.folder == tmp_path / "fgrid" / "fake-n3-m2-seed2"
+    assert (c.config.robots, c.config.operators, c.config.seed, c.config.policies) == (
+        3,
+        2,
+        2,
+        ("fifo", "cur"),
+    )
+    assert (c.config.reaction_s, c.config.min_intervention_steps, c.config.hard_reset_steps) == (0.5, 3, 5)
+
+
+def test_a_fleet_out_folder_with_other_runs_is_refused_and_leftovers_are_allowed(tmp_path, capsys):
+    from thrifty_core.sweep import check_fleet_out
+
+    cfg_path = write_fleet_config(tmp_path / "fleet.toml")
+    grid = tmp_path / "fgrid"
+    cell = grid / "fake-n2-m1-seed0"
+    cell.mkdir(parents=True)
+    (grid / ".fake-n2-m1-seed0.tmp-abc123").mkdir()  # an interrupted cell's temp folder
+    (cell / "config.json").write_text(
+        json.dumps({**load_sweep(cfg_path).cells()[0].settings(), "fleet_steps_per_s": {}})
+    )
+    finished, todo = check_fleet_out(load_sweep(cfg_path))
+    assert not finished and len(todo) == 4  # no metrics.csv: not finished
+    (cell / "config.json").write_text(json.dumps({**load_sweep(cfg_path).cells()[0].settings(), "steps": 21}))
+    before = snapshot(tmp_path)
+    line = refused(capsys, ["sweep", str(cfg_path)])
+    assert "holds runs of another config: fake-n2-m1-seed0 differs in steps" in line
+    (cell / "config.json").unlink()
+    (grid / "notes.txt").write_text("mine")
+    assert "not part of this sweep (notes.txt)" in refused(capsys, ["sweep", str(cfg_path)])
+    assert snapshot(tmp_path) == sorted(
+        [p for p in before if not p.endswith("config.json")] + ["fgrid/notes.txt"]
+    )
+
+
+def test_a_fleet_grid_on_local_ray_writes_a_folder_per_cell_and_one_table(tmp_path):
+    """Two fake-task fleet-bench runs (N = 3, M in {1, 2}) as Ray tasks: each cell's folder is a
+    fleet-bench folder, the combined table has its rows; a re-run skips them (no Ray). The grid's
+    product over N, M and seeds is tested above without Ray."""
+    pytest.importorskip("ray")
+    import csv
+
+    cfg = write_fleet_config(tmp_path / "fleet.toml", robots=[3])
+    first = run_sweep_cli(cfg, tmp_path)
+    assert first.returncode == 0, first.stderr
+    assert "sweep: 2 fleet-bench run(s) on Ray (0 finished before)" in first.stderr
+    assert "2 of 2 fleet-bench runs finished (0 before this sweep), 0 failed" in first.stdout
+    grid = tmp_path / "fgrid"
+    table = list(csv.DictReader((grid / "table.csv").open(encoding="utf-8")))
+    assert [(r["robots"], r["operators"], r["policy"]) for r in table] == [
+        (str(n), str(m), p) for n in (3,) for m in (1, 2) for p in ("fifo", "cur")
+    ]
+    for n in (3,):
+        for m in (1, 2):
+            folder = grid / f"fake-n{n}-m{m}-seed0"
+            meta = json.loads((folder / "config.json").read_text())
+            assert (meta["robots"], meta["operators"], meta["steps"], meta["task"]) == (n, m, 20, "fake")
+            rows = list(csv.DictReader((folder / "metrics.csv").open(encoding="utf-8")))
+            assert [r["policy"] for r in rows] == ["fifo", "cur"]
+            assert (folder / "metrics.png").is_file() and (folder / "events-cur.jsonl.gz").is_file()
+            mine = [
+                {k: v for k, v in r.items() if k not in ("cell", "task", "robots", "operators", "seed")}
+                for r in table
+                if r["cell"] == folder.name
+            ]
+            assert [{k: v for k, v in r.items() if k != "fleet_steps_per_s"} for r in mine] == rows
+            assert [float(r["fleet_steps_per_s"]) for r in mine] == [
+                meta["fleet_steps_per_s"][p] for p in ("fifo", "cur")
+            ]
+            assert all(0 <= float(r["operator_busy"]) <= 1 for r in rows)
+            assert sum(int(r["human_actions"]) for r in rows) > 0
+    assert "| fake | 3 | 2 | 0 | cur |" in first.stdout
+    assert (grid / "logs" / "fake-n3-m2-seed0.log").read_text().count("done fake-n3-m2-seed0") == 1
+
+    second = run_sweep_cli(cfg, tmp_path)
+    assert second.returncode == 0, second.stderr
+    assert f"skip {grid / 'fake-n3-m1-seed0'} (finished)" in second.stderr and "on Ray" not in second.stderr
+    assert "2 of 2 fleet-bench runs finished (2 before this sweep), 0 failed" in second.stdout
+    assert list(csv.DictReader((grid / "table.csv").open(encoding="utf-8"))) == table

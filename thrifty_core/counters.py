@@ -17,7 +17,8 @@ Definitions (docs/DATA.md "Metric definitions"):
   ``condition_end`` (a period cut off by the end of the condition is not a switch);
 * ``human_actions`` / ``robot_actions`` / ``robot_successes`` / ``episodes`` /
   ``pairs_found``: ``human_action`` / ``robot_action`` / ``success`` / ``episode_end`` /
-  ``game_match`` events.
+  ``game_match`` events (``pairs_found``: the participant's game only; the games of operator
+  seats 2..M carry ``operator`` and are counted per operator in ``operators.csv``).
 
 The fold also keeps what the durations need (control periods, queue waits, start and end
 times, the fleet steps and the pace): see :meth:`Counters.control_intervals`.
@@ -147,6 +148,8 @@ class Counters:
             if e.fleet_step is not None:
                 self.max_fleet_step = max(self.max_fleet_step, int(e.fleet_step))
             name = _SIMPLE.get(type(e))
+            if isinstance(e, GameMatch) and e.operator:  # pairs_found: the participant's game only
+                name = None
             if name is not None:
                 setattr(self, name, getattr(self, name) + 1)
             if isinstance(e, HelpRequest):

@@ -23,3 +23,10 @@ class UnknownNameError(ThriftyError, KeyError):
 
 class DatasetError(ThriftyError):
     """A dataset file that is missing, unreadable or in the wrong layout."""
+
+
+class Terminated(KeyboardInterrupt):
+    """SIGTERM (``kill PID``), raised by the CLI's handler in the main thread: it unwinds like
+    Ctrl-C, so every ``finally`` runs; the CLI then ends the worker processes still running
+    (a SIGTERM reaches only this process) and exits 143. Code that treats Ctrl-C as "stop
+    quietly" must re-raise this one after cleaning up."""

@@ -203,6 +203,16 @@ class ConstraintViolation(Event):
     hard_reset_steps: int | None = optional()
 
 
+@dataclass(frozen=True, kw_only=True, eq=False)
+class OperatorAway(Event):
+    """An operator's seat lost its page (`away` true: the tab closed) or has one again (false),
+    with several operators (`operator`); their held robot waits meanwhile under FIFO"""
+
+    type: ClassVar[str] = "operator_away"
+    operator: int
+    away: bool
+
+
 # ---------------------------------------------------------------------------- actions and keys
 @dataclass(frozen=True, kw_only=True, eq=False)
 class _Action(Event):
@@ -312,42 +322,47 @@ class PolicySwap(Event):
 # ---------------------------------------------------------------------------- Concentration
 @dataclass(frozen=True, kw_only=True, eq=False)
 class GameFlip(Event):
-    """Concentration: `card`, `face`, `game`"""
+    """Concentration: `card`, `face`, `game`, `operator` (the game events of operator seats 2..M,
+    each with its own game; absent: the participant's, operator 0)"""
 
     type: ClassVar[str] = "game_flip"
     card: int
     face: str | int | None  # the card's picture (the fake session numbers them)
     game: int
+    operator: int | None = optional()
 
 
 @dataclass(frozen=True, kw_only=True, eq=False)
 class GameMatch(Event):
     """Concentration: a pair found: `face`, `pairs` (pairs so far in this game),
-    `total_pairs` (in all games), `game`"""
+    `total_pairs` (in all games), `game`, `operator` (as in `game_flip`)"""
 
     type: ClassVar[str] = "game_match"
     face: str | int | None
     pairs: int
     total_pairs: int | None = optional()
     game: int
+    operator: int | None = optional()
 
 
 @dataclass(frozen=True, kw_only=True, eq=False)
 class GameMiss(Event):
-    """Concentration: two `cards` that do not match, `game`"""
+    """Concentration: two `cards` that do not match, `game`, `operator` (as in `game_flip`)"""
 
     type: ClassVar[str] = "game_miss"
     cards: Sequence[int | None]
     game: int
+    operator: int | None = optional()
 
 
 @dataclass(frozen=True, kw_only=True, eq=False)
 class GameNew(Event):
-    """Concentration: a new shuffled game: `cards`, `game`"""
+    """Concentration: a new shuffled game: `cards`, `game`, `operator` (as in `game_flip`)"""
 
     type: ClassVar[str] = "game_new"
     cards: int
     game: int
+    operator: int | None = optional()
 
 
 # ---------------------------------------------------------------------------- the rest

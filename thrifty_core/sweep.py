@@ -22,6 +22,23 @@ finished run is printed and written to ``OUT/table.md`` and ``OUT/table.csv``.
 
 Everything up to :func:`run_sweep` is pure (no Ray): the config is read and checked, and
 every cell's configuration validated, before Ray is imported or a folder is made.
+
+A config with a ``[fleet]`` table instead is a grid of ``thrifty-study fleet-bench`` runs::
+
+    [fleet]
+    task = "peg"                  # peg, stack, fake
+    robots = [10, 20]             # N
+    operators = [2, 4]            # M (every M <= every N, else refused)
+    policies = ["fifo", "fleet-thrifty", "cur", "random"]
+    steps = 200
+    out = "runs/fleet-sweep"      # one fleet-bench folder per cell: OUT/<task>-n<N>-m<M>-seed<S>/
+    # optional: seeds = [0], reaction_s = 1.1, min_intervention_steps = 3, hard_reset_steps = 5,
+    #           checkpoint = "DIR" (a robot-gated agent), cache = "DIR" (the prepared policy's cache)
+
+Its cells (:class:`FleetCell`) are run by ``app/fleet_bench.py`` (:func:`app.fleet_bench.run_fleet_sweep`),
+each a Ray task that asks for min(N, a node's CPUs) CPUs; a finished cell (its folder has
+``metrics.csv`` and a ``config.json`` with the grid's settings) is skipped on a re-run, and one
+combined table (a row per cell and policy) goes to ``OUT/table.md`` and ``OUT/table.csv``.
 """
 
 from __future__ import annotations
@@ -101,14 +118,15 @@ def _where(path: Path, key: str) -> str:
     return f"{path}: {key}"
 
 
-def _string_list(raw: dict, key: str, path: Path) -> list[str]:
+def _string_list(raw: dict, key: str, path: Path, table: str = "sweep") -> list[str]:
     v = raw[key]
+    where = _where(path, f"[{table}] {key}")
     if not isinstance(v, list) or not all(isinstance(x, str) for x in v):
-        raise ThriftyError(f"{_where(path, '[sweep] ' + key)} must be a list of names, got {v!r}")
+        raise ThriftyError(f"{where} must be a list of names, got {v!r}")
     if not v:
-        raise ThriftyError(f"{_where(path, '[sweep] ' + key)} is empty; give at least one")
+        raise ThriftyError(f"{where} is empty; give at least one")
     if len(set(v)) != len(v):
-        raise ThriftyError(f"{_where(path, '[sweep] ' + key)} lists a name twice: {v!r}")
+        raise ThriftyError(f"{where} lists a name twice: {v!r}")
     return list(v)
 
 
@@ -129,8 +147,9 @@ def _check_override(path: Path, key: str, value: Any, hint: Any) -> Any:
     return value
 
 
-def load_sweep(path: str | os.PathLike[str]) -> SweepConfig:
-    """Read and check a sweep config; every cell's ExperimentConfig is validated too."""
+def load_sweep(path: str | os.PathLike[str]) -> SweepConfig | FleetSweepConfig:
+    """Read and check a sweep config; every cell's ExperimentConfig (or, for a ``[fleet]``
+    config, every cell's fleet-bench configuration) is validated too."""
     path = Path(path)
     if not path.is_file():
         raise ThriftyError(f"{path}: no such file")
@@ -140,6 +159,14 @@ def load_sweep(path: str | os.PathLike[str]) -> SweepConfig:
         raise ThriftyError(f"{path}: not valid TOML ({e})") from None
     except UnicodeDecodeError:
         raise ThriftyError(f"{path}: not a text (UTF-8) file") from None
+    if "fleet" in raw:  # a grid of fleet-bench runs (N x M x seeds), not of experiments
+        others = sorted(set(raw) - {"fleet"})
+        if others:
+            raise ThriftyError(
+                f"{path}: unknown table or key {others[0]!r} next to [fleet]; "
+                "a fleet sweep config has only the [fleet] table"
+            )
+        return load_fleet_sweep(path, raw["fleet"])
     extra = sorted(set(raw) - {"sweep", "overrides"})
     if extra:
         raise ThriftyError(
@@ -212,6 +239,41 @@ def load_sweep(path: str | os.PathLike[str]) -> SweepConfig:
     return cfg
 
 
+def _check_entries(
+    out: Path,
+    cells: dict[str, Any],
+    diff: Callable[[Path, Any], list[str]],
+    kind: str,
+    skip: Callable[[str], bool] = lambda name: False,
+) -> None:
+    """Refuse an OUT holding anything but the sweep's own files, the grid's ``cells`` (by
+    folder name) whose stored ``config.json`` has no ``diff`` to theirs (or that are still
+    empty), and the entries ``skip`` allows. ``kind``: what a run folder is, for the message."""
+    if not out.is_dir():
+        return
+    for entry in sorted(out.iterdir()):
+        if entry.name in OWN_FILES or entry.name.startswith(".thrifty-probe-") or skip(entry.name):
+            continue
+        cell = cells.get(entry.name)
+        if cell is None:
+            what = "a run folder" if (entry / "config.json").exists() else "something"
+            raise ThriftyError(
+                f"{out} holds {what} that is not part of this sweep ({entry.name}); "
+                "use another out folder, or the config that made it"
+            )
+        if not entry.is_dir():
+            raise ThriftyError(f"{out}: {entry.name} is not a run folder; move it away")
+        if (entry / "config.json").exists():
+            differs = diff(entry, cell)
+            if differs:
+                raise ThriftyError(
+                    f"{out} holds runs of another config: {entry.name} differs in "
+                    f"{', '.join(differs)}; use another out folder or that config"
+                )
+        elif any(entry.iterdir()):
+            raise ThriftyError(f"{entry} is not {kind}; move it away")
+
+
 def check_out(cfg: SweepConfig) -> tuple[list[Cell], list[Cell]]:
     """The grid's cells, split into (finished, to run); refuses an OUT holding anything else.
 
@@ -220,34 +282,261 @@ def check_out(cfg: SweepConfig) -> tuple[list[Cell], list[Cell]]:
     (or that are still empty)."""
     from thrifty_core.outpaths import check_output_dir
 
-    out = cfg.out
-    check_output_dir(out, flag="[sweep] out")
+    check_output_dir(cfg.out, flag="[sweep] out")
     cells = cfg.cells()
-    by_name = {c.name: c for c in cells}
-    if out.is_dir():
-        for entry in sorted(out.iterdir()):
-            if entry.name in OWN_FILES or entry.name.startswith(".thrifty-probe-"):
-                continue
-            cell = by_name.get(entry.name)
-            if cell is None:
-                what = "a run folder" if (entry / "config.json").exists() else "something"
-                raise ThriftyError(
-                    f"{out} holds {what} that is not part of this sweep ({entry.name}); "
-                    "use another out folder, or the config that made it"
-                )
-            if not entry.is_dir():
-                raise ThriftyError(f"{out}: {entry.name} is not a run folder; move it away")
-            if (entry / "config.json").exists():
-                diff = stored_config_diff(entry, cell.config)
-                if diff:
-                    raise ThriftyError(
-                        f"{out} holds runs of another config: {entry.name} differs in "
-                        f"{', '.join(diff)}; use another out folder or that config"
-                    )
-            elif any(entry.iterdir()):
-                raise ThriftyError(f"{entry} is not an experiment folder; move it away")
+    _check_entries(
+        cfg.out,
+        {c.name: c for c in cells},
+        lambda entry, cell: stored_config_diff(entry, cell.config),
+        "an experiment folder",
+    )
     finished = [c for c in cells if c.finished]
     return finished, [c for c in cells if not c.finished]
+
+
+# ---------------------------------------------------------------------------- fleet grids
+
+FLEET_KEYS = ("task", "robots", "operators", "policies", "steps", "out")
+"""The [fleet] table's required keys."""
+FLEET_OPTIONAL = ("seeds", "reaction_s", "min_intervention_steps", "hard_reset_steps", "checkpoint", "cache")
+FLEET_COMPARED = (
+    "robots",
+    "operators",
+    "policies",
+    "steps",
+    "task",
+    "seed",
+    "reaction_s",
+    "min_intervention_steps",
+    "hard_reset_steps",
+)
+"""The fields of a cell's ``config.json`` that must match the grid for the cell to count as done."""
+
+
+@dataclass
+class FleetCell:
+    """One fleet-bench run of a fleet grid: N robots x M operators, one seed, every policy."""
+
+    name: str
+    folder: Path
+    config: Any  # thrifty_core.fleet.bench.BenchConfig (its task options are the run's own)
+
+    @property
+    def finished(self) -> bool:
+        """fleet-bench writes its folder whole (temp name, then a rename): a folder with its
+        metrics and config is a finished run."""
+        return (self.folder / "metrics.csv").is_file() and (self.folder / "config.json").is_file()
+
+    def settings(self) -> dict[str, Any]:
+        c = self.config
+        return {
+            k: (list(v) if isinstance(v, tuple) else v) for k, v in asdict(c).items() if k in FLEET_COMPARED
+        }
+
+
+@dataclass
+class FleetSweepConfig:
+    """A ``[fleet]`` sweep: fleet-bench runs for every (robots, operators, seed), each a Ray task."""
+
+    task: str
+    robots: list[int]
+    operators: list[int]
+    policies: list[str]
+    steps: int
+    out: Path
+    seeds: list[int] = field(default_factory=lambda: [0])
+    reaction_s: float = 1.1
+    min_intervention_steps: int = 3
+    hard_reset_steps: int = 5
+    checkpoint: Path | None = None
+    cache: Path | None = None
+    source: Path | None = None
+
+    def cells(self) -> list[FleetCell]:
+        from thrifty_core.fleet.bench import BenchConfig
+
+        out = []
+        for n in self.robots:
+            for m in self.operators:
+                for seed in self.seeds:
+                    name = f"{self.task}-n{n}-m{m}-seed{seed}"
+                    cfg = BenchConfig(
+                        robots=n,
+                        operators=m,
+                        policies=tuple(self.policies),
+                        steps=self.steps,
+                        task=self.task,
+                        seed=seed,
+                        reaction_s=self.reaction_s,
+                        min_intervention_steps=self.min_intervention_steps,
+                        hard_reset_steps=self.hard_reset_steps,
+                    )
+                    out.append(FleetCell(name, self.out / name, cfg))
+        return out
+
+    def record(self) -> dict[str, Any]:
+        return {
+            "fleet": {
+                "task": self.task,
+                "robots": self.robots,
+                "operators": self.operators,
+                "policies": self.policies,
+                "steps": self.steps,
+                "seeds": self.seeds,
+                "reaction_s": self.reaction_s,
+                "min_intervention_steps": self.min_intervention_steps,
+                "hard_reset_steps": self.hard_reset_steps,
+                "checkpoint": None if self.checkpoint is None else str(self.checkpoint),
+            }
+        }
+
+
+def _int_list(raw: dict, key: str, path: Path, *, minimum: int) -> list[int]:
+    where = _where(path, "[fleet] " + key)
+    v = raw[key]
+    if not isinstance(v, list) or not all(isinstance(x, int) and not isinstance(x, bool) for x in v):
+        raise ThriftyError(f"{where} must be a list of integers, got {v!r}")
+    if not v:
+        raise ThriftyError(f"{where} is empty; give at least one")
+    if len(set(v)) != len(v):
+        raise ThriftyError(f"{where} lists a value twice: {v!r}")
+    low = [x for x in v if x < minimum]
+    if low:
+        raise ThriftyError(f"{where} must be >= {minimum}, got {low[0]}")
+    return list(v)
+
+
+def _int_value(raw: dict, key: str, path: Path, *, minimum: int) -> int:
+    v = raw[key]
+    if not isinstance(v, int) or isinstance(v, bool) or v < minimum:
+        raise ThriftyError(f"{_where(path, '[fleet] ' + key)} must be an integer >= {minimum}, got {v!r}")
+    return v
+
+
+def load_fleet_sweep(path: Path, fl: Any) -> FleetSweepConfig:
+    """The ``[fleet]`` table of ``path``, checked; every cell's fleet-bench settings validated."""
+    from thrifty_core.fleet.bench import BENCH_TASKS
+
+    if not isinstance(fl, dict):
+        raise ThriftyError(f"{path}: fleet must be a table ([fleet])")
+    unknown = sorted(set(fl) - set(FLEET_KEYS) - set(FLEET_OPTIONAL))
+    if unknown:
+        raise ThriftyError(
+            f"{_where(path, '[fleet]')} unknown key {unknown[0]!r}; "
+            f"the keys are {', '.join(FLEET_KEYS + FLEET_OPTIONAL)}"
+        )
+    missing = [k for k in FLEET_KEYS if k not in fl]
+    if missing:
+        raise ThriftyError(f"{_where(path, '[fleet]')} needs {', '.join(missing)}")
+    task = fl["task"]
+    if task not in BENCH_TASKS:
+        raise ThriftyError(
+            f"{_where(path, '[fleet] task')}: {task!r}; choose one of {', '.join(BENCH_TASKS)}"
+        )
+    robots = _int_list(fl, "robots", path, minimum=1)
+    operators = _int_list(fl, "operators", path, minimum=1)
+    policies = _string_list(fl, "policies", path, "fleet")
+    steps = _int_value(fl, "steps", path, minimum=1)
+    seeds = _int_list(fl, "seeds", path, minimum=0) if "seeds" in fl else [0]
+    reaction = fl.get("reaction_s", 1.1)
+    if (
+        not isinstance(reaction, (int, float))
+        or isinstance(reaction, bool)
+        or not math.isfinite(reaction)
+        or reaction < 0
+    ):
+        raise ThriftyError(
+            f"{_where(path, '[fleet] reaction_s')} must be a number of seconds >= 0, got {reaction!r}"
+        )
+    t_t = _int_value(fl, "min_intervention_steps", path, minimum=0) if "min_intervention_steps" in fl else 3
+    t_r = _int_value(fl, "hard_reset_steps", path, minimum=0) if "hard_reset_steps" in fl else 5
+    if not isinstance(fl["out"], str) or not fl["out"].strip():
+        raise ThriftyError(f"{_where(path, '[fleet] out')} must be a folder name, got {fl['out']!r}")
+    base = path.resolve().parent
+    folders: dict[str, Path | None] = {"checkpoint": None, "cache": None}
+    for key in folders:
+        if key in fl:
+            v = fl[key]
+            if not isinstance(v, str) or not v.strip():
+                raise ThriftyError(f"{_where(path, '[fleet] ' + key)} must be a folder name, got {v!r}")
+            folders[key] = Path(os.path.normpath(base / v))
+    checkpoint = folders["checkpoint"]
+    if checkpoint is not None:
+        if task == "fake":
+            raise ThriftyError(
+                f"{_where(path, '[fleet] checkpoint')}: the fake task has its own scripted policy"
+            )
+        if not checkpoint.is_dir():
+            raise ThriftyError(f"{_where(path, '[fleet] checkpoint')} {checkpoint}: no such folder")
+    cfg = FleetSweepConfig(
+        task=task,
+        robots=robots,
+        operators=operators,
+        policies=policies,
+        steps=steps,
+        out=Path(os.path.normpath(base / fl["out"])),
+        seeds=seeds,
+        reaction_s=float(reaction),
+        min_intervention_steps=t_t,
+        hard_reset_steps=t_r,
+        checkpoint=checkpoint,
+        cache=folders["cache"],
+        source=path,
+    )
+    for cell in cfg.cells():
+        try:
+            cell.config.validate()
+        except ThriftyError as e:  # fleet-bench's flag names, as keys of this file
+            msg = re.sub(r"--([a-z][a-z-]*)", lambda m: m.group(1).replace("-", "_"), str(e))
+            raise ThriftyError(f"{path}: run {cell.name}: {msg}") from None
+    return cfg
+
+
+def _leftover(name: str, cells: dict[str, Any]) -> bool:
+    """A temp folder an interrupted cell left beside its target (``.<cell>.tmp-*``/``.old-*``)."""
+    m = re.fullmatch(r"\.(.+)\.(tmp|old)-.*", name)
+    return m is not None and m.group(1) in cells
+
+
+def fleet_config_diff(folder: Path, cell: FleetCell) -> list[str]:
+    """The settings in which the fleet-bench run in ``folder`` differs from ``cell``'s."""
+    cfg_path = folder / "config.json"
+    try:
+        old = json.loads(cfg_path.read_text())
+    except (OSError, ValueError):
+        raise ThriftyError(f"{cfg_path} is corrupt; remove {folder} to start over") from None
+    if not isinstance(old, dict):
+        raise ThriftyError(f"{cfg_path} is corrupt; remove {folder} to start over")
+    new = cell.settings()
+    return sorted(k for k in FLEET_COMPARED if old.get(k) != new.get(k))
+
+
+def check_fleet_out(cfg: FleetSweepConfig) -> tuple[list[FleetCell], list[FleetCell]]:
+    """The fleet grid's cells, split into (finished, to run); refuses an OUT holding anything
+    else: allowed are the sweep's own files, this grid's fleet-bench folders with this grid's
+    settings, and the temp folders an interrupted cell left (removed before it runs again)."""
+    from thrifty_core.outpaths import check_output_dir
+
+    check_output_dir(cfg.out, flag="[fleet] out")
+    cells = cfg.cells()
+    by_name = {c.name: c for c in cells}
+    _check_entries(
+        cfg.out,
+        by_name,
+        fleet_config_diff,
+        "a fleet-bench folder",
+        skip=lambda name: _leftover(name, by_name),
+    )
+    finished = [c for c in cells if c.finished]
+    return finished, [c for c in cells if not c.finished]
+
+
+def ray_cpus_per_node() -> int:
+    """The most CPUs one alive node of the connected Ray cluster has (a cell runs on one node)."""
+    import ray
+
+    cpus = [int(n.get("Resources", {}).get("CPU", 0)) for n in ray.nodes() if n.get("Alive")]
+    return max(cpus, default=1) or 1
 
 
 def check_address(address: str, timeout: float = ADDRESS_TIMEOUT_S) -> None:

@@ -45,7 +45,40 @@ CSV_FIELDS = [
     "unsafe_fraction_initial",
     "unsafe_fraction_last",
     "wall_s",
+    "t_ints_sd",
+    "t_acts_h_sd",
+    "t_acts_r_sd",
+    "auto_rate_sd",
+    "auto_ci_lo",
+    "auto_ci_hi",
+    "train_ci_lo",
+    "train_ci_hi",
+    "exec_ci_lo",
+    "exec_ci_hi",
 ]
+
+Z95 = 1.959963984540054  # two-sided 95 % normal quantile
+
+
+def wilson(k: float | None, n: float | None, z: float = Z95) -> tuple[float | None, float | None]:
+    """Wilson score interval for k successes in n trials (None, None when n is 0 or unknown)."""
+    if k is None or not n:
+        return None, None
+    p = k / n
+    d = 1 + z * z / n
+    centre = (p + z * z / (2 * n)) / d
+    half = z * float(np.sqrt(p * (1 - p) / n + z * z / (4 * n * n))) / d
+    return max(0.0, centre - half), min(1.0, centre + half)
+
+
+def _sd_over_seeds(rows: list[dict[str, Any]], key: str) -> float | None:
+    """Sample sd (ddof 1) of a per-run value over the seeds; None with fewer than 2 values."""
+    vals = [float(r[key]) for r in rows if r.get(key) is not None]
+    return float(np.std(vals, ddof=1)) if len(vals) >= 2 else None
+
+
+def _rate(r: dict[str, Any], k: str, n: str) -> float | None:
+    return r[k] / r[n] if r.get(k) is not None and r.get(n) else None
 
 
 def load_summaries(dirs: list[Path]) -> list[dict[str, Any]]:
@@ -82,7 +115,7 @@ def aggregate(summaries: list[dict[str, Any]]) -> list[dict[str, Any]]:
     groups: dict[tuple[str, str], list[dict[str, Any]]] = {}
     for s in summaries:
         groups.setdefault((s["task"], s["algo"]), []).append(s)
-    rows = []
+    rows: list[dict[str, Any]] = []
     for (task, algo), rs in sorted(
         groups.items(), key=lambda kv: (kv[0][0], ORDER.index(kv[0][1]) if kv[0][1] in ORDER else 99)
     ):
@@ -127,8 +160,20 @@ def aggregate(summaries: list[dict[str, Any]]) -> list[dict[str, Any]]:
                     )
                 },
                 "wall_s": float(np.mean(wall)) if wall else None,
+                # spread over seeds (mean ± sd in the tables): totals and the autonomous rate
+                **{f"{k}_sd": _sd_over_seeds(rs, k) for k in ("t_ints", "t_acts_h", "t_acts_r")},
+                "auto_rate_sd": _sd_over_seeds(
+                    [{"v": _rate(r, "auto_success", "auto_episodes")} for r in rs], "v"
+                ),
             }
         )
+        row = rows[-1]
+        for name, k, n in (
+            ("auto", "auto_success", "auto_episodes"),
+            ("train", "train_success", "train_episodes"),
+            ("exec", "exec_success", "exec_episodes"),
+        ):
+            row[f"{name}_ci_lo"], row[f"{name}_ci_hi"] = wilson(row[k], row[n])
     return rows
 
 
@@ -146,10 +191,25 @@ def _frac(a: float | None, b: float | None) -> str:
     return "N/A" if a is None or not b else f"{a:.0f}/{b:.0f}"
 
 
+def _succ(r: dict[str, Any], name: str, k: str, n: str) -> str:
+    """``k/n [lo, hi]``: pooled over the seeds, with the Wilson 95 % interval."""
+    if r.get(k) is None or not r.get(n):
+        return "N/A"
+    return f"{_frac(r[k], r[n])} [{r[f'{name}_ci_lo']:.2f}, {r[f'{name}_ci_hi']:.2f}]"
+
+
+def _total(r: dict[str, Any], key: str) -> str:
+    """A per-run total: its mean over the seeds, ± the sd over seeds when there are 2 or more."""
+    m, sd = r.get(key), r.get(f"{key}_sd")
+    if m is None:
+        return "N/A"
+    return f"{m:.0f} ± {sd:.0f}" if sd is not None else f"{m:.0f}"
+
+
 def markdown(rows: list[dict[str, Any]]) -> str:
     head = (
-        "| Algorithm | Ints | Acts (H) | Acts (R) | Auto Succ. | T Ints | T Acts (H) | T Acts (R) "
-        "| Train Succ. | switches / auto step (α_h) | seeds |"
+        "| Algorithm | Ints | Acts (H) | Acts (R) | Auto Succ. [95 % CI] | T Ints | T Acts (H) | T Acts (R) "
+        "| Train Succ. [95 % CI] | switches / auto step (α_h) | seeds |"
     )
     lines = [head, "|" + "---|" * 11]
     for r in rows:
@@ -160,10 +220,10 @@ def markdown(rows: list[dict[str, Any]]) -> str:
             f"| {_pm(r['ints_mean'], r['ints_std']) if online else 'N/A'} "
             f"| {_pm(r['acts_h_mean'], r['acts_h_std'], 1) if online else 'N/A'} "
             f"| {_pm(r['acts_r_mean'], r['acts_r_std'], 1) if online else 'N/A'} "
-            f"| {_frac(r['auto_success'], r['auto_episodes'])} "
-            f"| {_int(r['t_ints']) if online else 'N/A'} | {_int(r['t_acts_h'])} "
-            f"| {_int(r['t_acts_r']) if online else 'N/A'} "
-            f"| {_frac(r['train_success'], r['train_episodes']) if online else 'N/A'} | {rate} | {r['seeds']} |"
+            f"| {_succ(r, 'auto', 'auto_success', 'auto_episodes')} "
+            f"| {_total(r, 't_ints') if online else 'N/A'} | {_total(r, 't_acts_h')} "
+            f"| {_total(r, 't_acts_r') if online else 'N/A'} "
+            f"| {_succ(r, 'train', 'train_success', 'train_episodes') if online else 'N/A'} | {rate} | {r['seeds']} |"
         )
     return "\n".join(lines) + "\n\n" + markdown_execution(rows)
 
@@ -176,7 +236,7 @@ def markdown_execution(rows: list[dict[str, Any]]) -> str:
     """Table 4's execution half (gate + supervisor, learning off; T Acts (H) online only) and
     SafeDAgger/LazyDAgger's labelled-unsafe share of D_h (first and last classifier fit)."""
     lines = [
-        "| Algorithm | Exec T Ints | Exec T Acts (H) | Exec T Acts (R) | Exec Succ. "
+        "| Algorithm | Exec T Ints | Exec T Acts (H) | Exec T Acts (R) | Exec Succ. [95 % CI] "
         "| Exec switches / robot step | unsafe fraction (first → last fit) | seeds |",
         "|" + "---|" * 8,
     ]
@@ -189,7 +249,7 @@ def markdown_execution(rows: list[dict[str, Any]]) -> str:
         lines.append(
             f"| {NAMES.get(r['algo'], r['algo'])} | {_int(r.get('exec_t_ints'))} "
             f"| {_int(r.get('exec_t_acts_h'))} | {_int(r.get('exec_t_acts_r'))} "
-            f"| {_frac(r.get('exec_success'), r.get('exec_episodes'))} "
+            f"| {_succ(r, 'exec', 'exec_success', 'exec_episodes')} "
             f"| {_ratio(r.get('exec_switch_rate'), 4)} | {unsafe} | {r['seeds']} |"
         )
     return "\n".join(lines) + "\n"

@@ -27,6 +27,7 @@
  *  - hello.camera_locked: W/A/S/D never reach viser's camera, armed or not (the app moves it).
  *  - The page URL's ?token= (the study's access token, `serve --token`) goes along as
  *    &access=...; without it a server with a token refuses the socket.
+ *  - The page URL's ?seat=K (operator seat K, 1-based) goes along as &seat=K (app.roles).
  *  - Chimes: Web Audio two-tone bell. Audio is locked until the page has had a user gesture;
  *    a "click to enable sound" button is shown until then. window.__thriftyChimes counts
  *    {requested, played, blocked, completed}.
@@ -45,10 +46,16 @@
   // The study's access token (serve --token), from the page URL's ?token=...: the bridge
   // refuses pages without it when the server has one.
   var access = null;
+  // The operator seat this tab asks for (?seat=2: the second operator; docs/ARCHITECTURE.md,
+  // "Operator seats"), sent along as &seat=...; none: the server gives the next free seat.
+  var seat = null;
   try {
-    access = new URLSearchParams(window.location.search).get("token");
+    var query = new URLSearchParams(window.location.search);
+    access = query.get("token");
+    seat = query.get("seat");
   } catch (err) {
     access = null;
+    seat = null;
   }
 
   var previous = window.__thriftyBridge;
@@ -512,6 +519,7 @@
     if (state.closed) return;
     var url = origin.replace(/^http/, "ws") + "/ws?token=" + encodeURIComponent(token);
     if (access) url += "&access=" + encodeURIComponent(access);
+    if (seat) url += "&seat=" + encodeURIComponent(seat);
     try {
       ws = new WebSocket(url);
     } catch (err) {

@@ -333,6 +333,9 @@ class Allocator:
         self._pinned.discard(robot)
         return self._held.pop(o)
 
+    def is_away(self, operator: int) -> bool:
+        return operator in self._away
+
     def set_away(self, operator: int, away: bool) -> None:
         """An operator's seat is empty (tab closed) or back. An away operator gets no new robot;
         one who leaves mid-intervention keeps the robot (it waits, its request keeps its place)

@@ -154,19 +154,9 @@ def start_in_waves(task: str, n: int, options: dict[str, Any], wave: int | None 
     on 2 busy cores did not start within 120 s)."""
     import os
 
-    wave = max(1, wave or os.cpu_count() or 1)
-    robots: list[ProcessRobot] = []
-    try:
-        for first in range(0, n, wave):
-            batch = [ProcessRobot(task, options) for _ in range(first, min(n, first + wave))]
-            robots.extend(batch)
-            for r in batch:
-                r.wait_ready()
-    except BaseException:
-        for r in robots:
-            r.close()
-        raise
-    return robots
+    from thrifty_core.fleet.workers import start_robots
+
+    return start_robots(task, n, options, wave=max(1, wave or os.cpu_count() or 1))
 
 
 def reaction_steps(reaction_s: float, step_s: float) -> int:

@@ -527,6 +527,20 @@ class Fleet:
         self._changed()
         return []
 
+    def set_away(self, operator: int, away: bool) -> list[Command]:
+        """``operator``'s seat is empty (their tab closed) or taken again (the app's operator
+        seats). An away operator gets no new robot; one who holds a robot keeps it under FIFO
+        (the robot waits, its request keeps its place), while a preemptive policy may free it
+        for another operator at its next allocation (:meth:`Allocator.set_away`). Back under
+        FIFO: the queue is served to them at once."""
+        self._check_operator(operator)
+        if self.allocator.is_away(operator) != bool(away):  # a change: recorded (operator_away)
+            self.emit(ev.OperatorAway(fleet_step=self.fleet_step, operator=operator, away=bool(away)))
+        self.allocator.set_away(operator, bool(away))
+        cmds = [] if away else self._serve_next()
+        self._changed()
+        return cmds
+
     # ------------------------------------------------------------------ ending
     def finish(self, reason: str) -> list[Command]:
         """End the condition: close open requests, stop every robot."""

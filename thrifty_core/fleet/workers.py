@@ -509,12 +509,24 @@ class ProcessRobot:
             self.poses.close(unlink=True)
 
 
-def start_robots(task_name: str, n: int, options: dict[str, Any] | None = None) -> list[ProcessRobot]:
-    """Start ``n`` workers in parallel; robot 0 also sends its MjModel (for the viewer)."""
-    robots = [ProcessRobot(task_name, options, send_model=(i == 0)) for i in range(n)]
+def start_robots(
+    task_name: str, n: int, options: dict[str, Any] | None = None, *, wave: int | None = None
+) -> list[ProcessRobot]:
+    """Start ``n`` workers; robot 0 also sends its MjModel (for the viewer). ``wave``: how many
+    start at once, each wave ready before the next (None: all in parallel); on many robots and
+    few busy cores, waves keep each worker's start timeout from being spent waiting for the CPU
+    behind the others. Any failure closes every worker started."""
+    size = n if wave is None else max(1, int(wave))
+    robots: list[ProcessRobot] = []
     try:
-        for r in robots:
-            r.wait_ready()
+        for first in range(0, n, max(1, size)):
+            batch = [
+                ProcessRobot(task_name, options, send_model=(i == 0))
+                for i in range(first, min(n, first + size))
+            ]
+            robots.extend(batch)
+            for r in batch:
+                r.wait_ready()
     except BaseException:
         for r in robots:
             r.close()
