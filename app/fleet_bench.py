@@ -317,29 +317,13 @@ def run_fleet_sweep(
     asks Ray for min(N, the largest node's CPUs) CPUs, as its N simulator workers use them."""
     import time
 
-    from thrifty_core.sweep import (
-        SweepResult,
-        _init_ray,
-        check_address,
-        check_fleet_out,
-        ray_available,
-        ray_cpus_per_node,
-    )
+    from thrifty_core.sweep import SweepResult, _init_ray, begin_grid, check_fleet_out, ray_cpus_per_node
 
-    finished, todo = check_fleet_out(cfg)
-    if address is not None:
-        check_address(address)
-    if todo:
-        ray_available()
     t0 = time.time()
+    finished, todo = begin_grid(cfg, check_fleet_out, address, log, bar)
     cells = cfg.cells()
     done_names = {c.name for c in finished}
     failed: list[tuple[str, str]] = []
-    for c in finished:
-        log(f"skip {c.folder} (finished)")
-    if bar is not None:
-        bar.total = len(cells)
-        bar.update(len(finished))
     if todo:
         checkpoints: dict[int, str | None] = {}
         for seed in sorted({c.config.seed for c in todo}):

@@ -652,6 +652,25 @@ def _init_ray(address: str | None, num_cpus: int | None) -> None:
         ) from None
 
 
+def begin_grid(
+    cfg: Any, check: Callable[[Any], tuple[list[Any], list[Any]]], address: str | None, log: Any, bar: Any
+) -> tuple[list[Any], list[Any]]:
+    """The start shared by both kinds of grid: check the out folder (``check``), the address and
+    that Ray is installed (when there is work), report the finished cells as skipped, and set
+    the progress bar's total. Returns (finished, to run)."""
+    finished, todo = check(cfg)
+    if address is not None:
+        check_address(address)
+    if todo:
+        ray_available()
+    for c in finished:
+        log(f"skip {c.folder} (finished)")
+    if bar is not None:
+        bar.total = len(cfg.cells())
+        bar.update(len(finished))
+    return finished, todo
+
+
 def run_sweep(
     cfg: SweepConfig,
     *,
@@ -664,20 +683,11 @@ def run_sweep(
 
     ``bar``: an optional tqdm-like progress bar (``total``, ``n``, ``update``, ``set_postfix_str``)
     advanced once per finished cell."""
-    finished, todo = check_out(cfg)
-    if address is not None:
-        check_address(address)
-    if todo:
-        ray_available()
     t0 = time.time()
+    finished, todo = begin_grid(cfg, check_out, address, log, bar)
     cells = cfg.cells()
     done_names = {c.name for c in finished}
     failed: list[tuple[str, str]] = []
-    for c in finished:
-        log(f"skip {c.folder} (finished)")
-    if bar is not None:
-        bar.total = len(cells)
-        bar.update(len(finished))
     if todo:
         cfg.out.mkdir(parents=True, exist_ok=True)
         (cfg.out / "logs").mkdir(exist_ok=True)
