@@ -742,7 +742,10 @@ class BrowserBot:
             if t < self._hg_cooldown:
                 return False
             for r in c.robots:
-                if r.mode != "autonomous" or r.busy or r.obs is None or r.policy_action is None:
+                # a state shown while its next step is in flight is judged too (on a loaded
+                # machine a robot is nearly always mid-step): the fleet applies a take-over
+                # asked for mid-step when that step finishes
+                if r.mode != "autonomous" or r.obs is None or r.policy_action is None:
                     continue
                 if self._last_t.get(r.robot) == (r.episode, r.t):
                     continue  # judged this state already

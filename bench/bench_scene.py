@@ -106,11 +106,25 @@ def main() -> None:
         page.wait_for_selector("text=Connected", timeout=60000)
         time.sleep(3.0)  # let the meshes arrive
 
-    # Back-to-back updates.
-    times = []
-    for i in range(args.updates):
-        times.append(fleet.update([variants[r][i % k] for r in range(args.robots)]))
+    # Back-to-back updates, in blocks alternating the scene's pose writer (viser internals, the
+    # app's path) with viser's public setters (the baseline, same run: a ratio, not a timing).
+    writers = [(r._poses, r._poses._impls) for r in fleet.robots]
+    times: list[float] = []
+    public: list[float] = []
+    block = max(1, args.updates // 6)
+    i = 0
+    while len(times) < args.updates:
+        for use_public in (False, True):
+            for w, impls in writers:
+                w._impls = None if use_public else impls
+            for _ in range(block):
+                dt = fleet.update([variants[r][i % k] for r in range(args.robots)])
+                (public if use_public else times).append(dt)
+                i += 1
+    for w, impls in writers:
+        w._impls = impls
     times_ms = sorted(1000.0 * x for x in times)
+    public_median = statistics.median(1000.0 * x for x in public)
     median = statistics.median(times_ms)
     p95 = times_ms[int(0.95 * (len(times_ms) - 1))]
     # Robots at rest: the same poses again (nothing to send).
@@ -151,6 +165,8 @@ def main() -> None:
             "faces_sent": per_scene.faces_sent,
         },
         "update_ms": {"median": round(median, 3), "p95": round(p95, 3), "n": args.updates},
+        "update_ms_public_setters": {"median": round(public_median, 3), "n": len(public)},
+        "public_setters_over_app_path": round(public_median / median, 2),
         "max_update_rate_hz": round(1000.0 / median, 1),
         "update_at_rest_ms": {"median": round(statistics.median(rest_ms), 3)},
         "steady_loop": {

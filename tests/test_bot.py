@@ -162,7 +162,7 @@ def test_the_bot_does_a_whole_study_and_the_study_file_shows_it(app, tmp_path):
         assert count("key_press", accepted=True) >= acked
         # the HG condition: the bot's take-overs and hand-backs are the ones recorded
         hg = run_of["HG-DAgger"]
-        assert 1 <= count("takeover") <= rep.takeovers
+        assert 1 <= count("takeover") <= rep.takeovers, (count("takeover"), rep.takeovers, rep.errors)
         assert count("handback", how="hand_back") <= rep.handbacks
         assert count("takeover", hg) + count(
             "takeover", [s.run_id for s in steps if s.kind == "practice_human_gated"][0]

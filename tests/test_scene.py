@@ -246,6 +246,58 @@ def test_robot_scene_streams_poses_and_culls_parked_bodies(server, small) -> Non
     scene.remove()
 
 
+def test_fast_pose_path_sends_what_the_viser_setters_send(server, small, monkeypatch) -> None:
+    """RobotScene writes poses through viser's internals (skipping the setters' per-call change
+    test); the messages it queues are the ones the public setters queue, and the handles read
+    back what was sent."""
+    m, _ = small
+    api = server.scene
+    rng = np.random.default_rng(5)
+    poses = []
+    for _ in range(6):
+        d = mujoco.MjData(m)
+        d.qpos[0] = rng.uniform(-1, 1)
+        d.qpos[1:4] = rng.uniform(-0.5, 0.5, 3)
+        mujoco.mj_kinematics(m, d)
+        poses.append(d)
+
+    def record(root: str, fast: bool) -> tuple[list[tuple], RobotScene]:
+        sent: list[tuple] = []
+        scene = RobotScene(server, m, root=root)
+        if not fast:
+            scene._poses._impls = None  # the public setters
+        assert scene._poses.fast is fast
+        real = api._websock_interface.queue_message
+
+        def spy(msg):
+            name = getattr(msg, "name", "")
+            if name.startswith(root + "/") and type(msg).__name__ in (
+                "SetPositionMessage",
+                "SetOrientationMessage",
+            ):
+                vals = getattr(msg, "position", None) or msg.wxyz
+                sent.append((type(msg).__name__, name.removeprefix(root), tuple(vals), msg.owner))
+            return real(msg)
+
+        monkeypatch.setattr(api._websock_interface, "queue_message", spy)
+        for d in poses:
+            scene.update(d)
+        monkeypatch.setattr(api._websock_interface, "queue_message", real)
+        return sent, scene
+
+    fast, s_fast = record("/fp/fast", True)
+    slow, s_slow = record("/fp/slow", False)
+    assert len(fast) > 10 and fast == slow
+    assert all(isinstance(v, float) for _, _, vals, _ in fast for v in vals)
+    for a, b in zip(s_fast._frames, s_slow._frames):
+        assert np.array_equal(a.position, b.position) and np.array_equal(a.wxyz, b.wxyz)
+    arm = next(i for i, b in enumerate(s_fast.bodies) if b.name == "arm")
+    arm_id = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, "arm")
+    assert np.allclose(s_fast._frames[arm].wxyz, poses[-1].xquat[arm_id])
+    s_fast.remove()
+    s_slow.remove()
+
+
 def test_fleet_layout_and_cameras(server, small) -> None:
     m, d = small
     layout = FleetLayout(3, 1.25)
