@@ -867,21 +867,23 @@ def main(argv: list[str] | None = None) -> int:
         _quiet_stdout()
         return 0
     previous = _on_sigterm()
+    _SIGTERM_SEEN.clear()
     try:
         return int(cmd.run() or 0)
-    except Terminated:
-        # the command's own finally blocks have run; what is still running (a preparation
-        # thread's process pool, simulator workers) is ended here: a SIGTERM reaches only this
-        # process, and its workers would otherwise go on alone after it exits
+    except KeyboardInterrupt as exc:  # Ctrl-C, or SIGTERM (Terminated)
+        if not (isinstance(exc, Terminated) or _SIGTERM_SEEN):
+            print(f"{PROG}: interrupted", file=sys.stderr)
+            return 130
+        # SIGTERM (also when a library turned the Terminated into a plain KeyboardInterrupt on
+        # its way up, as Ray's waits do): the command's own finally blocks have run; what is
+        # still running (a preparation thread's process pool, simulator workers) is ended here:
+        # a SIGTERM reaches only this process, and its workers would otherwise go on alone
         import multiprocessing
 
         for child in multiprocessing.active_children():
             child.terminate()
         print(f"{PROG}: terminated", file=sys.stderr)
         return 143
-    except KeyboardInterrupt:
-        print(f"{PROG}: interrupted", file=sys.stderr)
-        return 130
     except BrokenPipeError:  # output piped into `head` and the like
         _quiet_stdout()
         return 0
@@ -906,7 +908,11 @@ def main(argv: list[str] | None = None) -> int:
             signal.signal(signal.SIGTERM, previous)
 
 
+_SIGTERM_SEEN: list[int] = []  # non-empty once this command got a SIGTERM
+
+
 def _raise_terminated(signum: int, frame: Any) -> None:
+    _SIGTERM_SEEN.append(signum)
     raise Terminated  # thrifty_core.errors: unwinds like Ctrl-C; main() exits 143
 
 

@@ -16,7 +16,10 @@ operators; 1 outside a condition), or, once its bridge socket opens, in the seat
 for (``?seat=K``, 1-based, any seat up to :data:`MAX_SEATS`, so a second operator's tab can
 wait through the parts that need one person). A tab asking for a seat another tab holds (or a
 seat that does not exist) becomes an observer with a :meth:`Seats.note` saying why; nothing it
-sends counts.
+sends counts. A seat given on connecting is only provisional until that page's bridge socket
+opens: a tab asking for it first takes it, and the other page moves to the lowest free seat
+(tabs on ``?seat=1`` and ``?seat=2`` that connect in the other order, e.g. both reconnecting
+after a restart, each get the seat they ask for).
 
 Transitions (anything else leaves the role as it is)::
 
@@ -24,6 +27,8 @@ Transitions (anything else leaves the role as it is)::
                 (new) -> PENDING                                                with an access token
     page_ok:    PENDING | DENIED -> PARTICIPANT | OBSERVER      (the seat asked for, if any)
                 PARTICIPANT | OBSERVER -> PARTICIPANT(seat K) | OBSERVER(note)   it asks for seat K
+                (seat K held by a page whose socket has not opened: that page -> the lowest
+                free seat below open | OBSERVER)
     denied:     PENDING -> DENIED
     disconnect: any -> (gone); its seat is free
 """
@@ -73,6 +78,7 @@ class Seats:
         self._roles: dict[int, Role] = {}
         self._holder: dict[int, int] = {}  # seat -> client id
         self._notes: dict[int, str] = {}  # client id -> why it is an observer (seat taken)
+        self._confirmed: set[int] = set()  # pages whose bridge socket opened (page_ok)
         self._open = max(1, int(open_seats))
 
     # -- state ---------------------------------------------------------------------------------
@@ -132,10 +138,12 @@ class Seats:
             return Role.OBSERVER
         if wanted is not None:
             other = self._holder.get(wanted)
-            if other is not None and other != client_id:
+            if other is not None and other != client_id and other in self._confirmed:
                 self._notes[client_id] = f"seat {wanted + 1} is taken by another tab: this tab only watches"
                 return Role.OBSERVER
             self._holder[wanted] = client_id
+            if other is not None and other != client_id:  # seated on connecting only: it moves
+                self._roles[other] = self._seat(other)
             return Role.PARTICIPANT
         free = next((s for s in range(self._open) if s not in self._holder), None)
         if free is None:
@@ -162,6 +170,7 @@ class Seats:
         with self._lock:
             if not (role := self._roles.get(client_id)):
                 return None
+            self._confirmed.add(client_id)
             wanted = parse_seat(seat)
             if role.gated:
                 role = self._roles[client_id] = self._seat(client_id, wanted)
@@ -187,6 +196,7 @@ class Seats:
         with self._lock:
             self._roles.pop(client_id, None)
             self._notes.pop(client_id, None)
+            self._confirmed.discard(client_id)
             return self._unseat(client_id)
 
 

@@ -48,6 +48,7 @@ class SimulateResult:
     clock: str = "real"
     virtual_seconds: float | None = None  # virtual time that passed (clock "virtual")
     params: dict[str, PersonParams] | None = None  # each participant's drawn person
+    prepared_folder: Path | None = None  # the base policies' folder in the cache
 
 
 def check_clock(clock: object) -> str:
@@ -280,6 +281,7 @@ def simulate_study(
             clock=clock,
             virtual_seconds=vclock.monotonic() if vclock is not None else None,
             params=params,
+            prepared_folder=prepared.folder,
         )
     finally:
         study.close()

@@ -28,6 +28,7 @@ from pathlib import Path
 
 import pytest
 from waiting import (
+    client_of,
     free_port,
     headless_chromium,
     new_study,
@@ -138,16 +139,6 @@ def open_page(browser, address: str, small: bool = False):
     pg = browser.new_page(viewport={"width": 900, "height": 560} if small else {"width": 1280, "height": 760})
     pg.goto(address, timeout=60_000)
     return pg
-
-
-def client_of(app, page) -> int | None:
-    """The page's viser client id, from its bridge token (also for refused pages)."""
-    try:
-        tok = page.evaluate("() => window.__thriftyBridge ? window.__thriftyBridge.token : null")
-    except Exception:  # noqa: BLE001 - navigating
-        return None
-    with app.bridge._lock:
-        return app.bridge._tokens.get(tok) if tok else None
 
 
 def role_of(app, page) -> str | None:

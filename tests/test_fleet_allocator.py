@@ -125,6 +125,22 @@ def test_human_gated_operators_take_different_robots():
     assert f.held() == {0: 1, 1: 2} and f.robots[0].mode is Mode.AUTONOMOUS
 
 
+def test_a_take_over_another_operator_asked_for_first_leaves_the_own_robot_held():
+    f, backend, _, sink, _ = fleet(n=3, m=2, controller=NeverAsk())
+    backend.execute(f, f.start())
+    backend.execute(f, f.tick())
+    backend.execute(f, f.take_over(2, operator=0))
+    cmds = f.tick()  # robots 0 and 1 step: busy until their replies
+    assert f.robots[0].busy
+    f.take_over(0, operator=1)  # pending until robot 0's step ends
+    assert f.take_over(0, operator=0) == []  # operator 1 asked first: operator 0 keeps robot 2
+    assert f.held() == {0: 2} and f.robots[2].mode is Mode.HUMAN
+    backend.execute(f, cmds)
+    assert f.held() == {0: 2, 1: 0}
+    assert [(e.robot, e.data["operator"]) for e in sink.of_type("takeover")] == [(2, 0), (0, 1)]
+    assert sink.of_type("handback") == []
+
+
 @pytest.mark.parametrize("policy", ["fleet-thrifty", "cur", "random"])
 def test_preemptive_policies_keep_the_invariants(policy):
     f, backend, _, sink, _ = fleet(n=5, m=2, steps=80, allocation=policy, min_intervention_steps=2)

@@ -15,7 +15,7 @@ import time
 
 import numpy as np
 import pytest
-from waiting import free_port, headless_chromium, policy_cache, running_app, tiny_prepare, wait_for
+from waiting import client_of, free_port, headless_chromium, policy_cache, running_app, tiny_prepare, wait_for
 
 pytestmark = pytest.mark.browser
 
@@ -58,16 +58,6 @@ def open_seat(app, browser, seat: int):
     pg.goto(f"http://127.0.0.1:{app.cfg.port}/?seat={seat}", timeout=60_000)
     pg.wait_for_selector("[data-testid=teleop-banner]", timeout=60_000)
     return pg
-
-
-def client_of(app, page) -> int | None:
-    """The page's viser client id, from its bridge token."""
-    try:
-        tok = page.evaluate("() => window.__thriftyBridge ? window.__thriftyBridge.token : null")
-    except Exception:  # noqa: BLE001 - navigating
-        return None
-    with app.bridge._lock:
-        return app.bridge._tokens.get(tok) if tok else None
 
 
 def armed(page) -> bool:

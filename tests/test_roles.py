@@ -62,6 +62,31 @@ def test_two_tabs_claiming_one_seat_the_second_only_watches():
     assert s.note(3) is None
 
 
+@pytest.mark.parametrize("first", ["1", "2"])
+def test_tabs_asking_for_seats_get_them_whichever_connects_first(first):
+    # ?seat=2's tab connects first (seat 1 on connecting), ?seat=1's second (seat 2): their
+    # bridge sockets then ask for the seats, in either order (a race of two loading tabs)
+    s = Seats(needs_token=False, open_seats=2)
+    s.connect(2)
+    s.connect(1)
+    assert s.holders() == {0: 2, 1: 1}
+    order = [(1, "1"), (2, "2")] if first == "1" else [(2, "2"), (1, "1")]
+    for cid, seat in order:
+        s.page_ok(cid, seat)
+    assert s.holders() == {0: 1, 1: 2} and s.roles() == {1: Role.PARTICIPANT, 2: Role.PARTICIPANT}
+    assert s.note(1) is None and s.note(2) is None
+    # a seat whose page's socket opened stays with it: a third tab asking for it only watches
+    s.connect(3)
+    assert s.page_ok(3, "1") is Role.OBSERVER and s.holder(0) == 1
+    # a page seated on connecting moves to a free seat, or watches, for a tab asking for it
+    s.disconnect(2)
+    s.connect(4)  # seat 2 on connecting, its socket not open yet
+    assert s.holder(1) == 4
+    assert s.page_ok(3, "2") is Role.PARTICIPANT and s.holders() == {0: 1, 1: 3}
+    assert s.role(4) is Role.OBSERVER and s.seat_of(4) is None
+    assert s.page_ok(4) is None and s.role(4) is Role.OBSERVER
+
+
 @pytest.mark.parametrize("bad", ["0", "13", "x", "-1", "1.5"])
 def test_a_seat_that_does_not_exist_is_refused_with_a_reason(bad):
     s = Seats(needs_token=False)

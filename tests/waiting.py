@@ -121,3 +121,13 @@ def wait_participant_bridge(app, timeout: float = 30.0) -> None:
         return page is not None and page.connected
 
     wait_for(connected, timeout, "the bridge to connect")
+
+
+def client_of(app, page) -> int | None:
+    """The page's viser client id, from its bridge token (also for refused pages)."""
+    try:
+        tok = page.evaluate("() => window.__thriftyBridge ? window.__thriftyBridge.token : null")
+    except Exception:  # noqa: BLE001 - navigating
+        return None
+    with app.bridge._lock:
+        return app.bridge._tokens.get(tok) if tok else None

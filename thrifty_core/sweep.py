@@ -641,6 +641,14 @@ def _init_ray(address: str | None, num_cpus: int | None) -> None:
     kw: dict[str, Any] = dict(
         include_dashboard=False, log_to_driver=False, configure_logging=True, logging_level=logging.ERROR
     )
+    # ray.init puts its own C-level handler on SIGTERM (a stack dump, then death): the caller's
+    # handlers (the CLI unwinds on SIGTERM and Ctrl-C, ends its workers, exits 143 with one line)
+    # are put back after it
+    import signal
+    import threading
+
+    main = threading.current_thread() is threading.main_thread()
+    handlers = {sig: signal.getsignal(sig) for sig in (signal.SIGTERM, signal.SIGINT)} if main else {}
     try:
         if address is None:
             ray.init(num_cpus=num_cpus or os.cpu_count() or 1, **kw)
@@ -650,6 +658,10 @@ def _init_ray(address: str | None, num_cpus: int | None) -> None:
         raise ThriftyError(
             f"--address {address}: cannot connect to Ray ({' '.join(str(e).split())[:200]})"
         ) from None
+    finally:
+        for sig, handler in handlers.items():
+            if handler is not None:  # None: not set from Python, nothing to put back
+                signal.signal(sig, handler)
 
 
 def begin_grid(

@@ -8,7 +8,17 @@ run's real and CPU seconds) go to bench/results/user_study_sim/<name>/.
         --config study/default_study.toml --participants 10
 
 is the replication (base policies prepared at the study's settings, cached in ./cache; 350
-fleet steps per condition). ``--steps K`` shortens each condition and ``--prepare tiny`` uses
+fleet steps per condition). On a machine that cannot give it ~2 CPU-hours at once it runs in
+parts that can be spread over working sessions:
+
+    nice -n 19 .venv/bin/python bench/user_study/run.py --name real-time \
+        --config study/default_study.toml --first-participant 0 --participants 2
+    # ... later, anywhere: --first-participant 2 --participants 2, and so on to 10
+
+simulates participants K..K+N-1 of the one study (their Latin-square rows and person draws are
+those of indices K..; the K before are placeholders left out of every file), writes
+``<name>/pKK-LL/`` (a finished part is not run again) and ``bench/user_study/table7.py`` merges
+the parts into Table 7, refusing parts of different designs or base policies. ``--steps K`` shortens each condition and ``--prepare tiny`` uses
 test-size base policies (2 demos, 60 training steps): a pilot only, whose numbers say nothing
 about the algorithms.
 """
@@ -34,6 +44,31 @@ def cpu_seconds() -> float:
     return s.ru_utime + s.ru_stime + c.ru_utime + c.ru_stime
 
 
+def keep_rows(src: Path, dst: Path, participants: set[str]) -> None:
+    import csv
+
+    with src.open(newline="") as f:
+        r = csv.DictReader(f)
+        rows = [row for row in r if row.get("participant_id") in participants]
+        fields = r.fieldnames or []
+    with dst.open("w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=fields)
+        w.writeheader()
+        w.writerows(rows)
+
+
+def fingerprint(folder: Path) -> str:
+    """sha256 over the prepared base policies' files (names and bytes): parts of one study must
+    have been simulated with the same ones."""
+    import hashlib
+
+    h = hashlib.sha256()
+    for p in sorted(Path(folder).rglob("*")):
+        if p.is_file() and "agents" in p.relative_to(folder).parts:
+            h.update(str(p.relative_to(folder)).encode() + b"\0" + p.read_bytes())
+    return h.hexdigest()
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--name", required=True)
@@ -44,7 +79,24 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--no-practice", action="store_true", help="pilot: leave out the practice steps")
     ap.add_argument("--cache", type=Path, default=None)
     ap.add_argument("--out", type=Path, default=ROOT / "bench" / "results" / "user_study_sim")
+    ap.add_argument(
+        "--first-participant",
+        type=int,
+        default=None,
+        help="run a part: participants K..K+N-1 of the study, into <name>/pKK-LL/",
+    )
     a = ap.parse_args(argv)
+    first = a.first_participant
+    if first is not None and not 0 <= first <= 999:
+        ap.error(f"--first-participant must be 0..999, got {first}")
+    if not 1 <= a.participants <= 1000:
+        ap.error(f"--participants must be 1..1000, got {a.participants}")
+    dest = a.out / a.name
+    if first is not None:
+        dest = dest / f"p{first:02d}-{first + a.participants - 1:02d}"
+        if (dest / "run.json").exists():
+            print(f"{dest} is finished (its run.json exists): nothing to do")
+            return 0
     sys.path.insert(0, str(ROOT))
     from app.prepare import PrepareConfig
     from app.simulate import simulate_study
@@ -72,6 +124,10 @@ def main(argv: list[str] | None = None) -> int:
         )
         config = config_from_dict(raw, source=f"{a.config} without practice")
     Study.create(db, config).close()
+    if first:  # the indices before this part: placeholders, never simulated, left out below
+        with Study.open(db) as st:
+            for _ in range(first):
+                st.add_participant(note="placeholder: simulated in another part")
     t0, c0 = time.monotonic(), cpu_seconds()
     res = simulate_study(
         db,
@@ -84,19 +140,24 @@ def main(argv: list[str] | None = None) -> int:
     )
     seconds, cpu = time.monotonic() - t0, cpu_seconds() - c0
     export = export_study(db, work / "export")
-    report = write_report(db, work / "report")
-    dest = a.out / a.name
-    if dest.exists():
-        shutil.rmtree(dest)
-    dest.mkdir(parents=True)
+    tmp = dest.with_name(dest.name + ".tmp")
+    if tmp.exists():
+        shutil.rmtree(tmp)
+    tmp.mkdir(parents=True)
+    ours = set(res.participants)
     for f in KEEP:
-        shutil.copy2(export / f, dest / f)
-    for f in ("report.md", "summary.csv"):
-        if (report / f).exists():
-            shutil.copy2(report / f, dest / f)
+        if first is None or not f.endswith(".csv"):
+            shutil.copy2(export / f, tmp / f)
+        else:  # this part's participants only
+            keep_rows(export / f, tmp / f, ours)
+    if first is None:
+        report = write_report(db, work / "report")
+        for f in ("report.md", "summary.csv"):
+            if (report / f).exists():
+                shutil.copy2(report / f, tmp / f)
     import csv
 
-    rows = list(csv.DictReader((export / "conditions.csv").open()))
+    rows = list(csv.DictReader((tmp / "conditions.csv").open()))
     steps = sum(int(r["fleet_steps"] or 0) for r in rows)
     info = {
         "name": a.name,
@@ -111,11 +172,17 @@ def main(argv: list[str] | None = None) -> int:
         "virtual_seconds": round(res.virtual_seconds or 0.0, 1),
         "condition_fleet_steps": steps,
         "cpu_seconds_per_condition_fleet_step": round(cpu / steps, 3) if steps else None,
+        "first_participant": first,
+        "participant_indices": sorted({int(r["participant_index"]) for r in rows}),
+        "base_policies_sha256": fingerprint(res.prepared_folder) if res.prepared_folder else None,
         "person_errors": res.person_errors[:5],
         "people": {pid: p.as_dict() for pid, p in (res.params or {}).items()},
         "study_file": str(db),
     }
-    (dest / "run.json").write_text(json.dumps(info, indent=1) + "\n")
+    (tmp / "run.json").write_text(json.dumps(info, indent=1) + "\n")
+    if dest.exists():
+        shutil.rmtree(dest)
+    tmp.replace(dest)  # a part is there whole (run.json included) or not at all
     print(json.dumps({k: v for k, v in info.items() if k != "people"}, indent=1))
     return 0
 

@@ -487,7 +487,8 @@ class Fleet:
 
     def take_over(self, robot: int, source: str = "button", operator: int = 0) -> list[Command]:
         """Human-gated: ``operator`` takes ``robot`` (handing back any robot they held). A robot
-        another operator holds is left with them."""
+        another operator holds, or has asked for first (a take-over pending until its step ends),
+        is left with them, and this operator keeps what they hold."""
         if not self.human_gated:
             raise ThriftyError("take-over is only available in human-gated mode")
         if self.finished:
@@ -496,6 +497,8 @@ class Fleet:
         self._check_operator(operator)
         if r.mode is Mode.HUMAN or r.mode is Mode.HARD_RESET:
             return []
+        if r.take_over_pending and r.take_over_operator != operator:
+            return []  # another operator asked first: as if they held it, this operator keeps theirs
         held = self.robot_of(operator)
         cmds: list[Command] = []
         if held is not None and held != robot:
@@ -503,8 +506,6 @@ class Fleet:
         for other in self.robots:  # a take-over of this operator's still pending elsewhere
             if other.take_over_pending and other.take_over_operator == operator and other.id != robot:
                 other.take_over_pending = None
-        if r.take_over_pending and r.take_over_operator != operator:
-            return cmds  # another operator asked first
         if r.busy or r.mode is Mode.RESETTING:
             r.take_over_pending = source  # applied when its current command finishes
             r.take_over_operator = operator
