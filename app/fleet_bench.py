@@ -317,7 +317,15 @@ def run_fleet_sweep(
     asks Ray for min(N, the largest node's CPUs) CPUs, as its N simulator workers use them."""
     import time
 
-    from thrifty_core.sweep import SweepResult, _init_ray, begin_grid, check_fleet_out, ray_cpus_per_node
+    from thrifty_core.sweep import (
+        SweepResult,
+        _init_ray,
+        begin_grid,
+        check_fleet_out,
+        collect_ready,
+        ray_cpus_per_node,
+        stop_ray,
+    )
 
     t0 = time.time()
     finished, todo = begin_grid(cfg, check_fleet_out, address, log, bar)
@@ -357,30 +365,9 @@ def run_fleet_sweep(
                 f"{int(ray.cluster_resources().get('CPU', 0))} CPU(s)"
             )
             while pending:
-                ready, _ = ray.wait(list(pending), num_returns=1, timeout=2.0)
-                for ref in ready:
-                    cell = pending.pop(ref)
-                    try:
-                        res = ray.get(ref)
-                    except Exception as e:  # noqa: BLE001 - a worker died (memory, signal)
-                        res = {"ok": False, "error": " ".join(f"{type(e).__name__}: {e}".split())[:500]}
-                    if res["ok"]:
-                        done_names.add(cell.name)
-                        log(f"done {cell.folder} ({res['seconds']:.0f} s)")
-                    else:
-                        failed.append((str(cell.folder), res["error"]))
-                        log(
-                            f"FAILED {cell.folder}: {res['error']} (log: {cfg.out / 'logs' / (cell.name + '.log')})"
-                        )
-                    if bar is not None:
-                        bar.update(1)
+                collect_ready(ray, pending, done_names, failed, cfg.out / "logs", log, bar)
         finally:  # interrupted: stop what still runs (the next sweep runs those cells again)
-            for ref in pending:
-                try:
-                    ray.cancel(ref, force=True)
-                except Exception:  # noqa: BLE001 - already finished or gone
-                    pass
-            ray.shutdown()
+            stop_ray(ray, pending)
     ok = [c for c in cells if c.name in done_names]
     table = ""
     if ok:

@@ -664,6 +664,51 @@ def _init_ray(address: str | None, num_cpus: int | None) -> None:
                 signal.signal(sig, handler)
 
 
+def _auto(res: dict[str, Any]) -> str:
+    s = res["summary"]
+    return f"auto {s.get('auto_success')}/{s.get('auto_episodes')}, "
+
+
+def collect_ready(
+    ray: Any,
+    pending: dict[Any, Any],
+    done_names: set[str],
+    failed: list[tuple[str, str]],
+    logs: Path,
+    log: Any,
+    bar: Any,
+    detail: Callable[[dict[str, Any]], str] = lambda res: "",
+) -> None:
+    """One round of a grid's wait loop (both kinds of grid): the runs that finished within 2 s
+    leave ``pending``; each is logged as done (``detail`` adds to the line) or failed (a worker
+    that died counts as a failed run), and moves the bar."""
+    ready, _ = ray.wait(list(pending), num_returns=1, timeout=2.0)
+    for ref in ready:
+        cell = pending.pop(ref)
+        try:
+            res = ray.get(ref)
+        except Exception as e:  # noqa: BLE001 - a worker died (memory, signal)
+            res = {"ok": False, "error": " ".join(f"{type(e).__name__}: {e}".split())[:500]}
+        if res["ok"]:
+            done_names.add(cell.name)
+            log(f"done {cell.folder} ({detail(res)}{res['seconds']:.0f} s)")
+        else:
+            failed.append((str(cell.folder), res["error"]))
+            log(f"FAILED {cell.folder}: {res['error']} (log: {logs / (cell.name + '.log')})")
+        if bar is not None:
+            bar.update(1)
+
+
+def stop_ray(ray: Any, pending: dict[Any, Any]) -> None:
+    """Cancel the runs still pending (an interrupted grid) and shut Ray down."""
+    for ref in pending:
+        try:
+            ray.cancel(ref, force=True)
+        except Exception:  # noqa: BLE001 - already finished or gone
+            pass
+    ray.shutdown()
+
+
 def begin_grid(
     cfg: Any, check: Callable[[Any], tuple[list[Any], list[Any]]], address: str | None, log: Any, bar: Any
 ) -> tuple[list[Any], list[Any]]:
@@ -722,25 +767,7 @@ def run_sweep(
                 f"{int(ray.cluster_resources().get('CPU', 0))} CPU(s)"
             )
             while pending:
-                ready, _ = ray.wait(list(pending), num_returns=1, timeout=2.0)
-                for ref in ready:
-                    cell = pending.pop(ref)
-                    try:
-                        res = ray.get(ref)
-                    except Exception as e:  # noqa: BLE001 - a worker died (memory, signal)
-                        res = {"ok": False, "error": " ".join(f"{type(e).__name__}: {e}".split())[:500]}
-                    if res["ok"]:
-                        done_names.add(cell.name)
-                        s = res["summary"]
-                        auto = f"auto {s.get('auto_success')}/{s.get('auto_episodes')}"
-                        log(f"done {cell.folder} ({auto}, {res['seconds']:.0f} s)")
-                    else:
-                        failed.append((str(cell.folder), res["error"]))
-                        log(
-                            f"FAILED {cell.folder}: {res['error']} (log: {cfg.out / 'logs' / (cell.name + '.log')})"
-                        )
-                    if bar is not None:
-                        bar.update(1)
+                collect_ready(ray, pending, done_names, failed, cfg.out / "logs", log, bar, _auto)
                 if bar is not None and pending:
                     snap: dict[str, tuple[str, int, int]]
                     try:
@@ -757,12 +784,7 @@ def run_sweep(
                         shown = postfix
                         bar.set_postfix_str(postfix)
         finally:  # interrupted: stop what still runs (each run resumes on the next sweep)
-            for ref in pending:
-                try:
-                    ray.cancel(ref, force=True)
-                except Exception:  # noqa: BLE001 - already finished or gone
-                    pass
-            ray.shutdown()
+            stop_ray(ray, pending)
     from thrifty_core.tables import aggregate, csv_text, load_summaries, markdown
 
     ok_folders = [c.folder for c in cells if c.name in done_names]
