@@ -130,10 +130,9 @@ class ConvertDemos:
 
     def run(self) -> int:
         from thrifty_core.datasets import convert_paper_demos
-        from thrifty_core.outpaths import check_output_file
+        from thrifty_core.outpaths import check_input_file, check_output_file
 
-        if not self.src.is_file():
-            raise ThriftyError(f"--src {self.src}: no such file")
+        check_input_file(self.src, f"--src {self.src}")
         check_output_file(
             self.out, flag="--out", overwrite=self.overwrite, suffixes=(".hdf5", ".h5"), inputs=[self.src]
         )
@@ -154,8 +153,10 @@ class StudyCreate:
     def run(self) -> int:
         from study.api import create_study
 
-        if self.config is not None and not self.config.is_file():
-            raise ThriftyError(f"--config {self.config}: no such file")
+        if self.config is not None:
+            from thrifty_core.outpaths import check_input_file
+
+            check_input_file(self.config, f"--config {self.config}")
         print(create_study(self.study, self.config))
         return 0
 

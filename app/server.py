@@ -53,6 +53,7 @@ if TYPE_CHECKING:
     from app.bridge import KeyBridge
     from app.experimenter import ExperimenterPage
     from app.scene import FleetScene
+    from app.startup import SimulatorBoot
     from study.concentration import Concentration
     from study.person import SimulatedPerson
     from study.protocol import Study
@@ -240,6 +241,7 @@ class ThriftyApp:
         self.person: SimulatedPerson | None = None
         self.controller: SessionController | DemoController | None = None
         self.robots: list[Any] = []
+        self.boot: SimulatorBoot | None = None  # the simulators' start (app.startup), once begun
         self.scene: FleetScene | None = None
         self.bridge: KeyBridge | None = None
         self.prepared: Prepared | None = None
@@ -630,6 +632,8 @@ class ThriftyApp:
             self.bridge.close()
         for r in self.robots:
             r.close()
+        if self.boot is not None:  # simulators still starting, or started but not yet handed over
+            self.boot.cancel()
         if self.study is not None:
             self.study.close()
         self.server.stop()

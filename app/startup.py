@@ -108,14 +108,39 @@ class SimulatorBoot:
         self.error: BaseException | None = None
         self.claimed = False  # the app owns the robots (it closes them)
         self._thread = threading.Thread(target=self._boot, name="thrifty-simulators", daemon=True)
+        # every worker process started so far, even while the start goes on: cancel() (the app
+        # stopping, on another thread) closes them at once, so none outlives the command and no
+        # shared-memory pose buffer is left behind
+        self._lock = threading.Lock()
+        self._started: list[Any] = []
+        self._cancelled = False
+
+    def _register(self, robot: Any) -> None:
+        with self._lock:
+            if not self._cancelled:
+                self._started.append(robot)
+                return
+        robot.close()
+        raise ThriftyError("the simulators' start was cancelled: the server is stopping")
 
     def _boot(self) -> None:
         from thrifty_core.fleet.workers import start_robots
 
         try:
-            self.robots = start_robots(self.pcfg.task, self.n, self.pcfg.task_options())
+            self.robots = start_robots(
+                self.pcfg.task, self.n, self.pcfg.task_options(), on_start=self._register
+            )
         except BaseException as exc:  # noqa: BLE001 - raised again by result()
             self.error = exc
+
+    def cancel(self) -> None:
+        """Close every simulator started (the app is stopping), without waiting for the start to
+        finish; a worker the start would begin after this is closed at once."""
+        with self._lock:
+            self._cancelled = True
+            started = list(self._started)
+        for r in started:
+            r.close()
 
     def start(self) -> SimulatorBoot:
         self._thread.start()
@@ -174,7 +199,7 @@ def start_up(app: ThriftyApp) -> None:
     try:
         pcfg = prepare_config(cfg)
         n_robots = robots_needed(cfg)
-        boot = SimulatorBoot(pcfg, n_robots)
+        boot = app.boot = SimulatorBoot(pcfg, n_robots)
         if not cfg.prepare_only:  # the simulators start while the policies are prepared
             progress("simulators", 0.0, f"starting {n_robots} robot simulators")
             boot.start()

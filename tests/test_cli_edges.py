@@ -262,6 +262,7 @@ def test_experiment_refuses_before_making_its_folder(tmp_path, afile, capsys):
     refused(base + ["--alpha-h", "nan"], capsys, "--alpha-h")
     refused(base + ["--demos-file", afile], capsys, "not an HDF5")
     refused(base + ["--demos-file", tmp_path / "none.hdf5"], capsys, "no such file")
+    refused(base + ["--demos-file", tmp_path], capsys, "a folder, not a file")
     assert not e.exists()
     refused(["experiment", "--algo", "bc", "--out", afile], capsys, "not a folder")
     refused(["experiment", "--algo", "bc", "--out", afile / "e"], capsys, "not a folder")
@@ -296,6 +297,14 @@ def test_demos_and_convert_refuse_before_work(tmp_path, afile, capsys):
     other.write_bytes(b"mine")
     refused(["convert-demos", "--src", out, "--out", other], capsys, "--overwrite")
     assert out.read_bytes() == b"old" and other.read_bytes() == b"mine"
+    refused(
+        ["convert-demos", "--src", tmp_path, "--out", tmp_path / "c2.hdf5"], capsys, "a folder, not a file"
+    )
+    (tmp_path / "gone").symlink_to(tmp_path / "nowhere.npz")
+    refused(
+        ["convert-demos", "--src", tmp_path / "gone", "--out", tmp_path / "c2.hdf5"], capsys, "broken link"
+    )
+    (tmp_path / "gone").unlink()
     assert sorted(p.name for p in tmp_path.iterdir()) == ["afile", "c.hdf5", "d.hdf5", "dir.hdf5"]
 
 
@@ -338,6 +347,12 @@ def test_study_commands(study, tmp_path, afile, capsys):
         capsys,
         "no such file",
     )
+    refused(
+        ["study", "create", "--study", tmp_path / "s.db", "--config", tmp_path],
+        capsys,
+        "a folder, not a file",
+    )
+    refused(["sweep", tmp_path], capsys, "a folder, not a file")
     assert not (tmp_path / "s.db").exists()
     rc, out, err = run(
         ["study", "abort", "--study", study, "--participant", "P1", "--reason", "declined"], capsys

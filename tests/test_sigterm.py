@@ -13,6 +13,8 @@ import time
 import uuid
 from pathlib import Path
 
+import pytest
+
 ROOT = Path(__file__).resolve().parents[1]
 
 
@@ -32,19 +34,42 @@ def processes_with(marker: str) -> list[int]:
     return found
 
 
-def terminate(proc: subprocess.Popen, log: Path, marker: str, wait_s: float) -> str:
-    """SIGTERM ``proc`` (killed if it does not end in ``wait_s``); asserts exit 143 and that no
-    process with ``marker`` is left (those found are killed: not left to the rest of the
-    suite); returns its output."""
+def launch(args: list[str], log: Path) -> tuple[subprocess.Popen, str]:
+    """Start ``thrifty-study ARGS`` (output to ``log``), its processes marked by an environment
+    variable; returns (process, marker)."""
+    marker = f"THRIFTY_SIGTERM_TEST={uuid.uuid4().hex}"
+    env = dict(os.environ, **dict([marker.split("=", 1)]))
+    with open(log, "w") as out:
+        proc = subprocess.Popen(
+            [sys.executable, "-m", "app.cli", *args], cwd=ROOT, env=env, stdout=out, stderr=subprocess.STDOUT
+        )
+    return proc, marker
+
+
+def wait_for(proc: subprocess.Popen, log: Path, ready, what: str, timeout: float = 240) -> None:
+    """Wait until ``ready()`` while the command runs; fails with ``what`` if it never is."""
+    deadline = time.monotonic() + timeout
+    while not ready() and time.monotonic() < deadline:
+        assert proc.poll() is None, log.read_text()[-2000:]
+        time.sleep(0.5)
+    assert ready(), what
+
+
+def terminate(
+    proc: subprocess.Popen, log: Path, marker: str, wait_s: float, sig: int = signal.SIGTERM, code: int = 143
+) -> str:
+    """Send ``sig`` (SIGTERM) to ``proc`` (killed if it does not end in ``wait_s``); asserts exit
+    ``code`` (143) and that no process with ``marker`` is left (those found are killed: not left
+    to the rest of the suite); returns its output."""
     if proc.poll() is None:
-        proc.send_signal(signal.SIGTERM)
+        proc.send_signal(sig)
         try:
             proc.wait(wait_s)
         except subprocess.TimeoutExpired:
             proc.kill()
             proc.wait(10)
     text = log.read_text()
-    assert proc.returncode == 143, text[-2000:]
+    assert proc.returncode == code, text[-2000:]
     deadline = time.monotonic() + 30
     while processes_with(marker) and time.monotonic() < deadline:
         time.sleep(0.2)
@@ -56,22 +81,17 @@ def terminate(proc: subprocess.Popen, log: Path, marker: str, wait_s: float) -> 
 
 
 def test_sigterm_during_preparation_ends_the_pool_workers_and_exits_143(tmp_path):
-    marker = f"THRIFTY_SIGTERM_TEST={uuid.uuid4().hex}"
-    env = dict(os.environ, **dict([marker.split("=", 1)]))
     log = tmp_path / "log"
-    with open(log, "w") as out:
-        proc = subprocess.Popen(
-            [sys.executable, "-m", "app.cli", "serve", "--prepare-only", "--port", "8391",
-             "--bridge-port", "8392", "--experimenter-port", "8393", "--cache", str(tmp_path / "cache")],
-            cwd=ROOT, env=env, stdout=out, stderr=subprocess.STDOUT,
-        )  # fmt: skip
+    proc, marker = launch(
+        ["serve", "--prepare-only", "--port", "8391", "--bridge-port", "8392", "--experimenter-port", "8393",
+         "--cache", str(tmp_path / "cache")],
+        log,
+    )  # fmt: skip
     try:
-        deadline = time.monotonic() + 240
         # the preparation's pool is running: the command plus at least two worker processes
-        while len(processes_with(marker)) < 3 and time.monotonic() < deadline:
-            assert proc.poll() is None, log.read_text()[-2000:]
-            time.sleep(0.5)
-        assert len(processes_with(marker)) >= 3, "the preparation's workers never started"
+        wait_for(
+            proc, log, lambda: len(processes_with(marker)) >= 3, "the preparation's workers never started"
+        )
         time.sleep(2.0)
     finally:
         text = terminate(proc, log, marker, wait_s=60)
@@ -80,36 +100,53 @@ def test_sigterm_during_preparation_ends_the_pool_workers_and_exits_143(tmp_path
     assert not list((tmp_path / "cache").rglob("*.hdf5"))
 
 
-def test_sigterm_of_a_sweep_on_ray_exits_143_with_one_line_and_ends_ray(tmp_path):
+@pytest.mark.parametrize(
+    "sig, code, line",
+    [(signal.SIGTERM, 143, "terminated"), (signal.SIGINT, 130, "interrupted")],
+    ids=["kill", "ctrl-c"],
+)
+def test_a_signal_to_a_sweep_on_ray_exits_with_one_line_and_ends_ray(tmp_path, sig, code, line):
     """ray.init puts its own handler on SIGTERM (a C stack dump, then death); the sweep puts the
-    CLI's back: `kill PID` of a running sweep unwinds, cancels its runs, shuts Ray down."""
-    import pytest
-
+    CLI's back: `kill PID` (SIGTERM, 143) or Ctrl-C (SIGINT, 130; here to the sweep's process
+    alone, the hard case: a terminal sends it to Ray's processes too) of a running sweep unwinds,
+    cancels its runs, shuts Ray down."""
     pytest.importorskip("ray")
-    marker = f"THRIFTY_SIGTERM_TEST={uuid.uuid4().hex}"
-    env = dict(os.environ, **dict([marker.split("=", 1)]))
     cfg = tmp_path / "fleet.toml"
     cfg.write_text(
         '[fleet]\ntask = "fake"\nrobots = [3]\noperators = [1]\npolicies = ["fifo"]\n'
         'steps = 1000000\nout = "fgrid"\n'
     )
     log = tmp_path / "log"
-    with open(log, "w") as out:
-        proc = subprocess.Popen(
-            [sys.executable, "-m", "app.cli", "sweep", str(cfg)],
-            cwd=ROOT, env=env, stdout=out, stderr=subprocess.STDOUT,
-        )  # fmt: skip
+    proc, marker = launch(["sweep", str(cfg)], log)
     try:
-        deadline = time.monotonic() + 240
-        while "on Ray" not in log.read_text() and time.monotonic() < deadline:
-            assert proc.poll() is None, log.read_text()[-2000:]
-            time.sleep(0.5)
-        assert "on Ray" in log.read_text(), "the sweep never started its runs"
+        wait_for(proc, log, lambda: "on Ray" in log.read_text(), "the sweep never started its runs")
         time.sleep(5.0)  # the run is going on a Ray worker
         assert proc.poll() is None, log.read_text()[-2000:]
     finally:
-        text = terminate(proc, log, marker, wait_s=120)
-    assert text.rstrip().endswith("thrifty-study: terminated"), text[-2000:]
+        text = terminate(proc, log, marker, wait_s=120, sig=sig, code=code)
+    assert text.rstrip().endswith(f"thrifty-study: {line}"), text[-2000:]
     assert "SIGTERM received" not in text and "Traceback" not in text, text[-2000:]
     # the cut-short cell left no finished-looking folder
     assert not (tmp_path / "fgrid" / "fake-n3-m1-seed0" / "metrics.csv").exists()
+
+
+def test_sigterm_while_the_simulators_start_closes_them_and_leaves_no_shared_memory(tmp_path):
+    """`serve` starts its robot simulators while it prepares the policies; a SIGTERM then used to
+    leave the started workers' shared-memory pose buffers to Python's resource tracker ("There
+    appear to be 3 leaked shared_memory objects" at exit): the app now closes every simulator
+    started so far, also those its start-up has not handed over yet."""
+    log = tmp_path / "log"
+    proc, marker = launch(
+        ["serve", "--demo", "--robots", "3", "--port", "8394", "--bridge-port", "8395", "--experimenter-port", "8396",
+         "--cache", str(tmp_path / "cache")],
+        log,
+    )  # fmt: skip
+    try:
+        # the command, its resource tracker, 3 simulators and the preparation's pool workers
+        wait_for(proc, log, lambda: len(processes_with(marker)) >= 6, "the simulators never started")
+        time.sleep(2.0)
+    finally:
+        terminate(proc, log, marker, wait_s=60)  # also waits for the resource tracker to end
+    text = log.read_text()
+    assert "thrifty-study: terminated" in text and "Traceback" not in text, text[-2000:]
+    assert "leaked shared_memory" not in text, text[-2000:]

@@ -53,6 +53,7 @@ from thrifty_core.errors import ThriftyError
 from thrifty_core.events import Emitter, Event, ListSink
 from thrifty_core.fleet import Fleet, Label, LocalBackend, run_headless
 from thrifty_core.fleet.responders import ScriptedResponder
+from thrifty_core.outpaths import check_input_file
 from thrifty_core.rollouts import autonomous_rollouts, concat_transitions, episode_transitions
 from thrifty_core.tasks import make_task
 
@@ -133,9 +134,7 @@ class ExperimentConfig:
         if self.bc_demo_factor is not None and not 0 < self.bc_demo_factor <= 100:
             raise ThriftyError(f"bc_demo_factor must be in (0, 100], got {self.bc_demo_factor}")
         if self.demos_file is not None:
-            p = Path(self.demos_file)
-            if not p.is_file():
-                raise ThriftyError(f"--demos-file {p}: no such file")
+            p = check_input_file(self.demos_file, f"--demos-file {self.demos_file}")
             try:
                 with open(p, "rb") as f:
                     sig = f.read(8)

@@ -1,4 +1,5 @@
-"""Checks for output paths, made before any slow or side-effecting work.
+"""Checks for output paths (and the input files a command reads), made before any slow or
+side-effecting work.
 
 One rule for every output path of the tool (files and folders alike): **missing parent folders
 are created** — but only when the command goes ahead, and removed again if it fails. The
@@ -38,6 +39,21 @@ def probe_writable(folder: Path, what: str) -> None:
         raise ThriftyError(f"{what}: cannot write in {folder} ({_why(e)})") from None
     os.close(fd)
     os.unlink(tmp)
+
+
+def check_input_file(path: str | os.PathLike[str], what: str) -> Path:
+    """``path`` is an existing regular file (or a link to one), else one line naming ``what``
+    (e.g. ``"--src runs/x.hdf5"``): no such file, or a folder where a file was expected."""
+    p = Path(path)
+    if p.is_file():
+        return p
+    if p.is_dir():
+        raise ThriftyError(f"{what}: a folder, not a file")
+    if os.path.lexists(p) and not p.exists():
+        raise ThriftyError(f"{what}: a broken link")
+    if p.exists():
+        raise ThriftyError(f"{what}: not a regular file")
+    raise ThriftyError(f"{what}: no such file")
 
 
 def check_parent(path: Path, what: str) -> None:

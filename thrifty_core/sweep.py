@@ -59,6 +59,7 @@ from typing import Any
 
 from thrifty_core.errors import ThriftyError
 from thrifty_core.experiment import ExperimentConfig, stored_config_diff
+from thrifty_core.outpaths import check_input_file
 
 SWEEP_KEYS = ("tasks", "algorithms", "seeds", "out")
 NOT_OPTIONS = {"algo", "task", "seed", "bc_demo_factor", "demo_mode"}
@@ -150,9 +151,7 @@ def _check_override(path: Path, key: str, value: Any, hint: Any) -> Any:
 def load_sweep(path: str | os.PathLike[str]) -> SweepConfig | FleetSweepConfig:
     """Read and check a sweep config; every cell's ExperimentConfig (or, for a ``[fleet]``
     config, every cell's fleet-bench configuration) is validated too."""
-    path = Path(path)
-    if not path.is_file():
-        raise ThriftyError(f"{path}: no such file")
+    path = check_input_file(path, str(path))
     try:
         raw = tomllib.loads(path.read_text(encoding="utf-8"))
     except tomllib.TOMLDecodeError as e:

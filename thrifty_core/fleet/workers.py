@@ -21,8 +21,10 @@ from __future__ import annotations
 import multiprocessing as mp
 import os
 import signal
+import threading
 import time
 import traceback
+from collections.abc import Callable
 from dataclasses import dataclass
 from multiprocessing import shared_memory
 from typing import Any
@@ -44,6 +46,7 @@ class PoseBuffer:
     def __init__(self, nbody: int, name: str | None = None, create: bool = False) -> None:
         self.nbody = nbody
         size = (self.HEADER + nbody * 7) * 8
+        self._close_lock = threading.Lock()
         self._mmap: Any = None
         self.shm: shared_memory.SharedMemory | None = None
         buf: memoryview
@@ -102,15 +105,23 @@ class PoseBuffer:
         return xpos, xquat, int(snap[0]) // 2, int(snap[1])
 
     def close(self, unlink: bool = False) -> None:
+        """Idempotent, also from two threads at once (an app stopping while its simulators start)."""
+        with self._close_lock:
+            self._close(unlink)
+
+    def _close(self, unlink: bool) -> None:
         self.arr = None  # drop the buffer view before closing the mapping
+        if self.shm is not None and unlink:  # first: a view still in use must not keep the name
+            try:
+                self.shm.unlink()
+            except FileNotFoundError:  # already unlinked (a second close)
+                pass
         try:
             if self.shm is not None:
                 self.shm.close()
-                if unlink:
-                    self.shm.unlink()
             elif self._mmap is not None:
                 self._mmap.close()
-        except (FileNotFoundError, BufferError):  # pragma: no cover - already gone / in use
+        except BufferError:  # pragma: no cover - a view still in use: the mapping goes with it
             pass
 
 
@@ -510,21 +521,30 @@ class ProcessRobot:
 
 
 def start_robots(
-    task_name: str, n: int, options: dict[str, Any] | None = None, *, wave: int | None = None
+    task_name: str,
+    n: int,
+    options: dict[str, Any] | None = None,
+    *,
+    wave: int | None = None,
+    on_start: Callable[[ProcessRobot], None] | None = None,
 ) -> list[ProcessRobot]:
     """Start ``n`` workers; robot 0 also sends its MjModel (for the viewer). ``wave``: how many
     start at once, each wave ready before the next (None: all in parallel); on many robots and
     few busy cores, waves keep each worker's start timeout from being spent waiting for the CPU
-    behind the others. Any failure closes every worker started."""
+    behind the others. ``on_start(robot)`` is told of each worker as soon as its process exists
+    (an owner on another thread can then close it; raising from it stops the start). Any failure
+    closes every worker started."""
     size = n if wave is None else max(1, int(wave))
     robots: list[ProcessRobot] = []
     try:
         for first in range(0, n, max(1, size)):
-            batch = [
-                ProcessRobot(task_name, options, send_model=(i == 0))
-                for i in range(first, min(n, first + size))
-            ]
-            robots.extend(batch)
+            batch = []
+            for i in range(first, min(n, first + size)):
+                r = ProcessRobot(task_name, options, send_model=(i == 0))
+                robots.append(r)
+                batch.append(r)
+                if on_start is not None:
+                    on_start(r)
             for r in batch:
                 r.wait_ready()
     except BaseException:
