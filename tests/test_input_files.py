@@ -12,7 +12,16 @@ from hypothesis import strategies as st
 from thrifty_core.errors import ThriftyError
 from thrifty_core.outpaths import check_input_file
 
-KINDS = ["file", "link to file", "folder", "link to folder", "missing", "broken link", "fifo", "missing parent"]
+KINDS = [
+    "file",
+    "link to file",
+    "folder",
+    "link to folder",
+    "missing",
+    "broken link",
+    "fifo",
+    "missing parent",
+]
 WHY = {
     "folder": "a folder, not a file",
     "link to folder": "a folder, not a file",
@@ -47,9 +56,9 @@ def make(kind: str, base, name: str):
 @settings(max_examples=60, deadline=None)
 @given(
     kind=st.sampled_from(KINDS),
-    name=st.text(st.characters(categories=["L", "N"], include_characters="._- "), min_size=1, max_size=20).filter(
-        lambda n: n not in (".", "..")
-    ),
+    name=st.text(
+        st.characters(categories=["L", "N"], include_characters="._- "), min_size=1, max_size=20
+    ).filter(lambda n: n not in (".", "..")),
 )
 def test_every_kind_of_path_gets_the_file_or_one_line(tmp_path_factory, kind, name):
     base = tmp_path_factory.mktemp("in")
