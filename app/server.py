@@ -34,6 +34,7 @@ from __future__ import annotations
 
 import logging
 import os
+import re
 import threading
 import time
 from dataclasses import dataclass, field
@@ -61,6 +62,7 @@ if TYPE_CHECKING:
 log = logging.getLogger(__name__)
 
 LOOPBACK = ("127.0.0.1", "localhost", "::1")
+TOKEN_RE = re.compile(r"[A-Za-z0-9._~-]{1,256}")  # URL-safe as it is: ?token=... needs no escaping
 
 
 @dataclass
@@ -118,7 +120,12 @@ class ServeConfig:
         if self.speed < 0:
             raise ThriftyError(f"--speed must be >= 0 (0 = as fast as possible), got {self.speed}")
         if not 0 <= self.key_lockout_s <= 5:
-            raise ThriftyError(f"the key lockout must be 0..5 s, got {self.key_lockout_s}")
+            raise ThriftyError(f"--key-lockout-s must be 0..5 (seconds), got {self.key_lockout_s}")
+        if self.token is not None and not TOKEN_RE.fullmatch(self.token):
+            raise ThriftyError(
+                "--token must be 1..256 characters from A-Z a-z 0-9 . _ ~ - (it goes into the "
+                "page's URL as ?token=...)"
+            )
         if self.host not in LOOPBACK and not self.token:
             raise ThriftyError(
                 f"binding to {self.host} exposes the study on the network: "

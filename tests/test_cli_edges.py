@@ -394,6 +394,10 @@ def test_serve_refuses_bad_input_before_preparing(tmp_path, afile, capsys):
     refused(["serve", "--study", new, "--cache", afile], capsys, "--cache")
     refused(["serve", "--study", new, "--speed", "nan"], capsys, "--speed")
     refused(["serve", "--study", afile / "s.db"], capsys, "not a folder")
+    refused(["serve", "--study", new, "--key-lockout-s", "-1"], capsys, "--key-lockout-s must be 0..5")
+    for token in ["", "a b", "a&b", "a#b", "ü", "x" * 257]:  # empty, or not URL-safe as it is
+        refused(["serve", "--study", new, "--token", token], capsys, "--token must be")
+        refused(["serve", "--demo", "--host", "0.0.0.0", "--token", token], capsys, "--token must be")
     assert notes.read_text() == "my notes\n"
     assert sorted(p.name for p in tmp_path.iterdir()) == ["afile", "notes.txt"]
 
