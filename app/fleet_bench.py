@@ -158,7 +158,8 @@ def fleet_bench(
     if seed < 0:
         raise ThriftyError(f"--seed must be >= 0, got {seed}")
     if checkpoint is not None and not checkpoint.is_dir():
-        raise ThriftyError(f"--checkpoint {checkpoint}: no such folder")
+        what = "not a folder (a checkpoint is a folder)" if checkpoint.exists() else "no such folder"
+        raise ThriftyError(f"--checkpoint {checkpoint}: {what}")
     check_out(out, overwrite)
     controller, opts = _robot_policy(task, checkpoint, cache, seed, log)
     config = BenchConfig(**{**asdict(config), "policies": config.policies, "task_options": opts})

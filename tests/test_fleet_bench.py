@@ -104,6 +104,8 @@ def test_the_policies_differ_and_fifo_never_preempts(bench):
         (["--robots", "3", "--operators", "1", "--steps", "0"], "--steps"),
         (["--robots", "3", "--operators", "1", "--reaction-s", "-1"], "--reaction-s"),
         (["--robots", "3", "--operators", "1", "--task", "cube"], "--task"),
+        (["--robots", "3", "--operators", "1", "--checkpoint", "/nonexistent/ckpt"], "no such folder"),
+        (["--robots", "3", "--operators", "1", "--checkpoint", __file__], "not a folder"),
     ],
 )
 def test_bad_input_is_one_line_exit_2_and_nothing_is_created(tmp_path, capsys, args, match):
