@@ -50,7 +50,10 @@ def test_summary_is_computed_as_in_the_appendix_tables():
     md = markdown(rows)
     assert "| Ours: ThriftyDAgger | 2.00 ± 1.00 | 40.0 ± 10.0 | 30.0 ±" in md
     # success pooled over seeds with its Wilson interval; totals as mean ± sd over the seeds
-    assert "| 100/200 [0.43, 0.57] | 6 ± 0 | 2777 ± 0 | 225 ± 0 | 4/6 [0.30, 0.90] |" in md
+    assert "| 100/200 [0.43, 0.57] | 6 ± 0 | 2777 ± 0 | 225 ± 0 | 4/6 [0.30, 0.90] | 0.0010 (0.01) |" in md
+    # the budget is shown only beside the algorithms tuned to it
+    hg = markdown(aggregate([dict(s, algo="hgdagger")]))
+    assert "| 2/3 [0.21, 0.94] | 0.0010 | 1 |" in hg and "(0.01)" not in hg
     assert rows[0]["auto_rate_sd"] == pytest.approx(np.std([0.52, 0.48], ddof=1))
     assert csv_text(rows).splitlines()[0].startswith("algo,task,seeds,ints_mean")
     # no execution phase / classifier in this state: N/A, not zeros

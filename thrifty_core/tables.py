@@ -209,12 +209,15 @@ def _total(r: dict[str, Any], key: str) -> str:
 def markdown(rows: list[dict[str, Any]]) -> str:
     head = (
         "| Algorithm | Ints | Acts (H) | Acts (R) | Auto Succ. [95 % CI] | T Ints | T Acts (H) | T Acts (R) "
-        "| Train Succ. [95 % CI] | switches / auto step (α_h) | seeds |"
+        "| Train Succ. [95 % CI] | switches / auto step (α_h where tuned to it) | seeds |"
     )
     lines = [head, "|" + "---|" * 11]
     for r in rows:
         online = r["algo"] != "bc"
-        rate = "N/A" if r["switch_rate"] is None else f"{r['switch_rate']:.4f} ({r['alpha_h']:.3g})"
+        rate = "N/A" if r["switch_rate"] is None else f"{r['switch_rate']:.4f}"
+        spec = ALGORITHMS.get(r["algo"])
+        if r["switch_rate"] is not None and spec is not None and spec.tunes_thresholds:
+            rate += f" ({r['alpha_h']:.3g})"  # the budget it is tuned to; the others have none
         lines.append(
             f"| {NAMES.get(r['algo'], r['algo'])} "
             f"| {_pm(r['ints_mean'], r['ints_std']) if online else 'N/A'} "
