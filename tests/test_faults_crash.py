@@ -127,11 +127,22 @@ def test_sigkill_mid_condition_then_restart_loses_no_acknowledged_event(tmp_path
             bot.step()
             run1 = active_run(db)
         end = time.monotonic() + 300
-        while (n := sum(1 for e in read_events(db).values() if e[0] == run1)) < kill_after_events:
+
+        def late() -> bool:
+            """Past 3/4 of the condition's fleet steps: kill now, while it still runs (on a loaded
+            machine the bot acts less and a condition can end with fewer events than drawn)."""
+            c = bot.state.condition if bot.state is not None else None
+            return c is not None and c.fleet_step >= 0.75 * c.steps
+
+        while (
+            n := sum(1 for e in read_events(db).values() if e[0] == run1)
+        ) < kill_after_events and not late():
             assert time.monotonic() < end and active_run(db) == run1, (
                 f"only {n} events in the condition {note}"
             )
             bot.step()
+        killed_late = n < kill_after_events  # the condition neared its end first
+        note += " (killed at 3/4 of the condition's steps)" if killed_late else ""
         t_end = time.monotonic() + kill_delay
         while time.monotonic() < t_end:
             bot.step()
@@ -151,7 +162,7 @@ def test_sigkill_mid_condition_then_restart_loses_no_acknowledged_event(tmp_path
 
         # --- nothing committed was lost; at most the writes in flight were added
         in_run = {i: e for i, e in committed.items() if e[0] == run1}
-        assert len(in_run) >= kill_after_events, note
+        assert len(in_run) >= (10 if killed_late else kill_after_events), note
         assert all(after_kill.get(i) == e for i, e in committed.items()), "committed events changed " + note
         assert len(after_kill) - len(committed) <= 3, note
         rows = list(in_run.values())  # what the bot saw was read before this snapshot
