@@ -123,6 +123,12 @@ def _fmt_p(p: float | None) -> str:
     return "< 0.001" if p < 0.001 else f"{p:.3f}"
 
 
+def _p_is(name: str, p: float | None) -> str:
+    """``p = 0.015`` or ``p < 0.001`` (never ``p = < 0.001``) for a sentence."""
+    text = _fmt_p(p)
+    return f"{name} {text}" if text.startswith("<") else f"{name} = {text}"
+
+
 def measure_stats(
     key: str,
     label: str,
@@ -192,7 +198,7 @@ def sentence(m: MeasureStats, alpha: float = ALPHA) -> str:
 
     def pair_text(p: Pairwise) -> str:
         hi, lo = (p.a, p.b) if (p.rank_biserial or 0) > 0 else (p.b, p.a)
-        return f"{hi} > {lo} (p_Holm = {_fmt_p(p.p_holm)}, r = {abs(p.rank_biserial or 0):.2f})"
+        return f"{hi} > {lo} ({_p_is('p_Holm', p.p_holm)}, r = {abs(p.rank_biserial or 0):.2f})"
 
     tail = f"α = {alpha}, n = {m.n}"
     sig = [p for p in m.pairwise if p.significant(alpha)]
@@ -203,12 +209,12 @@ def sentence(m: MeasureStats, alpha: float = ALPHA) -> str:
         r = "n/a" if p.rank_biserial is None else f"{p.rank_biserial:.2f}"
         return (
             f"{m.label}: no significant difference between {p.a} and {p.b} "
-            f"(Wilcoxon p = {_fmt_p(p.p)}, r = {r}; {tail})."
+            f"(Wilcoxon {_p_is('p', p.p)}, r = {r}; {tail})."
         )
     verdict = "differs significantly" if m.friedman_p < alpha else "does not differ significantly"
     head = (
         f"{m.label} {verdict} across the {len(m.conditions)} conditions (Friedman "
-        f"χ²({m.friedman_df}) = {m.friedman_chi2:.2f}, p = {_fmt_p(m.friedman_p)}, "
+        f"χ²({m.friedman_df}) = {m.friedman_chi2:.2f}, {_p_is('p', m.friedman_p)}, "
         f"Kendall's W = {m.kendall_w:.2f})"
     )
     if sig:

@@ -136,3 +136,17 @@ def test_report_statistics_and_withdrawal(three_participants, tmp_path):
     assert all(r["n"] == "2" for r in rows2 if r["test"] == "wilcoxon")
     with pytest.raises(Exception, match="already withdrawn"):
         withdraw(db, "P1", "again")
+
+
+def test_a_small_p_reads_p_less_than_not_p_equals_less_than():
+    # ten participants who all rank four conditions the same: Friedman chi2 = 30, p ~ 1.4e-6
+    t = {f"P{i}": {"A": 30.0 + i, "B": 20.0 + i, "C": 10.0 + i, "D": float(i)} for i in range(10)}
+    m = measure_stats("z", "Z", t, ["A", "B", "C", "D"])
+    assert m.friedman_chi2 == pytest.approx(30.0) and m.kendall_w == pytest.approx(1.0)
+    assert m.friedman_p is not None and m.friedman_p < 0.001
+    assert "(Friedman χ²(3) = 30.00, p < 0.001, Kendall's W = 1.00)" in m.sentence
+    assert "= <" not in m.sentence
+    # every pair: all 10 differences one way -> exact p = 2/1024, Holm x6 = 0.0117 (not < 0.001)
+    assert "A > B (p_Holm = 0.012, r = 1.00)" in m.sentence
+    two = measure_stats("z", "Z", {k: {"A": v["A"], "D": v["D"]} for k, v in t.items()}, ["A", "D"])
+    assert two.sentence == "Z: A > D (p_Holm = 0.002, r = 1.00); α = 0.05, n = 10."

@@ -72,6 +72,11 @@ def test_two_parts_are_the_study_run_at_once(runs, capsys) -> None:
     assert text.startswith("2 simulated participants (indices 0, 1) of the design's 10")
     assert "| ThriftyDAgger | 365.4 ± 88.1 / 625.5 ± 52.3 |" in text
     assert sum(1 for _ in (parts / "conditions_all.csv").open()) == 1 + 8
+    # the report's within-subject tests over the two participants, 4 measures x (Friedman + 6 pairs)
+    assert "## Statistics (within-subject)" in text and text.count("n = 2.") == 4
+    stats = list(csv.DictReader((parts / "stats.csv").open()))
+    assert [r["test"] for r in stats].count("friedman") == 4 and len(stats) == 4 * 7
+    assert {r["n"] for r in stats} == {"2"}
 
 
 def test_parts_of_different_studies_are_refused(runs, tmp_path, capsys) -> None:

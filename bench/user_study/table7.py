@@ -7,8 +7,11 @@ simulated").
 reads every ``pKK-LL/`` part under the folder and refuses (one line, exit 2) parts that do not
 belong to one study: a different design (``study_config.json``), other base policies (their
 sha256), other run settings, or a participant index simulated twice. Only completed
-conditions count; any other is listed. Prints the tables (Markdown) and writes
-``table7.md`` and ``conditions_all.csv`` beside the parts.
+conditions count; any other is listed. Below the tables, the within-subject tests of the
+report (study/stats.py: Friedman with Kendall's W, pairwise Wilcoxon with Holm's correction) on
+human time, context switches, robot successes and pairs found, over the participants with a
+completed condition of every algorithm. Prints it all (Markdown) and writes ``table7.md``,
+``conditions_all.csv`` and ``stats.csv`` (the report's columns) beside the parts.
 """
 
 from __future__ import annotations
@@ -20,6 +23,12 @@ import math
 import statistics
 import sys
 from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[2]
+if str(ROOT) not in sys.path:
+    sys.path.insert(0, str(ROOT))
+
+from study.stats import STATS_COLUMNS, measure_stats, report_lines, stats_rows  # noqa: E402  (after the sys.path line: a script)
 
 PAPER = {  # appendix Table 7: human / total wall clock (s), mean ± sd over 10 participants
     "SafeDAgger": ((448.0, 48.1), (613.0, 33.1)),
@@ -36,6 +45,12 @@ FIGURES = (
     ("queue_wait_mean_s", "mean queue wait (s)"),
     ("robot_successes", "robot successes"),
     ("pairs_found", "pairs found"),
+)
+TESTED = (  # the measures tested within subjects (column, label)
+    ("human_teleop_s", "Human time (s)"),
+    ("context_switches", "Context switches"),
+    ("robot_successes", "Robot successes"),
+    ("pairs_found", "Pairs found"),
 )
 
 
@@ -88,12 +103,16 @@ def num(v: str) -> float | None:
     return x if math.isfinite(x) else None
 
 
+def condition_names(rows: list[dict], design: dict) -> list[str]:
+    return [c["name"] for c in design.get("conditions", [])] or sorted({r["condition"] for r in rows})
+
+
 def tables(rows: list[dict], infos: list[dict], design: dict) -> str:
     done = [r for r in rows if r["status"] == "completed"]
     other = [r for r in rows if r["status"] != "completed"]
     target = int(design.get("study", {}).get("target_participants") or 0)
     indices = sorted({int(r["participant_index"]) for r in rows})
-    names = [c["name"] for c in design.get("conditions", [])] or sorted({r["condition"] for r in rows})
+    names = condition_names(rows, design)
     pace = design.get("study", {}).get("pace_s")
     out = [
         f"{len(indices)} simulated participants (indices {', '.join(map(str, indices))})"
@@ -123,11 +142,31 @@ def tables(rows: list[dict], infos: list[dict], design: dict) -> str:
             vals = [x for r in rs if (x := num(r.get(col, ""))) is not None]
             cells.append(mean_sd(vals))
         out.append(f"| {name} | " + " | ".join(cells) + " |")
+    out += ["", *statistics_lines(done, names)]
     if other:
         out += ["", "Not counted (not completed): " + ", ".join(
             f"{r['participant_id']} {r['condition']} ({r['status']})" for r in other
         )]  # fmt: skip
     return "\n".join(out) + "\n"
+
+
+def within_subject_tests(done: list[dict], names: list[str]) -> list:
+    """The report's within-subject tests over the completed conditions (participant_id ->
+    condition -> value; a participant missing a condition is left out of that measure)."""
+    results = []
+    for col, label in TESTED:
+        values: dict[str, dict[str, float]] = {}
+        for r in done:
+            x = num(r.get(col, ""))
+            if x is not None:
+                values.setdefault(r["participant_id"], {})[r["condition"]] = x
+        results.append(measure_stats(col, label, values, names))
+    return results
+
+
+def statistics_lines(done: list[dict], names: list[str]) -> list[str]:
+    results = within_subject_tests(done, names)
+    return report_lines(results, max((m.n for m in results), default=0))
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -147,6 +186,11 @@ def main(argv: list[str] | None = None) -> int:
         w = csv.DictWriter(f, fieldnames=fields)
         w.writeheader()
         w.writerows(rows)
+    done = [r for r in rows if r["status"] == "completed"]
+    with (a.folder / "stats.csv").open("w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=STATS_COLUMNS)
+        w.writeheader()
+        w.writerows(stats_rows(within_subject_tests(done, condition_names(rows, design))))
     return 0
 
 
