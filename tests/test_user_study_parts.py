@@ -113,3 +113,48 @@ def test_parts_of_different_studies_are_refused(runs, tmp_path, capsys) -> None:
     empty = tmp_path / "empty"
     empty.mkdir()
     assert table7.main([str(empty)]) == 2
+
+
+@pytest.mark.parametrize(
+    "args, match",
+    [
+        (["--participants", "0"], "--participants must be 1..1000"),
+        (["--first-participant", "-1"], "--first-participant must be 0..999"),
+        (["--steps", "0"], "--steps must be 1..100000"),
+        (["--name", "../up"], "--name must be a folder name"),
+        (["--name", ".."], "--name must be a folder name"),
+        (["--name", ""], "--name must be a folder name"),
+        (["--config", "no-such.toml"], "--config no-such.toml: no such file"),
+        (["--config", "."], "a folder, not a file"),
+        (["--config", "pyproject.toml"], "unknown key"),
+        (["--bogus"], "unrecognized arguments: --bogus"),
+    ],
+)
+def test_bad_input_is_one_line_exit_2_and_creates_nothing(tmp_path, capsys, monkeypatch, args, match) -> None:
+    monkeypatch.chdir(ROOT)
+    run = _load("run")
+    base = ["--name", "x", "--config", str(ROOT / "study" / "default_study.toml"), "--prepare", "tiny"]
+    out = tmp_path / "out"
+    with pytest.raises(SystemExit) as exc:
+        run.main([*base, *args, "--out", str(out)])
+    assert exc.value.code == 2
+    err = capsys.readouterr().err
+    assert err.startswith("run.py: error: ") and match in err and err.count("\n") == 1
+    assert not out.exists()
+
+
+def test_a_whole_run_never_replaces_a_folder_of_parts_nor_a_part_a_whole_run(runs, capsys) -> None:
+    out, run = runs
+    before = sorted(p.name for p in (out / "parts").iterdir())
+    for name, extra, match in (
+        ("parts", [], "is not a finished run (parts of a study?)"),
+        ("whole", ["--first-participant", "0", "--participants", "1"], "holds a whole run"),
+    ):
+        capsys.readouterr()
+        with pytest.raises(SystemExit) as exc:
+            run.main(["--name", name, *COMMON, "--no-practice", *extra, "--out", str(out)])
+        assert exc.value.code == 2
+        err = capsys.readouterr().err
+        assert match in err and err.count("\n") == 1
+    assert sorted(p.name for p in (out / "parts").iterdir()) == before
+    assert (out / "whole" / "run.json").exists() and not (out / "whole" / "p00-00").exists()

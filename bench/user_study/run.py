@@ -21,12 +21,18 @@ those of indices K..; the K before are placeholders left out of every file), wri
 the parts into Table 7, refusing parts of different designs or base policies. ``--steps K`` shortens each condition and ``--prepare tiny`` uses
 test-size base policies (2 demos, 60 training steps): a pilot only, whose numbers say nothing
 about the algorithms.
+
+Bad input (a count or index out of range, a --name that is not a plain folder name, a --config
+that is missing, a folder or not a valid study design) gets one line on stderr and exit 2 before
+anything is created; a whole run (no --first-participant) refuses a folder that already holds
+parts, and a part refuses a folder that holds a whole run, so neither replaces the other.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import re
 import resource
 import shutil
 import sys
@@ -35,6 +41,7 @@ import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[2]
+NAME_RE = re.compile(r"(?!\.\.?$)[A-Za-z0-9._-]{1,100}")
 KEEP = ("conditions.csv", "participants.csv", "steps.csv", "study_config.json")
 
 
@@ -69,8 +76,15 @@ def fingerprint(folder: Path) -> str:
     return h.hexdigest()
 
 
+class OneLineParser(argparse.ArgumentParser):
+    """Bad input: one line on stderr, exit 2, nothing created."""
+
+    def error(self, message: str):  # type: ignore[override]  # argparse's returns NoReturn
+        self.exit(2, f"run.py: error: {message}\n")
+
+
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap = OneLineParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--name", required=True)
     ap.add_argument("--config", type=Path, required=True)
     ap.add_argument("--participants", type=int, default=10)
@@ -91,13 +105,35 @@ def main(argv: list[str] | None = None) -> int:
         ap.error(f"--first-participant must be 0..999, got {first}")
     if not 1 <= a.participants <= 1000:
         ap.error(f"--participants must be 1..1000, got {a.participants}")
+    if a.steps is not None and not 1 <= a.steps <= 100_000:
+        ap.error(f"--steps must be 1..100000, got {a.steps}")
+    if not NAME_RE.fullmatch(a.name):
+        ap.error(
+            f"--name must be a folder name of letters, digits, '.', '_' or '-' (not '.' or '..'), got {a.name!r}"
+        )
+    sys.path.insert(0, str(ROOT))
+    from study.config import load_config
+    from thrifty_core.errors import ThriftyError
+    from thrifty_core.outpaths import check_input_file
+
+    try:  # the design is read (and checked) before anything is created
+        design = load_config(check_input_file(a.config, f"--config {a.config}"))
+    except ThriftyError as exc:
+        ap.error(str(exc))
     dest = a.out / a.name
-    if first is not None:
+    if first is None:
+        if (dest / "run.json").exists():
+            print(f"{dest} is finished (its run.json exists): nothing to do")
+            return 0
+        if dest.exists() and any(dest.iterdir()):  # e.g. the parts of a study run in parts
+            ap.error(f"{dest} exists and is not a finished run (parts of a study?): use another --name")
+    else:
+        if (dest / "run.json").exists():
+            ap.error(f"{dest} holds a whole run (its run.json): a part needs another --name")
         dest = dest / f"p{first:02d}-{first + a.participants - 1:02d}"
         if (dest / "run.json").exists():
             print(f"{dest} is finished (its run.json exists): nothing to do")
             return 0
-    sys.path.insert(0, str(ROOT))
     from app.prepare import PrepareConfig
     from app.simulate import simulate_study
     from study.export import export_study
@@ -116,9 +152,9 @@ def main(argv: list[str] | None = None) -> int:
     db = work / "study.db"
     config = a.config
     if a.no_practice:  # the same design without the practice steps (they are not in Table 7)
-        from study.config import config_from_dict, load_config
+        from study.config import config_from_dict
 
-        raw = load_config(a.config).to_dict()
+        raw = design.to_dict()
         raw["practice"].update(
             concentration=False, operator_demo=False, robot_gated_episode=False, human_gated_exploration=False
         )
