@@ -47,12 +47,15 @@ def launch(args: list[str], log: Path) -> tuple[subprocess.Popen, str]:
 
 
 def wait_for(proc: subprocess.Popen, log: Path, ready, what: str, timeout: float = 240) -> None:
-    """Wait until ``ready()`` while the command runs; fails with ``what`` if it never is."""
+    """Wait until ``ready()`` holds on two polls in a row (0.5 s apart: a short-lived helper
+    process must not count) while the command runs; fails with ``what`` if it never does."""
     deadline = time.monotonic() + timeout
-    while not ready() and time.monotonic() < deadline:
+    hits = 0
+    while hits < 2:
+        assert time.monotonic() < deadline, what
         assert proc.poll() is None, log.read_text()[-2000:]
+        hits = hits + 1 if ready() else 0
         time.sleep(0.5)
-    assert ready(), what
 
 
 def terminate(

@@ -158,3 +158,17 @@ def test_a_whole_run_never_replaces_a_folder_of_parts_nor_a_part_a_whole_run(run
         assert match in err and err.count("\n") == 1
     assert sorted(p.name for p in (out / "parts").iterdir()) == before
     assert (out / "whole" / "run.json").exists() and not (out / "whole" / "p00-00").exists()
+
+
+def test_table7_of_a_whole_run_equals_that_of_its_parts(runs) -> None:
+    out, _ = runs
+    table7 = _load("table7")
+    assert table7.main([str(out / "whole")]) == 0
+    assert table7.main([str(out / "parts")]) == 0
+    whole = (out / "whole" / "table7.md").read_text().split("\n")
+    parts = (out / "parts" / "table7.md").read_text().split("\n")
+    assert (
+        whole[0].startswith("2 simulated participants (indices 0, 1) of the design's 10")
+        and "1 part(s)" in whole[0]
+    )
+    assert whole[1:] == parts[1:]  # every table and test, only the header's part count and CPU differ

@@ -4,7 +4,8 @@ simulated").
 
     .venv/bin/python bench/user_study/table7.py bench/results/user_study_sim/real-time
 
-reads every ``pKK-LL/`` part under the folder and refuses (one line, exit 2) parts that do not
+reads every ``pKK-LL/`` part under the folder (or the folder itself, a whole run without
+``--first-participant``) and refuses (one line, exit 2) parts that do not
 belong to one study: a different design (``study_config.json``), other base policies (their
 sha256), other run settings, or a participant index simulated twice. Only completed
 conditions count; any other is listed. Below the tables, the within-subject tests of the
@@ -64,6 +65,8 @@ def load_parts(folder: Path) -> tuple[list[dict], list[dict], dict]:
         for p in folder.glob("p*-*")
         if p.is_dir() and not p.name.endswith(".tmp") and (p / "run.json").exists()
     )
+    if not parts and (folder / "run.json").exists():  # a whole run (no --first-participant)
+        parts = [folder]
     if not parts:
         raise MergeError(f"no finished part (pKK-LL/run.json) under {folder}")
     first = json.loads((parts[0] / "run.json").read_text())
