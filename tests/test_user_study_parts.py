@@ -143,6 +143,21 @@ def test_bad_input_is_one_line_exit_2_and_creates_nothing(tmp_path, capsys, monk
     assert not out.exists()
 
 
+@pytest.mark.parametrize("which", ["out", "name"])
+def test_an_out_or_name_that_is_a_file_is_one_line_and_left_alone(tmp_path, capsys, which) -> None:
+    run = _load("run")
+    out = tmp_path / "out"
+    target = out if which == "out" else out / "x"
+    target.parent.mkdir(parents=True, exist_ok=True)
+    target.write_text("keep me")
+    with pytest.raises(SystemExit) as exc:
+        run.main(["--name", "x", "--config", str(ROOT / "study" / "default_study.toml"), "--out", str(out)])
+    assert exc.value.code == 2
+    err = capsys.readouterr().err
+    assert err == f"run.py: error: {target} exists and is not a folder\n"
+    assert target.read_text() == "keep me"
+
+
 def test_a_whole_run_never_replaces_a_folder_of_parts_nor_a_part_a_whole_run(runs, capsys) -> None:
     out, run = runs
     before = sorted(p.name for p in (out / "parts").iterdir())

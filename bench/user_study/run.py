@@ -118,9 +118,12 @@ def main(argv: list[str] | None = None) -> int:
 
     try:  # the design is read (and checked) before anything is created
         design = load_config(check_input_file(a.config, f"--config {a.config}"))
-    except ThriftyError as exc:
+    except (ThriftyError, OSError) as exc:
         ap.error(str(exc))
     dest = a.out / a.name
+    for path in (a.out, dest):
+        if path.exists() and not path.is_dir():
+            ap.error(f"{path} exists and is not a folder")
     if first is None:
         if (dest / "run.json").exists():
             print(f"{dest} is finished (its run.json exists): nothing to do")
