@@ -153,7 +153,7 @@ def main(argv: list[str] | None = None) -> int:
         cache = Path(tempfile.gettempdir()) / "thrifty-test-cache"
     work = Path(tempfile.mkdtemp(prefix=f"user-study-{a.name}-"))
     db = work / "study.db"
-    config = a.config
+    config = design  # read and checked above
     if a.no_practice:  # the same design without the practice steps (they are not in Table 7)
         from study.config import config_from_dict
 

@@ -110,8 +110,12 @@ def condition_names(rows: list[dict], design: dict) -> list[str]:
     return [c["name"] for c in design.get("conditions", [])] or sorted({r["condition"] for r in rows})
 
 
-def tables(rows: list[dict], infos: list[dict], design: dict) -> str:
-    done = [r for r in rows if r["status"] == "completed"]
+def completed(rows: list[dict]) -> list[dict]:
+    return [r for r in rows if r["status"] == "completed"]
+
+
+def tables(rows: list[dict], infos: list[dict], design: dict, tests: list) -> str:
+    done = completed(rows)
     other = [r for r in rows if r["status"] != "completed"]
     target = int(design.get("study", {}).get("target_participants") or 0)
     indices = sorted({int(r["participant_index"]) for r in rows})
@@ -145,7 +149,7 @@ def tables(rows: list[dict], infos: list[dict], design: dict) -> str:
             vals = [x for r in rs if (x := num(r.get(col, ""))) is not None]
             cells.append(mean_sd(vals))
         out.append(f"| {name} | " + " | ".join(cells) + " |")
-    out += ["", *statistics_lines(done, names)]
+    out += ["", *report_lines(tests, max((m.n for m in tests), default=0))]
     if other:
         out += ["", "Not counted (not completed): " + ", ".join(
             f"{r['participant_id']} {r['condition']} ({r['status']})" for r in other
@@ -167,11 +171,6 @@ def within_subject_tests(done: list[dict], names: list[str]) -> list:
     return results
 
 
-def statistics_lines(done: list[dict], names: list[str]) -> list[str]:
-    results = within_subject_tests(done, names)
-    return report_lines(results, max((m.n for m in results), default=0))
-
-
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("folder", type=Path)
@@ -181,7 +180,8 @@ def main(argv: list[str] | None = None) -> int:
     except (MergeError, OSError, ValueError, KeyError) as exc:
         print(f"table7: error: {exc}", file=sys.stderr)
         return 2
-    text = tables(rows, infos, design)
+    tests = within_subject_tests(completed(rows), condition_names(rows, design))
+    text = tables(rows, infos, design, tests)
     print(text, end="")
     (a.folder / "table7.md").write_text(text)
     fields = list(rows[0].keys())
@@ -189,11 +189,10 @@ def main(argv: list[str] | None = None) -> int:
         w = csv.DictWriter(f, fieldnames=fields)
         w.writeheader()
         w.writerows(rows)
-    done = [r for r in rows if r["status"] == "completed"]
     with (a.folder / "stats.csv").open("w", newline="") as f:
         w = csv.DictWriter(f, fieldnames=STATS_COLUMNS)
         w.writeheader()
-        w.writerows(stats_rows(within_subject_tests(done, condition_names(rows, design))))
+        w.writerows(stats_rows(tests))
     return 0
 
 
