@@ -25,7 +25,7 @@ def main() -> None:
     args = ap.parse_args()
     from thrifty_core.tasks import make_task, to_robosuite_action
 
-    task = make_task(args.task)
+    task = make_task(args.task, fast_control=False)  # bare = robosuite's own controller
     env = task.env
     rng = np.random.default_rng(0)
     actions = np.clip(rng.normal(0, 0.5, (args.steps, 5)), -1, 1)

@@ -39,7 +39,8 @@ def speed(task_name: str, rounds: int, steps: int) -> dict:
     from thrifty_core.tasks import make_task
 
     step = mujoco.mj_step
-    tasks = {m: make_task(task_name, physics=m) for m in MODES}
+    # robosuite's own controller in both modes: this compares physics stepping alone
+    tasks = {m: make_task(task_name, physics=m, fast_control=False) for m in MODES}
     try:
         env = tasks["lite"].env
         substeps = int(round(env.control_timestep / env.model_timestep))

@@ -15,7 +15,9 @@ def make_task(name: str, **options: Any) -> Task:
 
     Options: ``action_scale`` (the user study used 2.0), ``noise_std`` (Gaussian noise added
     to executed motion commands; the user study used std 0.1414, i.e. variance 0.02), ``horizon``, ``settle_steps``, ``seed``, ``physics`` (``lite``, the default, or ``classic``:
-    robosuite's ``lite_physics`` True/False).
+    robosuite's ``lite_physics`` True/False), ``fast_control`` (default True: a leaner copy of
+    robosuite's controller for the substeps between commands, the same simulation bit for bit;
+    thrifty_core/tasks/fast_control.py).
     """
     if name == "peg":
         from thrifty_core.tasks.peg import PegInsertionTask

@@ -16,6 +16,7 @@ import numpy as np
 
 from thrifty_core.errors import ThriftyError
 from thrifty_core.tasks.base import TaskSpec, to_robosuite_action, validate_action
+from thrifty_core.tasks.fast_control import install_fast_control
 
 # Proprioceptive part of the observation shared by both tasks (37 numbers).
 PROPRIO_LAYOUT: tuple[tuple[str, int], ...] = (
@@ -104,6 +105,7 @@ class RobosuiteTask:
         settle_steps: int = SETTLE_STEPS,
         seed: int | None = None,
         physics: str = DEFAULT_PHYSICS,
+        fast_control: bool = True,
     ) -> None:
         if physics not in PHYSICS_MODES:
             raise ThriftyError(f"physics must be {' or '.join(PHYSICS_MODES)}, got {physics!r}")
@@ -131,6 +133,12 @@ class RobosuiteTask:
         self._env = suite.make(
             self.ENV_NAME, controller_configs=ur5e_controller_config(action_scale), **env_kwargs
         )
+        # The same simulation bit for bit, ~1.5x the control steps/s (fast_control.py); where it
+        # would not be exact (classic physics) robosuite's own controller runs.
+        self.fast_control = False
+        self.fast_control_reason = "off (fast_control=False)"
+        if fast_control:
+            self.fast_control, self.fast_control_reason = install_fast_control(self._env)
         layout = self.OBJECT_LAYOUT + PROPRIO_LAYOUT
         self.spec = TaskSpec(
             name=self.TASK_NAME,
