@@ -423,8 +423,10 @@ def test_keys_arrive_with_the_right_client_id(page: tuple[Any, int], app: App) -
 def test_armed_w_does_not_move_the_camera(page: tuple[Any, int], app: App) -> None:
     pg, cid = page
     client = app.server.get_clients()[cid]
-    assert _wait_until(lambda: app.camera_updates[cid] > 0, 30.0), "no camera state from the page"
     pg.mouse.move(400, 350)  # hover the canvas, as a participant would
+    # The first camera message waits for the page's first WebGL frames: software WebGL on a
+    # loaded 2-core machine took more than 30 s here once (2026-12-17, two protocol runs beside).
+    assert _wait_until(lambda: app.camera_updates[cid] > 0, 90.0), "no camera state from the page"
 
     def hold_w(seconds: float) -> float:
         time.sleep(0.3)
