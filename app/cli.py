@@ -553,6 +553,8 @@ class Table:
     """Experiment folders (each with a summary.json)."""
     csv: Path | None = None
     """Also write the table as CSV here."""
+    paper: bool = False
+    """Print the appendix's row (Table 4 for peg, Table 5 for stack) in italics under each of ours."""
 
     def run(self) -> int:
         from thrifty_core.outpaths import check_output_file, created_parents
@@ -563,7 +565,7 @@ class Table:
         if self.csv is not None:
             check_output_file(self.csv, flag="--csv", overwrite=True)
         rows = aggregate(load_summaries(self.dirs))
-        print(markdown(rows), end="")
+        print(markdown(rows, paper=self.paper), end="")
         if self.csv is not None:
             with created_parents(self.csv):
                 tmp = self.csv.with_name(f".{self.csv.name}.tmp-{os.getpid()}")

@@ -12,6 +12,7 @@ import numpy as np
 
 from thrifty_core.errors import ThriftyError
 from thrifty_core.learning.gating import ALGORITHMS
+from thrifty_core.paper_tables import paper_execution_line, paper_training_line
 
 # rows in the appendix's order, named as there (from the algorithm registry)
 ORDER = sorted(ALGORITHMS, key=lambda name: ALGORITHMS[name].table_rank)
@@ -206,7 +207,28 @@ def _total(r: dict[str, Any], key: str) -> str:
     return f"{m:.0f} ± {sd:.0f}" if sd is not None else f"{m:.0f}"
 
 
-def markdown(rows: list[dict[str, Any]]) -> str:
+def _by_task(rows: list[dict[str, Any]]) -> list[tuple[str, list[dict[str, Any]]]]:
+    tasks: dict[str, list[dict[str, Any]]] = {}
+    for r in rows:
+        tasks.setdefault(r["task"], []).append(r)
+    return list(tasks.items())
+
+
+def markdown(rows: list[dict[str, Any]], paper: bool = False) -> str:
+    """The training table, then the execution table; one pair per task (with a heading when the
+    folders hold more than one task: the rows carry no task column). ``paper``: the appendix's
+    row, in italics, under each of ours (thrifty_core/paper_tables.py)."""
+    groups = _by_task(rows)
+    parts = []
+    for task, task_rows in groups:
+        heading = f"**Task: {task}**\n\n" if len(groups) > 1 else ""
+        parts.append(
+            heading + _markdown_training(task_rows, paper) + "\n" + markdown_execution(task_rows, paper)
+        )
+    return "\n".join(parts)
+
+
+def _markdown_training(rows: list[dict[str, Any]], paper: bool) -> str:
     head = (
         "| Algorithm | Ints | Acts (H) | Acts (R) | Auto Succ. [95 % CI] | T Ints | T Acts (H) | T Acts (R) "
         "| Train Succ. [95 % CI] | switches / auto step (α_h where tuned to it) | seeds |"
@@ -218,8 +240,9 @@ def markdown(rows: list[dict[str, Any]]) -> str:
         spec = ALGORITHMS.get(r["algo"])
         if r["switch_rate"] is not None and spec is not None and spec.tunes_thresholds:
             rate += f" ({r['alpha_h']:.3g})"  # the budget it is tuned to; the others have none
+        name = NAMES.get(r["algo"], r["algo"])
         lines.append(
-            f"| {NAMES.get(r['algo'], r['algo'])} "
+            f"| {name} "
             f"| {_pm(r['ints_mean'], r['ints_std']) if online else 'N/A'} "
             f"| {_pm(r['acts_h_mean'], r['acts_h_std'], 1) if online else 'N/A'} "
             f"| {_pm(r['acts_r_mean'], r['acts_r_std'], 1) if online else 'N/A'} "
@@ -228,14 +251,17 @@ def markdown(rows: list[dict[str, Any]]) -> str:
             f"| {_total(r, 't_acts_r') if online else 'N/A'} "
             f"| {_succ(r, 'train', 'train_success', 'train_episodes') if online else 'N/A'} | {rate} | {r['seeds']} |"
         )
-    return "\n".join(lines) + "\n\n" + markdown_execution(rows)
+        line = paper_training_line(r["task"], r["algo"], name) if paper else None
+        if line is not None:
+            lines.append(line)
+    return "\n".join(lines) + "\n"
 
 
 def _ratio(x: float | None, nd: int = 3) -> str:
     return "N/A" if x is None else f"{x:.{nd}f}"
 
 
-def markdown_execution(rows: list[dict[str, Any]]) -> str:
+def markdown_execution(rows: list[dict[str, Any]], paper: bool = False) -> str:
     """Table 4's execution half (gate + supervisor, learning off; T Acts (H) online only) and
     SafeDAgger/LazyDAgger's labelled-unsafe share of D_h (first and last classifier fit)."""
     lines = [
@@ -255,6 +281,9 @@ def markdown_execution(rows: list[dict[str, Any]]) -> str:
             f"| {_succ(r, 'exec', 'exec_success', 'exec_episodes')} "
             f"| {_ratio(r.get('exec_switch_rate'), 4)} | {unsafe} | {r['seeds']} |"
         )
+        line = paper_execution_line(r["task"], r["algo"], NAMES.get(r["algo"], r["algo"])) if paper else None
+        if line is not None:
+            lines.append(line)
     return "\n".join(lines) + "\n"
 
 
