@@ -108,3 +108,23 @@ def test_an_unsupported_controller_setting_keeps_robosuites_path():
         assert not isinstance(task.env.robots[0].control, FastControl)
     finally:
         task.close()
+
+
+def test_after_a_hard_reset_robosuites_own_control_runs_for_the_new_robots():
+    """Our tasks never hard-reset (hard_reset=False); if someone does, the new sim and robots
+    must not be driven with the old ones' constants."""
+    stock = make_task("peg", fast_control=False)
+    fast = make_task("peg")
+    try:
+        old_control = fast.env.robots[0].control
+        for task in (stock, fast):
+            task.env.hard_reset = True
+            task.reset(seed=4)
+        assert fast.env.robots[0].control is not old_control  # new robots, robosuite's control
+        for action in _actions(np.random.default_rng(2), 6):
+            assert np.array_equal(stock.step(action)[0], fast.step(action)[0])
+            assert np.array_equal(stock.get_state(), fast.get_state())
+        assert old_control.fast_calls == 0  # nothing ran on the old sim
+    finally:
+        stock.close()
+        fast.close()

@@ -224,7 +224,12 @@ class FastControl:
         """``env._pre_action`` for a one-robot env: robosuite's on a policy step, else straight
         to :meth:`__call__` (robosuite's re-computes ``action_dim`` twice to assert a length
         that the policy step already checked)."""
-        if policy_step:
+        env = self._env
+        if env.sim.data._data is not self._d or env.robots[0] is not self._robot:
+            # A hard reset made a new sim and new robots (ours never do: hard_reset=False):
+            # robosuite's own _pre_action for them, not our constants for the old ones.
+            type(env)._pre_action(env, action, policy_step=policy_step)
+        elif policy_step:
             self._stock_pre_action(action, policy_step=True)
         else:
             self(action, policy_step=False)
