@@ -14,8 +14,10 @@ actuators' control range. It writes the same attributes back on the controllers 
 pose, Jacobians, mass matrix, torques, ``new_update``), so the next policy step - which still
 goes through robosuite's ``control`` (goal setting, gripper ramp, proprioceptive buffers) -
 starts from the state robosuite would have left. The simulation it produces is bit for bit
-robosuite's (tests/test_fast_control.py compares every state over hundreds of env steps on
-both tasks; docs/BENCHMARKS.md, "Fast control", has the speed-up).
+robosuite's: tests/test_fast_control.py compares every state number and observation over
+random actions, resets and set_state on both tasks, and bench/bench_fast_control.py over whole
+scripted-supervisor episodes (820 env steps, grasping and insertion/stacking included);
+docs/BENCHMARKS.md, "Fast control", has both and the speed-up.
 
 It installs only where it has been checked to be exact: lite physics (no ``sim.forward`` inside
 the controller), one OSC_POSE arm with fixed impedance, delta input in the base frame, no
