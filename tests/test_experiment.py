@@ -188,3 +188,43 @@ def test_a_second_process_on_the_same_run_folder_is_refused(tmp_path):
     finally:
         first._unlock()
     assert sorted(p.name for p in out.iterdir()) == [".lock", "config.json"]  # nothing else written
+
+
+def test_an_interrupted_evaluation_resumes_at_its_first_unsaved_chunk(tmp_path, monkeypatch):
+    """Each evaluation episode runs once over the crash and the resume, and the count adds up."""
+    import thrifty_core.experiment as experiment
+    from thrifty_core.demos import write_demos
+
+    demos = tmp_path / "demos.hdf5"
+    write_demos(demos, "peg", 3, mode="continuous")  # BC gets 1.5x the demos
+    cfg = ExperimentConfig(
+        algo="bc", demos=2, eval_episodes=5, policy_steps=20, demos_file=str(demos), horizon=20
+    )
+    monkeypatch.setattr(experiment, "EVAL_CHUNK", 2)
+    real = Experiment._rollouts
+    seen: list[tuple[int, int, int]] = []  # (first seed, episodes, successes) per eval chunk
+
+    def crash_on_second_chunk(self, n, seed0, stage, **kw):
+        if stage == "autonomous eval" and len(seen) == 1:
+            raise KeyboardInterrupt("power cut")
+        trans, succ = real(self, n, seed0, stage, **kw)
+        if stage == "autonomous eval":
+            seen.append((seed0, n, succ))
+        return trans, succ
+
+    monkeypatch.setattr(Experiment, "_rollouts", crash_on_second_chunk)
+    out = tmp_path / "run"
+    with pytest.raises(KeyboardInterrupt):
+        Experiment(cfg, out, log=lambda m: None).run()
+    state = json.loads((out / "state.json").read_text())
+    assert state["phase"] == "eval" and state["eval_done"] == 2 and state["auto_success"] is None
+    seen.append((-1, 0, 0))  # past the crash
+    logs: list[str] = []
+    progress: list[tuple[str, int, int]] = []
+    summary = Experiment(cfg, out, log=logs.append, progress=lambda s, d, n: progress.append((s, d, n))).run()
+    assert "evaluation resumes at episode 3 of 5" in logs
+    chunks = [c for c in seen if c[0] >= 0]
+    assert [(s, n) for s, n, _ in chunks] == [(0, 2), (2, 2), (4, 1)]  # seeds 0..4, each once
+    assert summary["auto_episodes"] == 5 and summary["auto_success"] == sum(c[2] for c in chunks)
+    evals = [(d, n) for s, d, n in progress if s == "autonomous eval"]
+    assert evals[0] == (3, 5) and evals[-1] == (5, 5)  # progress counts on from the saved chunk

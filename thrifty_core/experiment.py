@@ -26,7 +26,9 @@ Outputs in ``out/``: ``config.json``, ``state.json`` (resume point), ``checkpoin
 and ``steps/exec.csv`` (per-step gate log), ``episodes.csv`` (column ``stage``: train, then exec)
 and ``summary.json`` (the metrics of appendix tables 4 and 5, the execution-time columns, and
 SafeDAgger/LazyDAgger's labelled-unsafe fraction per classifier fit).
-A run interrupted at any point resumes from its last completed iteration.
+A run interrupted at any point resumes from its last completed iteration; in the autonomous
+evaluation, from its last saved chunk of ``EVAL_CHUNK`` episodes per rollout worker (the
+execution-time episodes rerun whole).
 """
 
 from __future__ import annotations
@@ -65,6 +67,9 @@ if TYPE_CHECKING:
 SEED_ROLLOUTS = 300_000
 SEED_MAX = 100_000  # keeps every derived seed (SEED_ONLINE + 10_000 * seed + episode) < 2**32
 SEED_EVAL = 0
+# evaluation episodes per saved chunk and rollout worker: an interrupted evaluation resumes at
+# the first chunk not saved (each episode has its own seed, so the chunks add up to one run)
+EVAL_CHUNK = 10
 BC_DEMO_FACTOR = {"peg": 1.5, "stack": 2.0}
 STATE_VERSION = 1
 
@@ -177,6 +182,8 @@ class RunState:
     offline_human_actions: int = 0
     auto_success: int | None = None
     auto_episodes: int = 0
+    eval_done: int = 0  # evaluation episodes finished and saved (resume point of phase eval)
+    eval_success: int = 0  # successes among them
     robot_mode_steps: int = 0
     # one entry per discrepancy-classifier fit (SafeDAgger/LazyDAgger): iteration (0 = the
     # initial fit), rows of D_h, labelled-unsafe rows and their share
@@ -403,9 +410,13 @@ class Experiment:
             task.close()
         return eps
 
-    def _rollouts(self, n: int, seed0: int, stage: str) -> tuple[dict[str, np.ndarray], int]:
+    def _rollouts(
+        self, n: int, seed0: int, stage: str, done0: int = 0, total: int | None = None
+    ) -> tuple[dict[str, np.ndarray], int]:
         """``n`` autonomous episodes of pi_r: transitions for D_r and the success count (in
-        ``rollout_workers`` simulator processes with one batched policy call per step when > 1)."""
+        ``rollout_workers`` simulator processes with one batched policy call per step when > 1).
+        Progress counts from ``done0`` of ``total`` (a chunk of a longer evaluation)."""
+        total = n if total is None else total
         if self.config.rollout_workers > 1 and n > 1:
             from thrifty_core.parallel_rollouts import parallel_rollouts
 
@@ -415,14 +426,14 @@ class Experiment:
                 lambda obs: self.agent.evaluate(obs).action,
                 range(seed0, seed0 + n),
                 self.config.rollout_workers,
-                lambda i: self.progress(stage, i, n),
+                lambda i: self.progress(stage, done0 + i, total),
             )
             return trans, successes
         trans, successes, _ = autonomous_rollouts(
             self.task,
             lambda obs: self.agent.evaluate(obs).action,
             range(seed0, seed0 + n),
-            lambda i: self.progress(stage, i, n),
+            lambda i: self.progress(stage, done0 + i, total),
         )
         return trans, successes
 
@@ -609,6 +620,26 @@ class Experiment:
         os.replace(tmp, self.out / "steps" / "exec.csv")
         self.state.timings["exec_s"] = time.time() - t0
 
+    def _evaluate(self) -> None:
+        """The autonomous evaluation in chunks, each saved to state.json when it finishes: a
+        resumed run starts at the first unsaved episode (seeds ``SEED_EVAL + i`` whatever the
+        chunking, so an interrupted evaluation counts the same episodes as a whole one)."""
+        n = self.config.eval_episodes
+        st = self.state
+        if 0 < st.eval_done < n:
+            self.log(f"evaluation resumes at episode {st.eval_done + 1} of {n}")
+        chunk = EVAL_CHUNK * max(1, self.config.rollout_workers)
+        while st.eval_done < n:
+            first, k = st.eval_done, min(chunk, n - st.eval_done)
+            t0 = time.time()
+            _, succ = self._rollouts(k, SEED_EVAL + first, "autonomous eval", done0=first, total=n)
+            st.eval_success += int(succ)
+            st.eval_done += k
+            st.timings["eval_s"] = st.timings.get("eval_s", 0.0) + time.time() - t0
+            _atomic_json(self.out / "state.json", asdict(st))
+        st.auto_success = st.eval_success
+        st.auto_episodes = n
+
     # ------------------------------------------------------------------ run
     def run(self) -> dict[str, Any]:
         resuming = self._check_out()
@@ -627,11 +658,7 @@ class Experiment:
             while self.state.phase == "online":
                 self._iteration()
             if self.state.phase == "eval":
-                t0 = time.time()
-                _, succ = self._rollouts(c.eval_episodes, SEED_EVAL, "autonomous eval")
-                self.state.auto_success = int(succ)
-                self.state.auto_episodes = c.eval_episodes
-                self.state.timings["eval_s"] = time.time() - t0
+                self._evaluate()
                 runs_exec = self.agent.spec.learns_online and c.exec_episodes > 0
                 self.state.phase = "exec" if runs_exec else "complete"
                 _atomic_json(self.out / "state.json", asdict(self.state))
