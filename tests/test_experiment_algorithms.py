@@ -97,8 +97,8 @@ def test_every_algorithm_runs_algorithm_1(algo, tmp_path, monkeypatch, _fake_wor
     q_lengths: list[int] = []
     real_rollouts = Experiment._rollouts
 
-    def counting_rollouts(self, n, seed0, stage):
-        trans, succ = real_rollouts(self, n, seed0, stage)
+    def counting_rollouts(self, n, seed0, stage, **kw):
+        trans, succ = real_rollouts(self, n, seed0, stage, **kw)
         if stage == "rollouts for Q":
             q_lengths.append(len(trans["obs"]) if trans else 0)
         return trans, succ
