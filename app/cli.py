@@ -498,6 +498,8 @@ class Experiment:
     """Run the evaluation and Q rollouts in this many simulator processes with one batched policy call per step (1: in this process, one after another)."""
     exec_episodes: int = 20
     """Execution-time episodes after training: the gate and the supervisor answering, learning off (Table 4's execution columns; 0: skip; BC: none)."""
+    refit_schedule: Literal["fixed", "growing"] = "fixed"
+    """Gradient steps of the refits after online iteration k: fixed = the initial fit's 5 x 500 each time (the appendix); growing = 500 x (5 + k), as the authors' code (docs/notes/learning.md)."""
 
     def run(self) -> int:
         from thrifty_core.experiment import Experiment as Run
@@ -521,6 +523,7 @@ class Experiment:
             physics=self.physics,
             rollout_workers=self.rollout_workers,
             exec_episodes=self.exec_episodes,
+            refit_schedule=self.refit_schedule,
         )
         bars: dict[str, Any] = {}
 

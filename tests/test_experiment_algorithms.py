@@ -216,3 +216,55 @@ def test_every_algorithm_runs_algorithm_1(algo, tmp_path, monkeypatch, _fake_wor
     with open(out / "episodes.csv") as f:
         stages = [r["stage"] for r in csv.DictReader(f)]
     assert stages == ["train"] * s["episodes"] + ["exec"] * 3
+
+
+@pytest.mark.parametrize("schedule", ["fixed", "growing"])
+def test_refit_schedule_sets_the_gradient_steps_of_each_refit(schedule, tmp_path, monkeypatch):
+    """growing: 500 x (5 + k) after iteration k as the authors' code (here with a 20-step base:
+    24, 28), for the policy and the classifier; fixed: the initial fit's count every time."""
+    from thrifty_core.learning.agent import Agent
+
+    fits: list[tuple[str, int]] = []
+    real_policy, real_classifier = Agent.fit_policy, Agent.fit_classifier
+
+    def policy(self, *a, **kw):
+        rep = real_policy(self, *a, **kw)
+        fits.append(("policy", rep.steps))
+        return rep
+
+    def classifier(self, *a, **kw):
+        rep = real_classifier(self, *a, **kw)
+        fits.append(("classifier", rep.steps))
+        return rep
+
+    monkeypatch.setattr(Agent, "fit_policy", policy)
+    monkeypatch.setattr(Agent, "fit_classifier", classifier)
+    cfg = ExperimentConfig(
+        algo="lazydagger",
+        online_steps=64,
+        iteration_steps=32,
+        demos=4,
+        eval_episodes=1,
+        exec_episodes=0,
+        policy_steps=20,
+        refit_schedule=schedule,
+    )
+    s = Experiment(cfg, tmp_path / "run", log=lambda m: None).run()
+    assert s["iterations"] == 2
+    # fit_initial: classifier on the split, policy refit on all of D_h (20 each); then per iteration
+    online = fits[-4:]
+    want = [20, 20] if schedule == "fixed" else [24, 28]
+    assert [n for kind, n in online if kind == "policy"] == want
+    assert [n for kind, n in online if kind == "classifier"] == want
+    assert all(n == 20 for _, n in fits[:-4])
+
+
+def test_an_unknown_refit_schedule_is_refused():
+    from thrifty_core.errors import ThriftyError
+    from thrifty_core.experiment import refit_steps
+
+    with pytest.raises(ThriftyError, match="fixed or growing"):
+        ExperimentConfig(algo="thrifty", refit_schedule="doubling").validate()
+    growing = ExperimentConfig(algo="thrifty", refit_schedule="growing")
+    assert [refit_steps(growing, k, 2_500) for k in range(1, 6)] == [3_000, 3_500, 4_000, 4_500, 5_000]
+    assert refit_steps(ExperimentConfig(algo="thrifty"), 3, 2_500) is None  # fixed: the model's own

@@ -70,6 +70,7 @@ SEED_EVAL = 0
 # evaluation episodes per saved chunk and rollout worker: an interrupted evaluation resumes at
 # the first chunk not saved (each episode has its own seed, so the chunks add up to one run)
 EVAL_CHUNK = 10
+REFIT_SCHEDULES = ("fixed", "growing")
 BC_DEMO_FACTOR = {"peg": 1.5, "stack": 2.0}
 STATE_VERSION = 1
 
@@ -95,6 +96,10 @@ class ExperimentConfig:
     physics: str = "lite"  # robosuite's lite_physics (its default, True) or "classic" (False)
     rollout_workers: int = 1  # >1: eval and Q rollouts in that many simulator processes, batched policy
     exec_episodes: int = 20  # execution-time episodes (gate + supervisor, learning off); 0: skip
+    # gradient steps of the refits after online iteration k (policy, and SafeDAgger/LazyDAgger's
+    # classifier): "fixed" = the initial fit's 5 x 500 every time (the appendix gives one count);
+    # "growing" = 500 x (5 + k), as the authors' code (their thriftydagger.py / lazydagger.py)
+    refit_schedule: str = "fixed"
 
     def validate(self) -> None:
         from thrifty_core.learning.gating import get_algorithm
@@ -129,6 +134,8 @@ class ExperimentConfig:
             or not 1 <= self.rollout_workers <= 64
         ):
             raise ThriftyError(f"--rollout-workers must be 1..64, got {self.rollout_workers}")
+        if self.refit_schedule not in REFIT_SCHEDULES:
+            raise ThriftyError(f"--refit-schedule must be fixed or growing, got {self.refit_schedule!r}")
         if self.physics not in ("lite", "classic"):
             raise ThriftyError(f"--physics must be lite or classic, got {self.physics!r}")
         for name in ("demo_mode", "supervisor_mode"):
@@ -189,6 +196,16 @@ class RunState:
     # initial fit), rows of D_h, labelled-unsafe rows and their share
     classifier_fits: list[dict[str, Any]] = field(default_factory=list)
     exec_episodes: list[dict[str, Any]] = field(default_factory=list)  # execution-time episodes
+
+
+def refit_steps(config: ExperimentConfig, iteration: int, default: int) -> int | None:
+    """Gradient steps of a refit after online iteration ``iteration`` (1-based): the initial
+    fit's (``config.policy_steps``, else the model's ``default``; None = the model's own) with
+    the fixed schedule, that x (5 + k) / 5 with the growing one (500 x (5 + k) by default)."""
+    if config.refit_schedule == "fixed":
+        return config.policy_steps
+    base = config.policy_steps if config.policy_steps is not None else default
+    return max(1, round(base * (5 + iteration) / 5))
 
 
 def _atomic_json(path: Path, obj: Any) -> None:
@@ -568,14 +585,14 @@ class Experiment:
             self.dh["obs"],
             self.dh["act"],
             lambda s, d, n: self.progress("fit policy", d, n),
-            steps=c.policy_steps,
+            steps=refit_steps(c, it, self.agent.config.ensemble.total_steps),
         )
         if self.agent.classifier is not None:
             rep = self.agent.fit_classifier(
                 self.dh["obs"],
                 self.dh["act"],
                 lambda s, d, n: self.progress("fit classifier", d, n),
-                steps=c.policy_steps,
+                steps=refit_steps(c, it, self.agent.classifier.config.steps),
             )
             self._record_classifier_fit(it, rep)
         if self.agent.spec.uses_risk:
