@@ -228,3 +228,22 @@ def test_an_interrupted_evaluation_resumes_at_its_first_unsaved_chunk(tmp_path, 
     assert summary["auto_episodes"] == 5 and summary["auto_success"] == sum(c[2] for c in chunks)
     evals = [(d, n) for s, d, n in progress if s == "autonomous eval"]
     assert evals[0] == (3, 5) and evals[-1] == (5, 5)  # progress counts on from the saved chunk
+    # one outcome per episode in seed order, adding up to the count
+    outcomes = json.loads((out / "state.json").read_text())["eval_outcomes"]
+    assert [o["seed"] for o in outcomes] == [0, 1, 2, 3, 4]
+    assert sum(o["success"] for o in outcomes) == summary["auto_success"]
+    assert all(1 <= o["steps"] <= 20 for o in outcomes)
+    assert all(o["success"] or o["steps"] == 20 for o in outcomes)  # a failure runs to the horizon
+
+
+def test_episode_outcomes_split_a_rollout_batch_by_its_lengths():
+    from thrifty_core.experiment import episode_outcomes
+
+    goal = np.array([0, 0, 1, 0, 0, 0, 0, 1], dtype=bool)  # episodes of 3, 4 and 1 steps
+    outs = episode_outcomes({"goal": goal}, [3, 4, 1], 7)
+    assert outs == [
+        {"seed": 7, "success": True, "steps": 3},
+        {"seed": 8, "success": False, "steps": 4},
+        {"seed": 9, "success": True, "steps": 1},
+    ]
+    assert episode_outcomes({}, [], 0) == []

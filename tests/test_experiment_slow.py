@@ -3,6 +3,8 @@
 
 from __future__ import annotations
 
+import json
+
 import pytest
 
 from thrifty_core.experiment import Experiment, ExperimentConfig
@@ -39,6 +41,9 @@ def test_reduced_thriftydagger_run(tmp_path):
         "peg", {"physics": "lite"}, lambda o: agent.evaluate(o).action, range(6), workers=2
     )
     assert s["auto_episodes"] == 6 and s["auto_success"] == successes
+    outcomes = json.loads((tmp_path / "run" / "state.json").read_text())["eval_outcomes"]
+    assert [o["seed"] for o in outcomes] == list(range(6))  # seed order from the 2 workers too
+    assert sum(o["success"] for o in outcomes) == successes
     # execution time: 6 episodes with the gate and the supervisor, on the same scenes
     assert s["exec_episodes"] == 6 and s["exec_t_acts_h"] + s["exec_t_acts_r"] >= 6
     assert 0 <= s["exec_t_ints"] <= s["exec_t_acts_h"]

@@ -191,6 +191,10 @@ class RunState:
     auto_episodes: int = 0
     eval_done: int = 0  # evaluation episodes finished and saved (resume point of phase eval)
     eval_success: int = 0  # successes among them
+    # one per evaluation episode, in seed order: {"seed", "success", "steps"} (for paired
+    # comparisons on the same seeds; a run whose evaluation began before these were recorded
+    # has fewer than eval_done)
+    eval_outcomes: list[dict[str, Any]] = field(default_factory=list)
     robot_mode_steps: int = 0
     # one entry per discrepancy-classifier fit (SafeDAgger/LazyDAgger): iteration (0 = the
     # initial fit), rows of D_h, labelled-unsafe rows and their share
@@ -206,6 +210,16 @@ def refit_steps(config: ExperimentConfig, iteration: int, default: int) -> int |
         return config.policy_steps
     base = config.policy_steps if config.policy_steps is not None else default
     return max(1, round(base * (5 + iteration) / 5))
+
+
+def episode_outcomes(trans: dict[str, np.ndarray], lengths: list[int], seed0: int) -> list[dict[str, Any]]:
+    """Per episode of a rollout batch (transitions in seed order, ``lengths`` steps each): its
+    seed, success (the goal flag of its last step) and steps."""
+    ends = np.cumsum(lengths) - 1
+    return [
+        {"seed": seed0 + i, "success": bool(trans["goal"][e]), "steps": int(n)}
+        for i, (e, n) in enumerate(zip(ends, lengths))
+    ]
 
 
 def _atomic_json(path: Path, obj: Any) -> None:
@@ -428,16 +442,23 @@ class Experiment:
         return eps
 
     def _rollouts(
-        self, n: int, seed0: int, stage: str, done0: int = 0, total: int | None = None
+        self,
+        n: int,
+        seed0: int,
+        stage: str,
+        done0: int = 0,
+        total: int | None = None,
+        outcomes: list[dict[str, Any]] | None = None,
     ) -> tuple[dict[str, np.ndarray], int]:
         """``n`` autonomous episodes of pi_r: transitions for D_r and the success count (in
         ``rollout_workers`` simulator processes with one batched policy call per step when > 1).
-        Progress counts from ``done0`` of ``total`` (a chunk of a longer evaluation)."""
+        Progress counts from ``done0`` of ``total`` (a chunk of a longer evaluation); each
+        episode's seed, success and steps are appended to ``outcomes`` when given."""
         total = n if total is None else total
         if self.config.rollout_workers > 1 and n > 1:
             from thrifty_core.parallel_rollouts import parallel_rollouts
 
-            trans, successes, _ = parallel_rollouts(
+            trans, successes, lengths = parallel_rollouts(
                 self.config.task,
                 self._task_options(),
                 lambda obs: self.agent.evaluate(obs).action,
@@ -445,13 +466,15 @@ class Experiment:
                 self.config.rollout_workers,
                 lambda i: self.progress(stage, done0 + i, total),
             )
-            return trans, successes
-        trans, successes, _ = autonomous_rollouts(
-            self.task,
-            lambda obs: self.agent.evaluate(obs).action,
-            range(seed0, seed0 + n),
-            lambda i: self.progress(stage, done0 + i, total),
-        )
+        else:
+            trans, successes, lengths = autonomous_rollouts(
+                self.task,
+                lambda obs: self.agent.evaluate(obs).action,
+                range(seed0, seed0 + n),
+                lambda i: self.progress(stage, done0 + i, total),
+            )
+        if outcomes is not None:
+            outcomes.extend(episode_outcomes(trans, lengths, seed0))
         return trans, successes
 
     def _transitions(self):
@@ -649,7 +672,11 @@ class Experiment:
         while st.eval_done < n:
             first, k = st.eval_done, min(chunk, n - st.eval_done)
             t0 = time.time()
-            _, succ = self._rollouts(k, SEED_EVAL + first, "autonomous eval", done0=first, total=n)
+            outs: list[dict[str, Any]] = []
+            _, succ = self._rollouts(
+                k, SEED_EVAL + first, "autonomous eval", done0=first, total=n, outcomes=outs
+            )
+            st.eval_outcomes.extend(outs)
             st.eval_success += int(succ)
             st.eval_done += k
             st.timings["eval_s"] = st.timings.get("eval_s", 0.0) + time.time() - t0
