@@ -56,7 +56,12 @@ from thrifty_core.events import Emitter, Event, ListSink
 from thrifty_core.fleet import Fleet, Label, LocalBackend, run_headless
 from thrifty_core.fleet.responders import ScriptedResponder
 from thrifty_core.outpaths import check_input_file
-from thrifty_core.rollouts import autonomous_rollouts, concat_transitions, episode_transitions
+from thrifty_core.rollouts import (
+    autonomous_rollouts,
+    concat_transitions,
+    episode_outcomes,
+    episode_transitions,
+)
 from thrifty_core.tasks import make_task
 
 if TYPE_CHECKING:
@@ -210,16 +215,6 @@ def refit_steps(config: ExperimentConfig, iteration: int, default: int) -> int |
         return config.policy_steps
     base = config.policy_steps if config.policy_steps is not None else default
     return max(1, round(base * (5 + iteration) / 5))
-
-
-def episode_outcomes(trans: dict[str, np.ndarray], lengths: list[int], seed0: int) -> list[dict[str, Any]]:
-    """Per episode of a rollout batch (transitions in seed order, ``lengths`` steps each): its
-    seed, success (the goal flag of its last step) and steps."""
-    ends = np.cumsum(lengths) - 1
-    return [
-        {"seed": seed0 + i, "success": bool(trans["goal"][e]), "steps": int(n)}
-        for i, (e, n) in enumerate(zip(ends, lengths))
-    ]
 
 
 def _atomic_json(path: Path, obj: Any) -> None:

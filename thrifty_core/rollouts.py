@@ -45,6 +45,16 @@ def autonomous_rollouts(
     return {k: np.array(v) for k, v in rows.items()}, successes, lengths
 
 
+def episode_outcomes(trans: dict[str, np.ndarray], lengths: list[int], seed0: int) -> list[dict[str, object]]:
+    """Per episode of a rollout batch (transitions in seed order, ``lengths`` steps each): its
+    seed, success (the goal flag of its last step) and steps."""
+    ends = np.cumsum(lengths) - 1
+    return [
+        {"seed": seed0 + i, "success": bool(trans["goal"][e]), "steps": int(n)}
+        for i, (e, n) in enumerate(zip(ends, lengths))
+    ]
+
+
 def episode_transitions(episodes) -> dict[str, np.ndarray]:
     """Dataset episodes as transitions: in each episode only a successful last step reaches G."""
     parts: dict[str, list] = {k: [] for k in TRANSITION_KEYS}
