@@ -558,6 +558,8 @@ class Table:
     """Also write the table as CSV here."""
     paper: bool = False
     """Print the appendix's row (Table 4 for peg, Table 5 for stack) in italics under each of ours."""
+    paired: bool = False
+    """Also compare the runs pairwise on their evaluation episodes (the same start states): exact McNemar test, Holm-corrected (needs runs whose state.json keeps eval_outcomes)."""
 
     def run(self) -> int:
         from thrifty_core.outpaths import check_output_file, created_parents
@@ -567,8 +569,17 @@ class Table:
             raise ThriftyError("give at least one experiment folder")
         if self.csv is not None:
             check_output_file(self.csv, flag="--csv", overwrite=True)
-        rows = aggregate(load_summaries(self.dirs))
+        summaries = load_summaries(self.dirs)
+        rows = aggregate(summaries)
+        paired = None
+        if self.paired:  # checked before anything is printed or written
+            from study.paired_eval import paired_report
+
+            paired = paired_report(summaries)
         print(markdown(rows, paper=self.paper), end="")
+        if paired is not None:
+            print()
+            print(paired, end="")
         if self.csv is not None:
             with created_parents(self.csv):
                 tmp = self.csv.with_name(f".{self.csv.name}.tmp-{os.getpid()}")
