@@ -195,12 +195,20 @@ def test_runs_of_different_seeds_are_not_paired_one_line(tmp_path, capsys):
     assert "of the 2 run(s) with outcomes no two are of one task and run seed" in err
 
 
-def test_a_summary_without_its_seed_is_one_error(tmp_path, capsys):
+@pytest.mark.parametrize(
+    "key, value, message",
+    [
+        ("seed", None, "summary.json has no run seed or task"),
+        ("task", 3, "summary.json: task is not a name"),
+        ("auto_episodes", "100", "summary.json: auto_episodes is not a count"),
+    ],
+)
+def test_a_summary_without_its_seed_task_or_count_is_one_error(tmp_path, capsys, key, value, message):
     a = _run(tmp_path, "thrifty", 0, [True, False])
     b = _run(tmp_path, "bc", 0, [False, True])
     s = json.loads((b / "summary.json").read_text())
-    del s["seed"]
+    s[key] = value
     (b / "summary.json").write_text(json.dumps(s))
     assert main(["table", str(a), str(b), "--paired"]) == 2
     out, err = capsys.readouterr()
-    assert out == "" and "summary.json has no run seed or task" in err
+    assert out == "" and message in err and len(err.strip().splitlines()) == 1

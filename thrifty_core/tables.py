@@ -5,6 +5,7 @@ from __future__ import annotations
 import csv
 import io
 import json
+import math
 from pathlib import Path
 from typing import Any
 
@@ -82,6 +83,70 @@ def _rate(r: dict[str, Any], k: str, n: str) -> float | None:
     return r[k] / r[n] if r.get(k) is not None and r.get(n) else None
 
 
+MEAN_KEYS = (
+    "ints_mean",
+    "ints_std",
+    "acts_h_mean",
+    "acts_h_std",
+    "acts_r_mean",
+    "acts_r_std",
+    "t_ints",
+    "t_acts_h",
+    "t_acts_r",
+    "switch_rate",
+    "alpha_h",
+    "online_steps",
+    "exec_t_ints",
+    "exec_t_acts_h",
+    "exec_t_acts_r",
+    "exec_switch_rate",
+    "unsafe_fraction_initial",
+    "unsafe_fraction_last",
+)
+COUNT_KEYS = (
+    "auto_success",
+    "auto_episodes",
+    "train_success",
+    "train_episodes",
+    "exec_success",
+    "exec_episodes",
+)
+
+
+def _is_number(v: Any) -> bool:
+    if not isinstance(v, (int, float)) or isinstance(v, bool):
+        return False
+    try:
+        return math.isfinite(v)
+    except OverflowError:  # an int beyond float
+        return False
+
+
+def _check_summary(p: Path, s: Any) -> None:
+    """One error for a summary.json the tables cannot read (hand-edited, or not a run's)."""
+    if not isinstance(s, dict) or "algo" not in s:
+        raise ThriftyError(f"{p} is not an experiment summary")
+    for key in ("algo", "task"):
+        if not isinstance(s.get(key), str):
+            raise ThriftyError(f"{p}: {key} is not a name ({s.get(key)!r})")
+    for key in MEAN_KEYS:
+        if s.get(key) is not None and not _is_number(s[key]):
+            raise ThriftyError(f"{p}: {key} is not a number ({s[key]!r})")
+    for key in COUNT_KEYS:
+        v = s.get(key)
+        if v is not None and (type(v) is not int or not 0 <= v < 2**53):
+            raise ThriftyError(f"{p}: {key} is not a count ({v!r})")
+    for name in ("auto", "train", "exec"):
+        k, n = s.get(f"{name}_success"), s.get(f"{name}_episodes")
+        if k is not None and (n is None or k > n):
+            raise ThriftyError(f"{p}: {name}_success ({k}) is not a count of its {name}_episodes ({n})")
+    timings = s.get("timings", {})
+    if not isinstance(timings, dict) or not all(
+        _is_number(v) for k, v in timings.items() if k.endswith("_s")
+    ):
+        raise ThriftyError(f"{p}: timings is not a table of seconds")
+
+
 def load_summaries(dirs: list[Path]) -> list[dict[str, Any]]:
     out = []
     for d in dirs:
@@ -94,8 +159,7 @@ def load_summaries(dirs: list[Path]) -> list[dict[str, Any]]:
             s = json.loads(p.read_text())
         except json.JSONDecodeError as exc:
             raise ThriftyError(f"{p} is not valid JSON ({exc})") from None
-        if "algo" not in s:
-            raise ThriftyError(f"{p} is not an experiment summary")
+        _check_summary(p, s)
         s["_dir"] = str(d)
         out.append(s)
     return out
@@ -126,40 +190,8 @@ def aggregate(summaries: list[dict[str, Any]]) -> list[dict[str, Any]]:
                 "algo": algo,
                 "task": task,
                 "seeds": len(rs),
-                **{
-                    k: _avg(rs, k)
-                    for k in (
-                        "ints_mean",
-                        "ints_std",
-                        "acts_h_mean",
-                        "acts_h_std",
-                        "acts_r_mean",
-                        "acts_r_std",
-                        "t_ints",
-                        "t_acts_h",
-                        "t_acts_r",
-                        "switch_rate",
-                        "alpha_h",
-                        "online_steps",
-                        "exec_t_ints",
-                        "exec_t_acts_h",
-                        "exec_t_acts_r",
-                        "exec_switch_rate",
-                        "unsafe_fraction_initial",
-                        "unsafe_fraction_last",
-                    )
-                },
-                **{
-                    k: _sum(rs, k)
-                    for k in (
-                        "auto_success",
-                        "auto_episodes",
-                        "train_success",
-                        "train_episodes",
-                        "exec_success",
-                        "exec_episodes",
-                    )
-                },
+                **{k: _avg(rs, k) for k in MEAN_KEYS},
+                **{k: _sum(rs, k) for k in COUNT_KEYS},
                 "wall_s": float(np.mean(wall)) if wall else None,
                 # spread over seeds (mean ± sd in the tables): totals and the autonomous rate
                 **{f"{k}_sd": _sd_over_seeds(rs, k) for k in ("t_ints", "t_acts_h", "t_acts_r")},
@@ -238,7 +270,12 @@ def _markdown_training(rows: list[dict[str, Any]], paper: bool) -> str:
         online = r["algo"] != "bc"
         rate = "N/A" if r["switch_rate"] is None else f"{r['switch_rate']:.4f}"
         spec = ALGORITHMS.get(r["algo"])
-        if r["switch_rate"] is not None and spec is not None and spec.tunes_thresholds:
+        if (
+            r["switch_rate"] is not None
+            and r["alpha_h"] is not None
+            and spec is not None
+            and spec.tunes_thresholds
+        ):
             rate += f" ({r['alpha_h']:.3g})"  # the budget it is tuned to; the others have none
         name = NAMES.get(r["algo"], r["algo"])
         lines.append(
@@ -273,7 +310,7 @@ def markdown_execution(rows: list[dict[str, Any]], paper: bool = False) -> str:
         unsafe = (
             "N/A"
             if r.get("unsafe_fraction_initial") is None
-            else f"{r['unsafe_fraction_initial']:.3f} → {r['unsafe_fraction_last']:.3f}"
+            else f"{_ratio(r['unsafe_fraction_initial'])} → {_ratio(r.get('unsafe_fraction_last'))}"
         )
         lines.append(
             f"| {NAMES.get(r['algo'], r['algo'])} | {_int(r.get('exec_t_ints'))} "
