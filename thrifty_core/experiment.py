@@ -391,16 +391,36 @@ class Experiment:
         self.state.timings["saved_at"] = time.time()
         _atomic_json(self.out / "state.json", asdict(self.state))
 
-    def _load(self) -> None:
+    def _read_state(self) -> RunState:
+        """The run's ``state.json``, checked before anything else is done (state_check.py)."""
+        from thrifty_core.state_check import check_state, dataclass_fields
+
+        path = self.out / "state.json"
+        try:
+            raw = json.loads(path.read_text())
+        except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+            raise ThriftyError(
+                f"{path} is not valid JSON ({exc}); restore it, or start again in a new --out"
+            ) from None
+        if isinstance(raw, dict) and raw.get("version") != STATE_VERSION:
+            raise ThriftyError(
+                f"{path} has state version {raw.get('version')}, this program reads {STATE_VERSION}"
+            )
+        c = self.config
+        check_state(
+            path,
+            raw,
+            state_fields=dataclass_fields(RunState),
+            episode_fields=dataclass_fields(EpisodeRecord),
+            eval_episodes=c.eval_episodes,
+            iterations=-(-c.online_steps // c.iteration_steps),
+        )
+        return RunState(**raw)
+
+    def _load(self, state: RunState) -> None:
         from thrifty_core.learning.checkpoint import load_agent
 
-        raw = json.loads((self.out / "state.json").read_text())
-        if raw.get("version") != STATE_VERSION:
-            raise ThriftyError(
-                f"{self.out}/state.json has state version {raw.get('version')}, "
-                f"this program reads {STATE_VERSION}"
-            )
-        self.state = RunState(**raw)
+        self.state = state
         self.agent = load_agent(self.out / "checkpoints" / f"iter_{self.state.iteration}")
         with np.load(self.out / "data" / "D_h.npz", allow_pickle=False) as z:
             self.dh = {k: z[k] for k in z.files}
@@ -684,10 +704,15 @@ class Experiment:
         resuming = self._check_out()
         self._lock()
         c = self.config
-        self.task = make_task(c.task, **self._task_options())
         try:
-            if resuming:
-                self._load()
+            state = self._read_state() if resuming else None
+            self.task = make_task(c.task, **self._task_options())
+        except BaseException:
+            self._unlock()
+            raise
+        try:
+            if state is not None:
+                self._load(state)
                 self.log(
                     f"resuming {self.out} at iteration {self.state.iteration} "
                     f"({self.state.env_steps} online steps, phase {self.state.phase})"
