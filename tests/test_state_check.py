@@ -132,3 +132,51 @@ def test_the_cli_refuses_before_building_the_task_and_changes_nothing(tmp_path, 
     assert message in err and len(err.strip().splitlines()) == 1
     assert {p.name: p.read_bytes() for p in out.iterdir() if p.name != ".lock"} == before
     assert not (out / "summary.json").exists()
+
+
+def _npz(path: Path, **arrays) -> Path:
+    import numpy as np
+
+    np.savez(path, **arrays)
+    return path
+
+
+@pytest.mark.parametrize(
+    "make, message",
+    [
+        (lambda p: p, "missing"),
+        (lambda p: (p.write_text("hello"), p)[1], "not a readable .npz"),
+        (lambda p: (p.write_bytes(b"PK\x03\x04" + b"\0" * 40), p)[1], "not a readable .npz"),
+        (lambda p: _npz(p, obs=[[1.0]], act=[[0.0]]), "not the transitions"),
+        (
+            lambda p: _npz(p, obs=[[1.0], [2.0]], act=[[0.0]], next_obs=[[1.0]], goal=[False], done=[True]),
+            "different or zero lengths",
+        ),
+    ],
+)
+def test_a_damaged_dataset_is_one_error_naming_it(tmp_path, make, message):
+    from thrifty_core.experiment import _load_transitions
+
+    path = make(tmp_path / "D_h.npz")
+    with pytest.raises(ThriftyError, match="D_h.npz: ") as exc:
+        _load_transitions(path, empty_ok=False)
+    assert message in str(exc.value)
+
+
+def test_an_empty_d_r_loads_and_a_whole_one_round_trips(tmp_path):
+    import numpy as np
+
+    from thrifty_core.experiment import _load_transitions
+
+    assert _load_transitions(_npz(tmp_path / "D_r.npz"), empty_ok=True) == {}
+    with pytest.raises(ThriftyError, match="not the transitions"):
+        _load_transitions(_npz(tmp_path / "D_h.npz"), empty_ok=False)
+    whole = {
+        "obs": np.ones((3, 2)),
+        "act": np.zeros((3, 5)),
+        "next_obs": np.ones((3, 2)),
+        "goal": np.array([0, 0, 1], bool),
+        "done": np.array([0, 0, 1], bool),
+    }
+    got = _load_transitions(_npz(tmp_path / "D_x.npz", **whole), empty_ok=False)
+    assert set(got) == set(whole) and all(np.array_equal(got[k], whole[k]) for k in whole)

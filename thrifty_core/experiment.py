@@ -40,6 +40,7 @@ import math
 import os
 import shutil
 import time
+import zipfile
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -57,6 +58,7 @@ from thrifty_core.fleet import Fleet, Label, LocalBackend, run_headless
 from thrifty_core.fleet.responders import ScriptedResponder
 from thrifty_core.outpaths import check_input_file
 from thrifty_core.rollouts import (
+    TRANSITION_KEYS,
     autonomous_rollouts,
     concat_transitions,
     episode_outcomes,
@@ -241,6 +243,29 @@ def _save_npz(path: Path, **arrays: np.ndarray) -> None:
     os.replace(tmp, path)
 
 
+def _load_transitions(path: Path, *, empty_ok: bool) -> dict[str, np.ndarray]:
+    """A run's D_h or D_r (``TRANSITION_KEYS``, one row per transition); a damaged file is one
+    ThriftyError naming it."""
+
+    def bad(what: str) -> ThriftyError:
+        return ThriftyError(f"{path}: {what}; restore it, or start the run again in a new --out")
+
+    if not path.is_file():
+        raise bad("missing")
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            arrays = {k: z[k] for k in z.files}
+    except (OSError, ValueError, EOFError, zipfile.BadZipFile) as exc:
+        raise bad(f"not a readable .npz ({type(exc).__name__}: {exc})") from None
+    if not arrays and empty_ok:
+        return arrays
+    if set(arrays) != set(TRANSITION_KEYS):
+        raise bad(f"holds {sorted(arrays)}, not the transitions {list(TRANSITION_KEYS)}")
+    if len({len(a) for a in arrays.values()}) != 1 or not len(arrays["obs"]):
+        raise bad("its arrays have different or zero lengths")
+    return arrays
+
+
 class StepLog(AgentController):
     """Per-step decisions: the agent's controller (thrifty_core.agent_controller), recording
     what the gate saw and said."""
@@ -422,10 +447,8 @@ class Experiment:
 
         self.state = state
         self.agent = load_agent(self.out / "checkpoints" / f"iter_{self.state.iteration}")
-        with np.load(self.out / "data" / "D_h.npz", allow_pickle=False) as z:
-            self.dh = {k: z[k] for k in z.files}
-        with np.load(self.out / "data" / "D_r.npz", allow_pickle=False) as z:
-            self.dr = {k: z[k] for k in z.files}
+        self.dh = _load_transitions(self.out / "data" / "D_h.npz", empty_ok=False)
+        self.dr = _load_transitions(self.out / "data" / "D_r.npz", empty_ok=True)
 
     def _task_options(self) -> dict[str, Any]:
         opts: dict[str, Any] = {"physics": self.config.physics}
@@ -704,15 +727,15 @@ class Experiment:
         resuming = self._check_out()
         self._lock()
         c = self.config
-        try:
-            state = self._read_state() if resuming else None
+        try:  # everything a resume reads is checked before the simulator starts
+            if resuming:
+                self._load(self._read_state())
             self.task = make_task(c.task, **self._task_options())
         except BaseException:
             self._unlock()
             raise
         try:
-            if state is not None:
-                self._load(state)
+            if resuming:
                 self.log(
                     f"resuming {self.out} at iteration {self.state.iteration} "
                     f"({self.state.env_steps} online steps, phase {self.state.phase})"
