@@ -16,16 +16,15 @@ for every algorithm; the paired test does not, so it can tell two rates apart th
 intervals cannot - and the other way round, it says when a difference in counts is carried by a
 handful of episodes.
 
-A run is labelled by its folder name without the ``-seed<N>`` suffix (``peg-thrifty-seed1`` ->
-``peg-thrifty``), so an ablation in a folder of its own (``peg-thrifty-growing-seed0``) is a
-condition of its own. Runs without outcomes (written before state.json kept them) are listed as
-not paired, never silently left out.
+A condition is an algorithm with its settings, as the rows of ``thrifty-study table`` are
+(``thrifty_core.tables.setting``: the config fields that depart from the protocol), so an
+ablation (``refit_schedule=growing``) is a condition of its own. Runs without outcomes
+(written before state.json kept them) are listed as not paired, never silently left out.
 """
 
 from __future__ import annotations
 
 import json
-import re
 from dataclasses import dataclass
 from itertools import combinations
 from pathlib import Path
@@ -35,15 +34,13 @@ from study.stats import _fmt_p, holm
 from thrifty_core.errors import ThriftyError
 from thrifty_core.tables import NAMES, ORDER
 
-_SEED_SUFFIX = re.compile(r"^(?P<label>.+)-seed(?P<seed>\d+)$")
-
 
 @dataclass(frozen=True)
 class RunOutcomes:
     """One finished run's evaluation: success per evaluation seed."""
 
     folder: str
-    label: str  # the condition: folder name without -seed<N>
+    label: str  # the condition: the algorithm's table name, with its settings when not the protocol's
     task: str
     algo: str
     seed: int  # the run's seed
@@ -76,13 +73,6 @@ class PairedComparison:
     p_holm: float | None = None
 
 
-def _label(folder: Path, seed: int) -> str:
-    m = _SEED_SUFFIX.match(folder.name)
-    if m is None or int(m.group("seed")) != seed:
-        return folder.name
-    return m.group("label")
-
-
 def _outcomes(path: Path, raw: Any) -> dict[int, bool]:
     if not isinstance(raw, list):
         raise ThriftyError(f"{path}: eval_outcomes is not a list")
@@ -103,7 +93,6 @@ def load_outcomes(summaries: list[dict[str, Any]]) -> tuple[list[RunOutcomes], l
     ``_dir``) that have per-episode outcomes, and those that cannot be paired with the reason."""
     runs: list[RunOutcomes] = []
     unpaired: list[Unpaired] = []
-    seen: dict[tuple[str, int], str] = {}
     for s in summaries:
         folder = Path(s["_dir"])
         state = folder / "state.json"
@@ -136,11 +125,8 @@ def load_outcomes(summaries: list[dict[str, Any]]) -> tuple[list[RunOutcomes], l
         seed, task = s.get("seed"), s.get("task")
         if type(seed) is not int or not isinstance(task, str):
             raise ThriftyError(f"{folder / 'summary.json'} has no run seed or task")
-        label = _label(folder, seed)
-        key = (label, seed)
-        if key in seen:
-            raise ThriftyError(f"two runs of {label} with seed {seed}: {seen[key]} and {folder}")
-        seen[key] = str(folder)
+        how = s.get("_setting", "")
+        label = NAMES.get(str(s["algo"]), str(s["algo"])) + (f" ({how})" if how else "")
         runs.append(RunOutcomes(str(folder), label, task, str(s["algo"]), seed, success, int(n)))
     return runs, unpaired
 
@@ -202,11 +188,6 @@ def compare(runs: list[RunOutcomes]) -> list[PairedComparison]:
     return [PairedComparison(**{**c.__dict__, "p_holm": q}) for c, q in zip(out, adjusted)]
 
 
-def _name(label: str, runs: list[RunOutcomes]) -> str:
-    r = next(r for r in runs if r.label == label)
-    return NAMES.get(r.algo, label) if label == f"{r.task}-{r.algo}" else label
-
-
 def markdown(comparisons: list[PairedComparison], runs: list[RunOutcomes], unpaired: list[Unpaired]) -> str:
     """The paired comparisons as a Markdown table, then the runs that were not paired."""
     lines = [
@@ -219,7 +200,7 @@ def markdown(comparisons: list[PairedComparison], runs: list[RunOutcomes], unpai
     ]
     for c in comparisons:
         lines.append(
-            f"| {c.task} | {_name(c.a, runs)} | {_name(c.b, runs)} | {','.join(map(str, c.seeds))} | "
+            f"| {c.task} | {c.a} | {c.b} | {','.join(map(str, c.seeds))} | "
             f"{c.pairs} | {c.a_success} | {c.b_success} | {c.only_a} | {c.only_b} | "
             f"{_fmt_p(c.p)} | {_fmt_p(c.p_holm)} |"
         )

@@ -20,10 +20,14 @@ from thrifty_core.tables import load_summaries
 PROTOCOL = Path(__file__).resolve().parents[1] / "bench" / "results" / "protocol"
 
 
-def _run(root: Path, algo: str, seed: int, wins: list[bool], name: str | None = None, **state) -> Path:
+def _run(
+    root: Path, algo: str, seed: int, wins: list[bool], name: str | None = None, cfg=None, **state
+) -> Path:
     """A finished run folder whose evaluation episode i (seed i) succeeded when wins[i]."""
     folder = root / (name or f"peg-{algo}-seed{seed}")
     folder.mkdir(parents=True)
+    config = ExperimentConfig(algo=algo, seed=seed, **(cfg or {}))
+    (folder / "config.json").write_text(json.dumps(asdict(config)))
     outcomes = [{"seed": i, "success": w, "steps": 60 if w else 175} for i, w in enumerate(wins)]
     rs = RunState(
         phase="complete",
@@ -35,7 +39,7 @@ def _run(root: Path, algo: str, seed: int, wins: list[bool], name: str | None = 
     )
     for k, v in state.items():
         setattr(rs, k, v)
-    (folder / "summary.json").write_text(json.dumps(summarize(ExperimentConfig(algo=algo, seed=seed), rs)))
+    (folder / "summary.json").write_text(json.dumps(summarize(config, rs)))
     (folder / "state.json").write_text(json.dumps(asdict(rs)))
     return folder
 
@@ -55,7 +59,7 @@ def test_one_seed_counts_the_discordant_episodes_and_tests_them_exactly(tmp_path
     assert unpaired == []
     (c,) = compare(runs)
     # appendix order: BC's row comes before ThriftyDAgger's
-    assert (c.a, c.b) == ("peg-bc", "peg-thrifty")
+    assert (c.a, c.b) == ("Behavior Cloning", "Ours: ThriftyDAgger")
     assert (c.pairs, c.a_success, c.b_success, c.only_a, c.only_b) == (10, 2, 8, 0, 6)
     assert c.p == pytest.approx(2 * 0.5**6)  # 0.03125
     assert c.p_holm == pytest.approx(c.p)
@@ -74,18 +78,18 @@ def test_seeds_pool_their_discordant_pairs_and_holm_runs_over_all_comparisons(tm
     runs, _ = load_outcomes(load_summaries(dirs))
     got = {(c.a, c.b): c for c in compare(runs)}
     assert set(got) == {
-        ("peg-bc", "peg-hgdagger"),
-        ("peg-hgdagger", "peg-thrifty"),
-        ("peg-bc", "peg-thrifty"),
+        ("Behavior Cloning", "HG-DAgger"),
+        ("HG-DAgger", "Ours: ThriftyDAgger"),
+        ("Behavior Cloning", "Ours: ThriftyDAgger"),
     }
-    bt = got[("peg-bc", "peg-thrifty")]
+    bt = got[("Behavior Cloning", "Ours: ThriftyDAgger")]
     assert bt.seeds == (1, 2) and bt.pairs == 12
     assert (bt.only_a, bt.only_b) == (1, 5)
     assert bt.p == pytest.approx(2 * (1 + 6) / 64)  # 0.21875
-    ht = got[("peg-hgdagger", "peg-thrifty")]
+    ht = got[("HG-DAgger", "Ours: ThriftyDAgger")]
     assert ht.seeds == (1,) and (ht.only_a, ht.only_b) == (0, 4)
     assert ht.p == pytest.approx(2 / 16)
-    hb = got[("peg-bc", "peg-hgdagger")]
+    hb = got[("Behavior Cloning", "HG-DAgger")]
     assert hb.seeds == (1,) and (hb.only_a, hb.only_b) == (1, 0) and hb.p == 1.0
     # Holm over 3: 0.125 * 3, max(0.375, 0.21875 * 2), max(., 1.0 * 1)
     assert ht.p_holm == pytest.approx(0.375)
@@ -153,20 +157,25 @@ def test_bad_outcomes_are_one_error_naming_the_file(tmp_path, capsys, mend, mess
     assert out == "" and message in err and len(err.strip().splitlines()) == 1
 
 
-def test_two_runs_of_one_condition_and_seed_are_refused(tmp_path):
+def test_two_runs_of_one_condition_and_seed_are_refused(tmp_path, capsys):
     a = _run(tmp_path / "x", "thrifty", 0, [True])
     b = _run(tmp_path / "y", "thrifty", 0, [False])
-    with pytest.raises(ThriftyError, match="two runs of peg-thrifty with seed 0"):
+    with pytest.raises(ThriftyError, match="are both thrifty on peg with seed 0 and the same settings"):
         load_outcomes(load_summaries([a, b]))
+    assert main(["table", str(a), str(a), "--paired"]) == 2
+    assert "is given twice" in capsys.readouterr().err
 
 
-def test_an_ablation_folder_is_a_condition_of_its_own(tmp_path, capsys):
+def test_an_ablation_is_a_condition_of_its_own_in_both_tables(tmp_path, capsys):
     a = _run(tmp_path, "thrifty", 0, [True, False, True])
-    g = _run(tmp_path, "thrifty", 0, [True, True, True], name="peg-thrifty-growing-seed0")
+    g = _run(tmp_path, "thrifty", 0, [True, True, True], name="anything", cfg={"refit_schedule": "growing"})
     assert main(["table", str(a), str(g), "--paired"]) == 0
     out = capsys.readouterr().out
+    assert "| Ours: ThriftyDAgger | N/A | N/A | N/A | 2/3 [" in out
+    assert "| Ours: ThriftyDAgger (refit_schedule=growing) | N/A | N/A | N/A | 3/3 [" in out
     assert (
-        "| peg | Ours: ThriftyDAgger | peg-thrifty-growing | 0 | 3 | 2 | 3 | 0 | 1 | 1.000 | 1.000 |" in out
+        "| peg | Ours: ThriftyDAgger | Ours: ThriftyDAgger (refit_schedule=growing) | 0 | 3 | 2 | 3 | 0 | 1 "
+        "| 1.000 | 1.000 |" in out
     )
 
 
@@ -177,7 +186,7 @@ def test_counts_and_p_match_a_brute_force_count_and_are_symmetric(tmp_path_facto
     xa, xb = [p[0] for p in pairs], [p[1] for p in pairs]
     dirs = [_run(root, "thrifty", seed, xa), _run(root, "lazydagger", seed, xb)]
     (c,) = compare(load_outcomes(load_summaries(dirs))[0])
-    assert (c.a, c.b) == ("peg-lazydagger", "peg-thrifty")
+    assert (c.a, c.b) == ("LazyDAgger", "Ours: ThriftyDAgger")
     only_t = sum(x and not y for x, y in pairs)
     only_l = sum(y and not x for x, y in pairs)
     assert (c.pairs, c.only_a, c.only_b) == (len(pairs), only_l, only_t)

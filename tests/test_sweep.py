@@ -180,10 +180,10 @@ def test_a_tiny_grid_on_local_ray_reports_a_failed_run_and_skips_finished_ones(t
     assert "thrifty-study: 1 run(s) failed; first: " in first.stderr
     summary = json.loads((grid / "peg-thrifty-seed0" / "summary.json").read_text())
     assert summary["phase"] == "complete" and summary["auto_episodes"] == 1 and summary["online_steps"] >= 20
-    assert "| Ours: ThriftyDAgger |" in first.stdout and "Behavior Cloning" not in first.stdout
+    assert "| Ours: ThriftyDAgger (" in first.stdout and "Behavior Cloning" not in first.stdout
     assert "1 of 2 runs finished (0 before this sweep), 1 failed" in first.stdout
     assert "has 2 successful demos" in (grid / "logs" / "peg-bc-seed0.log").read_text()
-    assert "| Ours: ThriftyDAgger |" in (grid / "table.md").read_text()
+    assert "| Ours: ThriftyDAgger (" in (grid / "table.md").read_text()
     state = (grid / "peg-thrifty-seed0" / "state.json").read_text()
 
     shutil.rmtree(grid / "peg-bc-seed0")
@@ -195,7 +195,7 @@ def test_a_tiny_grid_on_local_ray_reports_a_failed_run_and_skips_finished_ones(t
     assert f"skip {grid / 'peg-thrifty-seed0'} (finished)" in second.stderr and "on Ray" not in second.stderr
     assert (grid / "peg-thrifty-seed0" / "state.json").read_text() == state  # not run again
     assert "1 of 1 runs finished (1 before this sweep), 0 failed" in second.stdout
-    assert "| Ours: ThriftyDAgger |" in second.stdout
+    assert "| Ours: ThriftyDAgger (" in second.stdout
 
 
 @pytest.mark.slow
@@ -224,7 +224,7 @@ def test_a_failed_run_succeeds_on_a_re_run_while_the_finished_one_is_skipped(tmp
     bc = json.loads((grid / "peg-bc-seed0" / "summary.json").read_text())
     assert bc["algo"] == "bc" and bc["auto_episodes"] == 2
     table = (grid / "table.md").read_text()
-    assert "| Behavior Cloning |" in table and "| Ours: ThriftyDAgger |" in table
+    assert "| Behavior Cloning (" in table and "| Ours: ThriftyDAgger (" in table
     assert (grid / "table.csv").read_text().count("\n") == 3  # header + 2 rows
     assert "2 of 2 runs finished (1 before this sweep), 0 failed" in second.stdout
 

@@ -86,3 +86,26 @@ def test_more_successes_than_episodes_is_refused(tmp_path, capsys):
     (run / "summary.json").write_text(json.dumps(s))
     assert main(["table", str(run)]) == 2
     assert "auto_success (101) is not a count of its auto_episodes (100)" in capsys.readouterr().err
+
+
+def test_runs_of_other_settings_are_rows_of_their_own_and_copies_are_refused(tmp_path, capsys):
+    import shutil
+
+    src = PROTOCOL / "peg-thrifty-seed0"
+    reduced = tmp_path / "reduced"
+    reduced.mkdir()
+    shutil.copy(src / "summary.json", reduced / "summary.json")
+    cfg = json.loads((src / "config.json").read_text())
+    (reduced / "config.json").write_text(json.dumps({**cfg, "online_steps": 2000, "eval_episodes": 10}))
+    assert main(["table", str(src), str(reduced)]) == 0
+    out = capsys.readouterr().out
+    rows = [line for line in out.splitlines() if line.startswith("| Ours: ThriftyDAgger")]
+    # training and execution tables: one protocol row and one reduced row each, 1 seed apiece
+    assert len(rows) == 4 and all(line.endswith("| 1 |") for line in rows)
+    assert sum("(eval_episodes=10, online_steps=2000)" in line for line in rows) == 2
+    copy = tmp_path / "copy"
+    shutil.copytree(src, copy)
+    assert main(["table", str(src), str(copy)]) == 2
+    err = capsys.readouterr().err
+    assert "are both thrifty on peg with seed 0 and the same settings" in err
+    assert len(err.strip().splitlines()) == 1

@@ -57,6 +57,7 @@ CSV_FIELDS = [
     "train_ci_hi",
     "exec_ci_lo",
     "exec_ci_hi",
+    "setting",
 ]
 
 Z95 = 1.959963984540054  # two-sided 95 % normal quantile
@@ -147,8 +148,41 @@ def _check_summary(p: Path, s: Any) -> None:
         raise ThriftyError(f"{p}: timings is not a table of seconds")
 
 
+# config fields that do not make a run another condition: its identity, where its demos file
+# sat, how many simulator processes ran its rollouts
+NOT_SETTINGS = ("algo", "task", "seed", "demos_file", "rollout_workers")
+
+
+def setting(folder: Path, algo: str) -> str:
+    """How the run in ``folder`` (its config.json) departs from the protocol defaults, e.g.
+    ``"online_steps=2000, refit_schedule=growing"``; "" for a protocol run. Runs of one
+    algorithm with different settings are different rows, never pooled as seeds."""
+    from dataclasses import asdict
+
+    from thrifty_core.experiment import ExperimentConfig
+
+    p = folder / "config.json"
+    if not p.exists():
+        return "no config.json"
+    try:
+        cfg = json.loads(p.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError):
+        raise ThriftyError(f"{p} is not valid JSON") from None
+    if not isinstance(cfg, dict):
+        raise ThriftyError(f"{p} is not an experiment configuration")
+    default = asdict(ExperimentConfig(algo=algo))
+    diff = [
+        f"{k}={cfg[k]}"
+        for k in sorted(cfg)
+        if k not in NOT_SETTINGS and k in default and cfg[k] != default[k]
+    ]
+    unknown = sorted(k for k in cfg if k not in default)
+    return ", ".join(diff + [f"{k}={cfg[k]} (unknown)" for k in unknown])
+
+
 def load_summaries(dirs: list[Path]) -> list[dict[str, Any]]:
     out = []
+    seen: dict[tuple[Any, ...], str] = {}
     for d in dirs:
         p = Path(d) / "summary.json"
         if not p.exists():
@@ -161,6 +195,18 @@ def load_summaries(dirs: list[Path]) -> list[dict[str, Any]]:
             raise ThriftyError(f"{p} is not valid JSON ({exc})") from None
         _check_summary(p, s)
         s["_dir"] = str(d)
+        s["_setting"] = setting(Path(d), s["algo"])
+        key = (s["task"], s["algo"], s["_setting"], s.get("seed"))
+        if key in seen:
+            other = seen[key]
+            same = Path(other).resolve() == Path(d).resolve()
+            raise ThriftyError(
+                f"{d} is given twice"
+                if same
+                else f"{other} and {d} are both {s['algo']} on {s['task']} with seed {s.get('seed')} "
+                "and the same settings: a row would count that run twice"
+            )
+        seen[key] = str(d)
         out.append(s)
     return out
 
@@ -177,18 +223,21 @@ def _sum(rows: list[dict[str, Any]], key: str) -> float | None:
 
 def aggregate(summaries: list[dict[str, Any]]) -> list[dict[str, Any]]:
     """One row per (task, algorithm): per-seed metrics averaged; counts summed for success."""
-    groups: dict[tuple[str, str], list[dict[str, Any]]] = {}
+    groups: dict[tuple[str, str, str], list[dict[str, Any]]] = {}
     for s in summaries:
-        groups.setdefault((s["task"], s["algo"]), []).append(s)
+        groups.setdefault((s["task"], s["algo"], s.get("_setting", "")), []).append(s)
     rows: list[dict[str, Any]] = []
-    for (task, algo), rs in sorted(
-        groups.items(), key=lambda kv: (kv[0][0], ORDER.index(kv[0][1]) if kv[0][1] in ORDER else 99)
+    for (task, algo, how), rs in sorted(
+        groups.items(),
+        key=lambda kv: (kv[0][0], ORDER.index(kv[0][1]) if kv[0][1] in ORDER else 99, kv[0][2]),
     ):
         wall = [sum(v for k, v in r.get("timings", {}).items() if k.endswith("_s")) for r in rs]
         rows.append(
             {
                 "algo": algo,
                 "task": task,
+                "setting": how,
+                "name": NAMES.get(algo, algo) + (f" ({how})" if how else ""),
                 "seeds": len(rs),
                 **{k: _avg(rs, k) for k in MEAN_KEYS},
                 **{k: _sum(rs, k) for k in COUNT_KEYS},
@@ -279,7 +328,7 @@ def _markdown_training(rows: list[dict[str, Any]], paper: bool) -> str:
             rate += f" ({r['alpha_h']:.3g})"  # the budget it is tuned to; the others have none
         name = NAMES.get(r["algo"], r["algo"])
         lines.append(
-            f"| {name} "
+            f"| {r.get('name', name)} "
             f"| {_pm(r['ints_mean'], r['ints_std']) if online else 'N/A'} "
             f"| {_pm(r['acts_h_mean'], r['acts_h_std'], 1) if online else 'N/A'} "
             f"| {_pm(r['acts_r_mean'], r['acts_r_std'], 1) if online else 'N/A'} "
@@ -313,7 +362,7 @@ def markdown_execution(rows: list[dict[str, Any]], paper: bool = False) -> str:
             else f"{_ratio(r['unsafe_fraction_initial'])} → {_ratio(r.get('unsafe_fraction_last'))}"
         )
         lines.append(
-            f"| {NAMES.get(r['algo'], r['algo'])} | {_int(r.get('exec_t_ints'))} "
+            f"| {r.get('name', NAMES.get(r['algo'], r['algo']))} | {_int(r.get('exec_t_ints'))} "
             f"| {_int(r.get('exec_t_acts_h'))} | {_int(r.get('exec_t_acts_r'))} "
             f"| {_succ(r, 'exec', 'exec_success', 'exec_episodes')} "
             f"| {_ratio(r.get('exec_switch_rate'), 4)} | {unsafe} | {r['seeds']} |"
