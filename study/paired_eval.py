@@ -204,13 +204,14 @@ def markdown(comparisons: list[PairedComparison], runs: list[RunOutcomes], unpai
             f"{c.pairs} | {c.a_success} | {c.b_success} | {c.only_a} | {c.only_b} | "
             f"{_fmt_p(c.p)} | {_fmt_p(c.p_holm)} |"
         )
-    short = [r for r in runs if len(r.success) < r.episodes]
-    for r in short:
-        lines.append(
-            f"\n{r.folder}: outcomes of {len(r.success)} of its {r.episodes} evaluation episodes only"
-        )
-    for u in unpaired:
-        lines.append(f"\nnot paired: {u.folder} ({u.reason})")
+    notes = [
+        f"{r.folder}: outcomes of {len(r.success)} of its {r.episodes} evaluation episodes only"
+        for r in runs
+        if len(r.success) < r.episodes
+    ]
+    notes += [f"not paired: {u.folder} ({u.reason})" for u in unpaired]
+    if notes:
+        lines += ["", *notes]
     return "\n".join(lines) + "\n"
 
 
