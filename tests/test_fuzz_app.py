@@ -14,6 +14,7 @@ import io
 import json
 import os
 import random
+import shutil
 import sqlite3
 import string
 import time
@@ -495,7 +496,14 @@ def test_cli_flags_with_junk_give_one_clear_error(argv, needle):
         (["--url", "http://127.0.0.1:1", "--participant", "P1"], "--participant needs --experimenter-url"),
         (["--url", "http://127.0.0.1:1", "--chromium", "/no/such/chromium"], "no such file"),
         (["--url", "http://127.0.0.1:1", "--report", "/proc/version/r.json"], "is not a folder"),
-        (["--url", "http://127.0.0.1:1"], "cannot open http://127.0.0.1:1"),
+        pytest.param(
+            ["--url", "http://127.0.0.1:1"],
+            "cannot open http://127.0.0.1:1",
+            marks=pytest.mark.skipif(
+                shutil.which("chromium") is None,
+                reason="Debian chromium is not installed (the bot needs it to try the URL)",
+            ),
+        ),
         (["--url"], ""),
         (["--url", "http://x", "--key-interval-s", "fast"], ""),
     ],
