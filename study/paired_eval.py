@@ -101,7 +101,7 @@ def load_outcomes(summaries: list[dict[str, Any]]) -> tuple[list[RunOutcomes], l
             continue
         try:
             st = json.loads(state.read_text())
-        except json.JSONDecodeError as exc:
+        except (json.JSONDecodeError, UnicodeDecodeError) as exc:
             raise ThriftyError(f"{state} is not valid JSON ({exc})") from None
         if not isinstance(st, dict):
             raise ThriftyError(f"{state} is not an experiment state")

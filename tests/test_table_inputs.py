@@ -109,3 +109,12 @@ def test_runs_of_other_settings_are_rows_of_their_own_and_copies_are_refused(tmp
     err = capsys.readouterr().err
     assert "are both thrifty on peg with seed 0 and the same settings" in err
     assert len(err.strip().splitlines()) == 1
+
+
+def test_a_summary_that_is_not_utf8_is_one_line(tmp_path, capsys):
+    run = tmp_path / "r"
+    run.mkdir()
+    (run / "summary.json").write_bytes(b"\xff\xfe{")
+    assert main(["table", str(run)]) == 2
+    err = capsys.readouterr().err
+    assert "summary.json is not valid JSON" in err and len(err.strip().splitlines()) == 1

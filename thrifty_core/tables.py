@@ -191,7 +191,7 @@ def load_summaries(dirs: list[Path]) -> list[dict[str, Any]]:
             raise ThriftyError(f"{d} has no summary.json{hint}")
         try:
             s = json.loads(p.read_text())
-        except json.JSONDecodeError as exc:
+        except (json.JSONDecodeError, UnicodeDecodeError) as exc:
             raise ThriftyError(f"{p} is not valid JSON ({exc})") from None
         _check_summary(p, s)
         s["_dir"] = str(d)
