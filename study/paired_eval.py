@@ -105,9 +105,7 @@ def load_outcomes(summaries: list[dict[str, Any]]) -> tuple[list[RunOutcomes], l
             raise ThriftyError(f"{state} is not valid JSON ({exc})") from None
         if not isinstance(st, dict):
             raise ThriftyError(f"{state} is not an experiment state")
-        n = s.get("auto_episodes") or 0
-        if type(n) is not int or n < 0:
-            raise ThriftyError(f"{folder / 'summary.json'}: auto_episodes is not a count")
+        n = s.get("auto_episodes") or 0  # a count: load_summaries checked it
         if not n:
             unpaired.append(Unpaired(str(folder), "no autonomous evaluation"))
             continue

@@ -37,8 +37,14 @@ def _count(v: Any) -> bool:
     return type(v) is int and v >= 0
 
 
-def _number(v: Any) -> bool:
-    return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+def finite_number(v: Any) -> bool:
+    """An int or float (not a bool) that is finite, also as a float."""
+    if not isinstance(v, (int, float)) or isinstance(v, bool):
+        return False
+    try:
+        return math.isfinite(v)
+    except OverflowError:  # an int beyond float
+        return False
 
 
 def check_state(
@@ -72,7 +78,7 @@ def check_state(
         raise bad(f"auto_success is not a count ({raw['auto_success']!r})")
     if raw["phase"] not in PHASES:
         raise bad(f"phase {raw['phase']!r} is not one of {', '.join(PHASES)}")
-    if not isinstance(raw["timings"], dict) or not all(_number(v) for v in raw["timings"].values()):
+    if not isinstance(raw["timings"], dict) or not all(finite_number(v) for v in raw["timings"].values()):
         raise bad("timings is not a table of seconds")
     for k in ("episodes", "exec_episodes"):
         eps = raw[k]
@@ -91,7 +97,7 @@ def check_state(
                     raise bad(f"{k}[{i}].{f} is {e[f]!r}")
     fits = raw["classifier_fits"]
     if not isinstance(fits, list) or not all(
-        isinstance(f, dict) and _number(f.get("unsafe_fraction")) for f in fits
+        isinstance(f, dict) and finite_number(f.get("unsafe_fraction")) for f in fits
     ):
         raise bad("classifier_fits is not a list of fits with their unsafe_fraction")
     outs = raw.get("eval_outcomes", [])

@@ -5,7 +5,6 @@ from __future__ import annotations
 import csv
 import io
 import json
-import math
 from pathlib import Path
 from typing import Any
 
@@ -14,6 +13,7 @@ import numpy as np
 from thrifty_core.errors import ThriftyError
 from thrifty_core.learning.gating import ALGORITHMS
 from thrifty_core.paper_tables import paper_execution_line, paper_training_line
+from thrifty_core.state_check import finite_number
 
 # rows in the appendix's order, named as there (from the algorithm registry)
 ORDER = sorted(ALGORITHMS, key=lambda name: ALGORITHMS[name].table_rank)
@@ -114,15 +114,6 @@ COUNT_KEYS = (
 )
 
 
-def _is_number(v: Any) -> bool:
-    if not isinstance(v, (int, float)) or isinstance(v, bool):
-        return False
-    try:
-        return math.isfinite(v)
-    except OverflowError:  # an int beyond float
-        return False
-
-
 def _check_summary(p: Path, s: Any) -> None:
     """One error for a summary.json the tables cannot read (hand-edited, or not a run's)."""
     if not isinstance(s, dict) or "algo" not in s:
@@ -131,7 +122,7 @@ def _check_summary(p: Path, s: Any) -> None:
         if not isinstance(s.get(key), str):
             raise ThriftyError(f"{p}: {key} is not a name ({s.get(key)!r})")
     for key in MEAN_KEYS:
-        if s.get(key) is not None and not _is_number(s[key]):
+        if s.get(key) is not None and not finite_number(s[key]):
             raise ThriftyError(f"{p}: {key} is not a number ({s[key]!r})")
     for key in COUNT_KEYS:
         v = s.get(key)
@@ -143,7 +134,7 @@ def _check_summary(p: Path, s: Any) -> None:
             raise ThriftyError(f"{p}: {name}_success ({k}) is not a count of its {name}_episodes ({n})")
     timings = s.get("timings", {})
     if not isinstance(timings, dict) or not all(
-        _is_number(v) for k, v in timings.items() if k.endswith("_s")
+        finite_number(v) for k, v in timings.items() if k.endswith("_s")
     ):
         raise ThriftyError(f"{p}: timings is not a table of seconds")
 
