@@ -887,20 +887,42 @@ def main(argv: list[str] | None = None) -> int:
     _SIGTERM_SEEN.clear()
     try:
         return int(cmd.run() or 0)
+    except Exception as exc:  # noqa: BLE001 - sorted out by _failed, or the SIGTERM decides
+        if not _SIGTERM_SEEN:
+            return _failed(exc, debug)
+        # a SIGTERM came, and something failed on the way out (a part that did not close): the
+        # SIGTERM decides the exit, and the workers must still be ended, or the interpreter's
+        # exit waits on a process pool that goes on alone
+        if debug:
+            traceback.print_exc()
+        return _terminated()
     except KeyboardInterrupt as exc:  # Ctrl-C, or SIGTERM (Terminated)
         if not (isinstance(exc, Terminated) or _SIGTERM_SEEN):
             print(f"{PROG}: interrupted", file=sys.stderr)
             return 130
-        # SIGTERM (also when a library turned the Terminated into a plain KeyboardInterrupt on
-        # its way up, as Ray's waits do): the command's own finally blocks have run; what is
-        # still running (a preparation thread's process pool, simulator workers) is ended here:
-        # a SIGTERM reaches only this process, and its workers would otherwise go on alone
-        import multiprocessing
+        return _terminated()
+    finally:
+        if previous is not None:
+            signal.signal(signal.SIGTERM, previous)
 
-        for child in multiprocessing.active_children():
-            child.terminate()
-        print(f"{PROG}: terminated", file=sys.stderr)
-        return 143
+
+def _terminated() -> int:
+    """After a SIGTERM (also when a library turned the Terminated into a plain KeyboardInterrupt
+    on its way up, as Ray's waits do): the command's own finally blocks have run; what is still
+    running (a preparation thread's process pool, simulator workers) is ended here: a SIGTERM
+    reaches only this process, and its workers would otherwise go on alone. Exit 143."""
+    import multiprocessing
+
+    for child in multiprocessing.active_children():
+        child.terminate()
+    print(f"{PROG}: terminated", file=sys.stderr)
+    return 143
+
+
+def _failed(exc: Exception, debug: bool) -> int:
+    """The exit code and one line for a command that failed (no signal)."""
+    try:
+        raise exc
     except BrokenPipeError:  # output piped into `head` and the like
         _quiet_stdout()
         return 0
@@ -916,13 +938,8 @@ def main(argv: list[str] | None = None) -> int:
         return _error(f"SQLite: {exc}")
     except tomllib.TOMLDecodeError as exc:
         return _error(f"TOML: {exc}")
-    except SystemExit:
-        raise
     except Exception as exc:  # noqa: BLE001 - an internal error: exit 1, traceback to a file
         return _internal(exc, debug)
-    finally:
-        if previous is not None:
-            signal.signal(signal.SIGTERM, previous)
 
 
 _SIGTERM_SEEN: list[int] = []  # non-empty once this command got a SIGTERM

@@ -37,6 +37,7 @@ import os
 import re
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -628,22 +629,33 @@ class ThriftyApp:
 
     # ------------------------------------------------------------ shutdown
     def stop(self) -> None:
+        """Stop everything; every part is stopped even if one fails (the study is always
+        closed). The first failure is raised once all are done, the others logged."""
         self.stopping.set()
+        parts: list[tuple[str, Callable[[], Any]]] = []
         if self.person is not None:
-            self.person.stop()
+            parts.append(("the teleop device", self.person.stop))
         if self.controller is not None:
-            self.controller.close()
+            parts.append(("the session", self.controller.close))
         if self.experimenter is not None:
-            self.experimenter.close()
+            parts.append(("the experimenter page", self.experimenter.close))
         if self.bridge is not None:
-            self.bridge.close()
-        for r in self.robots:
-            r.close()
+            parts.append(("the key bridge", self.bridge.close))
+        parts.extend((f"robot {i + 1}'s simulator", r.close) for i, r in enumerate(self.robots))
         if self.boot is not None:  # simulators still starting, or started but not yet handed over
-            self.boot.cancel()
+            parts.append(("the simulators still starting", self.boot.cancel))
         if self.study is not None:
-            self.study.close()
-        self.server.stop()
+            parts.append(("the study file", self.study.close))
+        parts.append(("the web server", self.server.stop))
+        first: BaseException | None = None
+        for what, stop_part in parts:
+            try:
+                stop_part()
+            except Exception as exc:  # noqa: BLE001 - the rest must still be stopped
+                log.error("stopping %s failed: %s", what, exc)
+                first = first or exc
+        if first is not None:
+            raise first
 
     def run(self) -> int:
         self.start()
@@ -665,7 +677,13 @@ class ThriftyApp:
         except KeyboardInterrupt as stop_exc:  # Ctrl-C: stop quietly; SIGTERM: re-raised below
             interrupted = stop_exc
         finally:
-            self.stop()
+            try:
+                self.stop()
+            except Exception:
+                if interrupted is None:
+                    raise
+                # stopping on Ctrl-C / SIGTERM: stop() logged the failure; the interruption
+                # decides the exit (130 / 143), not a part that failed to close on the way
         if isinstance(interrupted, Terminated):
             raise interrupted  # app.cli ends the workers still running (a preparation's pool)
         exc = self.startup_error

@@ -153,3 +153,113 @@ def test_sigterm_while_the_simulators_start_closes_them_and_leaves_no_shared_mem
     text = log.read_text()
     assert "thrifty-study: terminated" in text and "Traceback" not in text, text[-2000:]
     assert "leaked shared_memory" not in text, text[-2000:]
+
+
+def test_two_threads_closing_one_simulator_close_its_pipe_once():
+    """The app stopping (main thread) and the simulators' start failing on its own thread both
+    close the same simulators: the pipe handle used to be closed twice, and the second close
+    raised EBADF, which replaced the SIGTERM's exit 143 by an error whose exit then waited for
+    the preparation's process pool (CI: killed after 60 s). Now one closes, the other returns."""
+    import threading
+
+    from thrifty_core.fleet.workers import ProcessRobot
+
+    robot = ProcessRobot("fake").wait_ready()
+    pipe = robot.connection
+    calls = []
+    real_close = pipe.close
+
+    def counted_close():
+        calls.append(threading.current_thread().name)
+        time.sleep(0.2)  # both closers are inside close() at once
+        real_close()
+
+    pipe.close = counted_close
+    errors: list[BaseException] = []
+    start = threading.Barrier(2)
+
+    def closer():
+        start.wait()
+        try:
+            robot.close()
+        except BaseException as exc:  # noqa: BLE001 - the test reports it
+            errors.append(exc)
+
+    threads = [threading.Thread(target=closer, name=f"closer-{i}") for i in range(2)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join(30)
+    assert errors == [] and len(calls) == 1, (errors, calls)
+    assert not robot.alive and robot.poses.arr is None
+    robot.close()  # and a third close later is a no-op
+    assert len(calls) == 1
+
+
+def test_a_failure_on_the_way_out_after_a_sigterm_still_exits_143_and_ends_the_workers(monkeypatch, capsys):
+    """Whatever a command raises once a SIGTERM came (here: a part that fails to close, as the
+    simulators' pipe did), the exit is 143 with one line, and its worker processes are ended:
+    before, the error took the exit-2 path, which left a process pool's workers running and the
+    interpreter's exit waiting for them."""
+    import errno
+    import multiprocessing
+
+    from app import cli
+    from thrifty_core.errors import Terminated
+
+    ctx = multiprocessing.get_context("spawn")
+    worker = ctx.Process(target=time.sleep, args=(120,), daemon=False)
+
+    class FailsOnTheWayOut:
+        def run(self) -> int:
+            worker.start()
+            try:
+                os.kill(os.getpid(), signal.SIGTERM)
+                time.sleep(30)
+            except Terminated:
+                raise OSError(errno.EBADF, "Bad file descriptor") from None
+            return 0
+
+    monkeypatch.setattr(cli, "_parse", lambda args: FailsOnTheWayOut())
+    try:
+        assert cli.main(["serve"]) == 143
+        err = capsys.readouterr().err
+        assert err.strip().splitlines() == ["thrifty-study: terminated"], err
+        worker.join(10)
+        assert not worker.is_alive()
+    finally:
+        if worker.is_alive():
+            worker.kill()
+
+
+def test_stop_stops_every_part_when_one_fails_and_raises_the_first(tmp_path, caplog):
+    """ThriftyApp.stop: a part that fails to stop (a simulator's close raising) no longer skips
+    the parts after it (the other simulators, the study file, the web server)."""
+    import errno
+
+    from waiting import free_port
+
+    from app.server import ServeConfig, ThriftyApp
+
+    cfg = ServeConfig(
+        port=free_port(), experimenter_port=free_port(), bridge_port=free_port(), robots=1, demo=True
+    )
+    app = ThriftyApp(cfg)
+    closed: list[str] = []
+
+    class Part:
+        def __init__(self, name: str, fail: bool = False) -> None:
+            self.name, self.fail = name, fail
+
+        def close(self) -> None:
+            closed.append(self.name)
+            if self.fail:
+                raise OSError(errno.EBADF, f"{self.name} failed")
+
+    app.robots = [Part("robot 1", fail=True), Part("robot 2", fail=True), Part("robot 3")]
+    app.study = Part("study")  # type: ignore[assignment]
+    with pytest.raises(OSError, match="robot 1 failed"):
+        app.stop()
+    assert closed == ["robot 1", "robot 2", "robot 3", "study"]
+    assert "stopping robot 2's simulator failed" in caplog.text
+    assert app.stopping.is_set()

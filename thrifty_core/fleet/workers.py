@@ -348,6 +348,11 @@ class ProcessRobot:
         self.committed: tuple[np.ndarray, int] | None = None  # (state, t) after the last finished command
         self.restarts = 0
         self.restored_obs: np.ndarray | None = None  # the observation after the last restart
+        # close() may come from two threads at once (an app stopping while its simulators start
+        # closes them, and the start's own failure path closes them too): one closes, the other
+        # returns; unguarded, the second closed an already closed pipe handle (EBADF)
+        self._close_lock = threading.Lock()
+        self._closed = False
         self._spawn(send_model)
 
     def _spawn(self, send_model: bool) -> None:
@@ -504,8 +509,18 @@ class ProcessRobot:
         return self._proc.is_alive()
 
     def close(self) -> None:
+        """Stop the child and free its pose buffer; idempotent, also from two threads at once."""
+        with self._close_lock:
+            if self._closed:
+                return
+            self._closed = True
+            self._close()
+
+    def _close(self) -> None:
         try:
-            if self._proc.is_alive():
+            # a worker still starting reads no request before it is ready: ended at once (the
+            # server stopping during its start-up), not after waiting 3 s for an answer
+            if self._proc.is_alive() and self.spec is not None:
                 try:
                     if not self._pending:
                         self._conn.send(CloseRequest())
