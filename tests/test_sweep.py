@@ -414,3 +414,38 @@ def test_a_fleet_grid_on_local_ray_writes_a_folder_per_cell_and_one_table(tmp_pa
     assert f"skip {grid / 'fake-n3-m1-seed0'} (finished)" in second.stderr and "on Ray" not in second.stderr
     assert "2 of 2 fleet-bench runs finished (2 before this sweep), 0 failed" in second.stdout
     assert list(csv.DictReader((grid / "table.csv").open(encoding="utf-8"))) == table
+
+
+NICENESS = """
+import os, sys
+sys.path.insert(0, sys.argv[1])
+import ray
+from thrifty_core.sweep import _init_ray
+_init_ray(None, 1)
+
+@ray.remote
+def niceness():
+    return os.nice(0)
+
+print(os.nice(0), ray.get(niceness.remote()), flush=True)
+ray.shutdown()
+"""
+
+
+def test_the_local_ray_runs_its_workers_at_the_sweeps_own_priority(tmp_path):
+    """Ray's default starts workers 15 niceness levels below the driver: a sweep's runs beside a
+    test run or another run got ~17 % of a core each (2026-12-17). The sweep's local Ray now
+    runs them at the sweep's own niceness (here `nice -n 3`: 3, not 18)."""
+    pytest.importorskip("ray")
+    script = tmp_path / "niceness.py"
+    script.write_text(NICENESS)
+    out = subprocess.run(
+        ["nice", "-n", "3", sys.executable, str(script), str(Path(__file__).resolve().parents[1])],
+        capture_output=True,
+        text=True,
+        timeout=180,
+        env=dict(os.environ, RAY_USAGE_STATS_ENABLED="0"),
+    )
+    assert out.returncode == 0, out.stderr[-2000:]
+    driver, worker = (int(v) for v in out.stdout.split()[-2:])
+    assert driver == min(19, os.nice(0) + 3) and worker == driver, out.stdout

@@ -650,7 +650,11 @@ def _init_ray(address: str | None, num_cpus: int | None) -> None:
     handlers = {sig: signal.getsignal(sig) for sig in (signal.SIGTERM, signal.SIGINT)} if main else {}
     try:
         if address is None:
-            ray.init(num_cpus=num_cpus or os.cpu_count() or 1, **kw)
+            # Ray starts its workers 15 niceness levels below the driver: beside anything else
+            # (a test run, a second run outside Ray) the sweep's runs got almost no CPU (2 runs
+            # at nice 19: 17 % of a core each). Its runs now run at the sweep's own priority,
+            # so `nice -n 5 thrifty-study sweep` means what it says
+            ray.init(num_cpus=num_cpus or os.cpu_count() or 1, _system_config={"worker_niceness": 0}, **kw)
         else:
             ray.init(address=address, **kw)
     except ConnectionError as e:
