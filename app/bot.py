@@ -34,6 +34,7 @@ from __future__ import annotations
 
 import json
 import logging
+import math
 import os
 import shutil
 import time
@@ -68,6 +69,30 @@ CHROMIUM_ARGS = [
     "--disable-backgrounding-occluded-windows",
 ]
 VIEWPORT = {"width": 960, "height": 600}  # small: the page's 3D view renders in software on CPU-only machines
+
+# viser's client reads ``?fixedDpr=`` from its URL: the 3D view's resolution scale (1 = one
+# pixel per CSS pixel). The bot reads the page's DOM and the debug state, never the picture, so
+# its pages render the view at a lower scale: in software (SwiftShader) a full-resolution view
+# keeps about one core busy (docs/BENCHMARKS.md). The page's own ?token= and ?seat= are kept.
+_DPR_SCRIPT = """(() => {
+  const u = new URL(location.href);
+  if (u.protocol.startsWith("http") && !u.searchParams.has("fixedDpr")) {
+    u.searchParams.set("fixedDpr", "%s");
+    history.replaceState(history.state, "", u);
+  }
+})();"""
+
+
+def render_dpr_script(dpr: float) -> str:
+    """A Playwright init script: a viser page renders its 3D view at resolution scale ``dpr``
+    (viser's ``?fixedDpr=``, added to the URL before the page's own scripts read it)."""
+    if not (
+        isinstance(dpr, (int, float)) and not isinstance(dpr, bool) and math.isfinite(dpr) and 0.1 <= dpr <= 4
+    ):
+        raise BotError(f"--render-dpr must be 0.1..4, got {dpr!r}")
+    return _DPR_SCRIPT % repr(float(dpr))
+
+
 PLAYWRIGHT_KEYS = {"space": "Space"}  # bridge key name -> Playwright key name (others: the letter)
 
 # The page's bridge: its token, its origin (the bridge port) and whether teleop keys count
@@ -155,6 +180,9 @@ class BotConfig:
     """Seed of the bot's random choices (which cards it remembers, random TLX answers)."""
     chromium: str | None = None
     """Path of the Chromium binary (default: `chromium` on PATH)."""
+    render_dpr: float = 0.25
+    """Resolution scale of the bot's 3D views (viser's ?fixedDpr=; 1 = full). The bot never
+    looks at the picture; in software rendering a full-resolution view costs about a core."""
 
     def validate(self) -> None:
         for name in ("url", "experimenter_url"):
@@ -202,6 +230,7 @@ class BotConfig:
             validate_participant_id(self.participant)
             if self.experimenter_url is None:
                 raise BotError("--participant needs --experimenter-url (the bot starts the session there)")
+        render_dpr_script(self.render_dpr)  # 0.1..4, or one error line
         if self.chromium is not None and not Path(self.chromium).is_file():
             raise BotError(f"--chromium {self.chromium}: no such file")
 
@@ -356,16 +385,21 @@ class BrowserBot:
         self._pw = sync_playwright().start()
         self._browser = self._pw.chromium.launch(executable_path=exe, args=CHROMIUM_ARGS)
         if self.page is None:
-            self.page = self._browser.new_page(viewport=VIEWPORT)
+            self.page = self._new_page(VIEWPORT)
             self._goto(self.page, self.cfg.url)
         if self.experimenter is None and self.cfg.experimenter_url:
-            self.experimenter = self._browser.new_page(viewport={"width": 1200, "height": 900})
+            self.experimenter = self._new_page({"width": 1200, "height": 900})
             self._goto(self.experimenter, self.cfg.experimenter_url)
         return self
 
+    def _new_page(self, viewport: dict[str, int]) -> Any:
+        page = self._browser.new_page(viewport=viewport)
+        page.add_init_script(render_dpr_script(self.cfg.render_dpr))
+        return page
+
     def new_page(self, url: str | None = None) -> Any:
         """Another tab in the bot's browser (tests: a second tab, a reopened tab)."""
-        page = self._browser.new_page(viewport=VIEWPORT)
+        page = self._new_page(VIEWPORT)
         self._goto(page, url or self.cfg.url)
         return page
 

@@ -92,7 +92,17 @@ def test_the_bot_does_a_whole_study_and_the_study_file_shows_it(app, tmp_path):
     )
     bot = BrowserBot(cfg, say=lambda m: None)
     try:
-        rep = bot.open().run()
+        bot.open()
+        # the bot's page renders its 3D view at a quarter of the resolution (viser's ?fixedDpr=),
+        # its own ?token= kept: the canvas has a quarter as many pixels across as it is wide
+        width, css, query = bot.page.wait_for_function(
+            "() => { const c = [...document.querySelectorAll('canvas')].find((c) => c.width > 0);"
+            " return c && c.clientWidth > 0 ? [c.width, c.clientWidth, location.search] : null; }",
+            timeout=60_000,
+        ).json_value()
+        assert cfg.render_dpr == 0.25 and abs(width - css * 0.25) <= 1, (width, css)
+        assert f"token={TOKEN}" in query and "fixedDpr=0.25" in query
+        rep = bot.run()
     finally:
         bot.close()
     rep.write(tmp_path / "report.json")

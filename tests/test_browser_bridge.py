@@ -24,7 +24,7 @@ from collections.abc import Callable, Iterator
 from typing import Any
 
 import pytest
-from waiting import BROWSER_ARGS
+from waiting import BROWSER_ARGS, headless_chromium
 
 from app.bridge import BRIDGE_KEYS, BridgeError, KeyBridge, KeyEvent, parse_key_message
 
@@ -330,16 +330,8 @@ class App:
 def browser() -> Iterator[Any]:
     if CHROMIUM is None:
         pytest.skip("Debian chromium is not installed (apt-get install -y chromium)")
-    try:
-        from playwright.sync_api import sync_playwright
-    except ImportError:
-        pytest.skip("playwright (python) is not installed")
-    with sync_playwright() as p:
-        b = p.chromium.launch(executable_path=CHROMIUM, args=BROWSER_ARGS)
-        try:
-            yield b
-        finally:
-            b.close()
+    pytest.importorskip("playwright.sync_api", reason="playwright (python) is not installed")
+    yield from headless_chromium(BROWSER_ARGS)
 
 
 @pytest.fixture(scope="module")

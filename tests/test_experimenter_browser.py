@@ -18,7 +18,7 @@ import shutil
 import time
 
 import pytest
-from waiting import free_port, policy_cache, running_app, shot, tiny_prepare, wait_for
+from waiting import free_port, headless_chromium, policy_cache, running_app, shot, tiny_prepare, wait_for
 
 pytestmark = pytest.mark.browser
 
@@ -71,12 +71,9 @@ def app(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def pages(app):
-    from playwright.sync_api import sync_playwright
-
     from app.bot import CHROMIUM_ARGS
 
-    with sync_playwright() as p:
-        b = p.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS)
+    for b in headless_chromium(CHROMIUM_ARGS):
         part = b.new_page(viewport={"width": 900, "height": 560})  # software 3D: a small window
         part.goto(f"http://127.0.0.1:{app.cfg.port}/", timeout=60_000)
         ex = b.new_page(viewport={"width": 1000, "height": 900})
@@ -87,7 +84,6 @@ def pages(app):
         except Exception:  # noqa: BLE001 - no notice on this machine
             pass
         yield part, ex
-        b.close()
 
 
 def button(ex, name):

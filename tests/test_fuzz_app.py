@@ -495,6 +495,9 @@ def test_cli_flags_with_junk_give_one_clear_error(argv, needle):
         (["--url", "http://127.0.0.1:1", "--participant", "../x"], "participant ID"),
         (["--url", "http://127.0.0.1:1", "--participant", "P1"], "--participant needs --experimenter-url"),
         (["--url", "http://127.0.0.1:1", "--chromium", "/no/such/chromium"], "no such file"),
+        (["--url", "http://127.0.0.1:1", "--render-dpr", "0"], "--render-dpr must be 0.1..4"),
+        (["--url", "http://127.0.0.1:1", "--render-dpr", "nan"], "--render-dpr must be 0.1..4"),
+        (["--url", "http://127.0.0.1:1", "--render-dpr", "5"], "--render-dpr must be 0.1..4"),
         (["--url", "http://127.0.0.1:1", "--report", "/proc/version/r.json"], "is not a folder"),
         pytest.param(
             ["--url", "http://127.0.0.1:1"],

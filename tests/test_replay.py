@@ -158,8 +158,7 @@ def _frames_match(app, step):
 def test_replay_page_moves_the_robots_to_the_logged_states(logged):
     if CHROMIUM is None:
         pytest.skip("Debian chromium is not installed (apt-get install -y chromium)")
-    from playwright.sync_api import sync_playwright
-    from waiting import free_port, wait_for
+    from waiting import free_port, headless_chromium, wait_for
 
     from app.bot import CHROMIUM_ARGS
     from app.replay import ReplayApp
@@ -170,8 +169,7 @@ def test_replay_page_moves_the_robots_to_the_logged_states(logged):
     try:
         assert app.current.attempt == 2 and app.step == 0
         _frames_match(app, 0)
-        with sync_playwright() as p:
-            b = p.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS)
+        for b in headless_chromium(CHROMIUM_ARGS):
             page = b.new_page(viewport={"width": 1280, "height": 800})
             page.goto(app.url, timeout=60_000)
             thumb = page.get_by_role("slider").first  # the timeline's thumb
@@ -202,7 +200,6 @@ def test_replay_page_moves_the_robots_to_the_logged_states(logged):
             page.get_by_text("attempt 1 (interrupted) of 2").wait_for(timeout=60_000)
             assert app.timeline.steps == 4
             _frames_match(app, 0)
-            b.close()
     finally:
         app.stop()
 

@@ -97,9 +97,47 @@ BROWSER_ARGS = [
 ]
 
 
+# The 3D view renders in software here (SwiftShader): at full resolution one open page keeps
+# a core busy (docs/BENCHMARKS.md). Test pages render it at RENDER_DPR (viser's ``?fixedDpr=``,
+# as the bot's pages do) unless screenshots are being taken for the docs ($THRIFTY_ARTIFACTS).
+RENDER_DPR = 0.25
+
+
+def render_scale_script() -> str | None:
+    """The init script that lowers the 3D view's resolution, or None while taking screenshots."""
+    import os
+
+    from app.bot import render_dpr_script
+
+    return None if os.environ.get("THRIFTY_ARTIFACTS") else render_dpr_script(RENDER_DPR)
+
+
+class LightBrowser:
+    """A Playwright browser whose new pages and contexts render the 3D view at RENDER_DPR."""
+
+    def __init__(self, browser):
+        self._b = browser
+        self._script = render_scale_script()
+
+    def new_page(self, **kw):
+        page = self._b.new_page(**kw)
+        if self._script:
+            page.add_init_script(self._script)
+        return page
+
+    def new_context(self, **kw):
+        ctx = self._b.new_context(**kw)
+        if self._script:
+            ctx.add_init_script(self._script)
+        return ctx
+
+    def __getattr__(self, name):
+        return getattr(self._b, name)
+
+
 def headless_chromium(args=None):
     """Debian's chromium under Playwright (``args``: its flags, default BROWSER_ARGS); yield
-    it, close it (module fixtures)."""
+    it (a LightBrowser), close it (module fixtures)."""
     import shutil
 
     from playwright.sync_api import sync_playwright
@@ -107,7 +145,7 @@ def headless_chromium(args=None):
     with sync_playwright() as p:
         b = p.chromium.launch(executable_path=shutil.which("chromium"), args=args or BROWSER_ARGS)
         try:
-            yield b
+            yield LightBrowser(b)
         finally:
             b.close()
 
