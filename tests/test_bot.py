@@ -94,10 +94,13 @@ def test_the_bot_does_a_whole_study_and_the_study_file_shows_it(app, tmp_path):
     try:
         bot.open()
         # the bot's page renders its 3D view at a quarter of the resolution (viser's ?fixedDpr=),
-        # its own ?token= kept: the canvas has a quarter as many pixels across as it is wide
+        # its own ?token= kept: the 3D canvas (the page's largest) gets a quarter as many pixels
+        # across as it is wide on the page (at full scale it never does: the wait times out)
         width, css, query = bot.page.wait_for_function(
-            "() => { const c = [...document.querySelectorAll('canvas')].find((c) => c.width > 0);"
-            " return c && c.clientWidth > 0 ? [c.width, c.clientWidth, location.search] : null; }",
+            "() => { const c = [...document.querySelectorAll('canvas')]"
+            ".sort((a, b) => b.clientWidth * b.clientHeight - a.clientWidth * a.clientHeight)[0];"
+            " return c && c.clientWidth > 0 && Math.abs(c.width - c.clientWidth * 0.25) <= 1"
+            " ? [c.width, c.clientWidth, location.search] : null; }",
             timeout=60_000,
         ).json_value()
         assert cfg.render_dpr == 0.25 and abs(width - css * 0.25) <= 1, (width, css)
