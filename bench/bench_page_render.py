@@ -37,7 +37,6 @@ import os
 import shutil
 import socket
 import statistics
-import subprocess
 import sys
 import tempfile
 import time
@@ -250,7 +249,7 @@ def main() -> None:
         "median_by_dpr": summary,
         "robots": args.robots,
         "load_avg": os.getloadavg(),
-        "cpu": subprocess.run(["nproc"], capture_output=True, text=True).stdout.strip(),
+        "cpu": os.cpu_count(),
     }
     print(json.dumps(summary, indent=1))
     if args.json:
