@@ -374,7 +374,7 @@ class LiveCondition:
                 if detail
                 else []
             )
-            c = f.counters
+            c = f.stored_counters  # what is in the file (f.counters may lead by a loop's events)
             if f.finished and c.total_s is not None:  # the condition's own numbers, as exported
                 elapsed, rtf = c.total_s, c.realtime_factor()
             else:

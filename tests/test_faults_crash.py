@@ -165,20 +165,20 @@ def test_sigkill_mid_condition_then_restart_loses_no_acknowledged_event(tmp_path
         assert len(in_run) >= (10 if killed_late else kill_after_events), note
         assert all(after_kill.get(i) == e for i, e in committed.items()), "committed events changed " + note
         assert len(after_kill) - len(committed) <= 3, note
-        # what the bot saw was read before this snapshot. The live counters fold each event as
-        # the fleet emits it and the driver commits one loop's events just after releasing its
-        # lock (docs/RELIABILITY.md), so the counters (and a press the bot saw executed) may
-        # lead the file by that loop's events: at most one per robot here (one tick, one key
-        # at a time).
+        # what the bot saw was read before this snapshot. The page's counters are folded as
+        # each event is written (Fleet.stored_counters), so every one of them is in the file. A
+        # press the bot saw executed is read from the robot's own state, which the driver
+        # updates before it commits that loop's events just after releasing its lock
+        # (docs/RELIABILITY.md): those may lead the file by one loop, at most one per robot
+        # here (one tick, one key at a time).
         rows = list(in_run.values())
-        lead = cfg.robots
         for kind, counter in (
             ("human_action", "human_actions"),
             ("robot_action", "robot_actions"),
             ("help_request", "help_requests"),
         ):
-            assert sum(e[1] == kind for e in rows) >= seen_counters.get(counter, 0) - lead, (counter, note)
-        assert sum(e[1] == "human_action" for e in rows) >= acked_presses - lead, note
+            assert sum(e[1] == kind for e in rows) >= seen_counters.get(counter, 0), (counter, note)
+        assert sum(e[1] == "human_action" for e in rows) >= acked_presses - cfg.robots, note
         assert acked_presses >= 1 and seen_counters.get("human_actions", 0) >= 1, note
         print(
             f"SIGKILL after {len(in_run)} committed events of the condition ({len(committed)} in the file); "

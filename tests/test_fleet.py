@@ -289,3 +289,51 @@ def test_deferred_write_errors_propagate():
     with pytest.raises(OSError, match="disk full"):
         with em.deferred():
             em(E.Note(text="x"))
+
+
+def test_stored_counters_never_lead_the_file():
+    # Fleet.counters folds an event when the fleet emits it; Fleet.stored_counters when the
+    # emitter has written it. Inside a deferred block (the realtime driver's loop) the first is
+    # ahead; what the pages show (stored_counters) is exactly the file's fold at every moment.
+    from thrifty_core.counters import Counters
+
+    class FailingAfter:
+        def __init__(self, n):
+            self.events, self.n = [], n
+
+        def emit(self, ev):
+            if len(self.events) >= self.n:
+                raise OSError("disk full")
+            self.events.append(ev)
+
+    def file_fold(sink):
+        c = Counters()
+        for ev in sink.events:
+            c.apply(ev)
+        return c.as_dict()
+
+    clock = FakeClock()
+    sink = FailingAfter(10**9)
+    fleet = Fleet(2, ScriptedController(cede_after=1), Emitter(sink, clock), steps=60)
+    backend = LocalBackend([FakeTask(horizon=8) for _ in range(2)])
+    backend.execute(fleet, fleet.start())
+    ahead = 0
+    for _ in range(40):
+        with fleet.emit.deferred():
+            cmds = fleet.tick()
+            backend.execute(fleet, cmds)
+            for r in fleet.robots:
+                if r.mode is Mode.HUMAN:
+                    backend.execute(fleet, fleet.human_key(r.id, "s")[0])
+            ahead += fleet.counters.as_dict() != fleet.stored_counters.as_dict()
+            assert fleet.stored_counters.as_dict() == file_fold(sink)
+        assert fleet.stored_counters.as_dict() == fleet.counters.as_dict() == file_fold(sink)
+        clock.advance(0.05)
+    assert ahead > 0  # the live fold did lead inside the blocks
+    assert fleet.counters.help_requests > 0 and fleet.counters.human_actions > 0
+    # a write that fails is not counted by what the pages show
+    sink.n = len(sink.events)
+    with pytest.raises(OSError, match="disk full"):
+        with fleet.emit.deferred():
+            backend.execute(fleet, fleet.tick())
+    assert fleet.stored_counters.as_dict() == file_fold(sink)

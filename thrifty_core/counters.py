@@ -1,10 +1,13 @@
 """The one definition of every counter of a condition, as a fold over its events.
 
-:class:`Counters` is updated event by event (:meth:`Counters.apply`). The live fleet feeds it
-each event as it emits it (:class:`CountingEmitter`), so the live page and the experimenter page
-read it during the condition; ``study.metrics`` folds the stored events of a run with the same
-class for the export and the report. There is no second implementation: the numbers a page
-shows at a condition's end are the numbers in ``conditions.csv``.
+:class:`Counters` is updated event by event (:meth:`Counters.apply`). The live fleet keeps two
+folds with this class: ``Fleet.counters``, fed each event as the fleet emits it
+(:class:`CountingEmitter`; the fleet's own rules and the condition's end totals read it), and
+``Fleet.stored_counters``, fed each event once the emitter has written it (an emitter
+listener), which the live page and the experimenter page show during the condition, so a page
+never shows an event the file does not have. ``study.metrics`` folds the stored events of a run
+with the same class for the export and the report. There is no second implementation: the
+numbers a page shows at a condition's end are the numbers in ``conditions.csv``.
 
 Definitions (docs/DATA.md "Metric definitions"):
 

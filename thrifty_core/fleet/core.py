@@ -159,7 +159,8 @@ class RobotState:
 
 
 # The fleet's counters (Fleet.counters) are the one fold over its events (thrifty_core.counters):
-# the fleet feeds it every event it emits, so the live pages show what the export computes.
+# the fleet feeds it every event it emits; Fleet.stored_counters is the same fold fed each event
+# once it is written, so the live pages show what the export computes from the file.
 
 
 @dataclass
@@ -205,6 +206,11 @@ class Fleet:
         self.controller = controller
         self.counters = Counters()
         self.emit = CountingEmitter(emit, self.counters)  # every event the fleet emits is counted
+        # the same fold as each event is written (the emitter calls its listeners after the sink
+        # took it): what pages show, never ahead of the file, where ``counters`` can be ahead by
+        # the events of a deferred block not yet committed (docs/RELIABILITY.md)
+        self.stored_counters = Counters()
+        emit.add_listener(self.stored_counters.apply)
         self.clock = emit.clock
         self.steps = int(steps)
         self.human_gated = (not controller.robot_gated) if human_gated is None else human_gated
