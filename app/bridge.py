@@ -266,6 +266,10 @@ class KeyBridge:
         max_invalid: a page sending this many invalid frames in a row is disconnected.
         deliver_unarmed: if False (default) teleop keys (not digits) from pages that are not
             armed are dropped here too, whatever the page sends.
+        on_unarmed_key: ``callback(client_id, KeyEvent)`` for each teleop key-down dropped
+            because the page is not armed (not given to ``on_key``): a page sends one when the
+            disarm was still on its way to it, so the app can record the press and tell the
+            page instead of losing it silently.
         access_token: if set, page sockets must also carry ``access=<token>`` (see the module
             docstring); ``on_denied(client_id)`` hears about pages refused for lacking it.
         debug_state: if set, ``GET /debug/state?token=...`` serves ``debug_state()`` as JSON
@@ -292,6 +296,7 @@ class KeyBridge:
         max_message_bytes: int = 2048,
         max_invalid: int = 200,
         deliver_unarmed: bool = False,
+        on_unarmed_key: Callable[[int, KeyEvent], None] | None = None,
         assets_dir: Path | str = WEB_ASSETS,
         start_timeout: float = 10.0,
         access_token: str | None = None,
@@ -321,6 +326,7 @@ class KeyBridge:
         self.public_origin = public_origin.rstrip("/") if public_origin else None
         self.sound_prompt = bool(sound_prompt)
         self.deliver_unarmed = bool(deliver_unarmed)
+        self.on_unarmed_key = on_unarmed_key
         if access_token is not None and (not isinstance(access_token, str) or not access_token):
             raise BridgeError("access_token must be a non-empty string or None")
         self.access_token = access_token
@@ -897,12 +903,13 @@ class KeyBridge:
                 return False
             with self._lock:
                 allowed = page.armed or self.deliver_unarmed or event.key in DIGIT_KEYS
-                if not allowed and not (event.synthetic or not event.down):
+                unarmed = not allowed and not (event.synthetic or not event.down)
+                if unarmed:
                     self.stats.dropped_unarmed += 1
-                    return True
-                page.key_events += 1
-                self.stats.key_events += 1
-            self._deliver(client_id, event)
+                else:
+                    page.key_events += 1
+                    self.stats.key_events += 1
+            self._deliver(client_id, event, self.on_unarmed_key if unarmed else self.on_key)
             return True
         parsed = wire.parse_page_message(msg)
         if isinstance(parsed, wire.UiInput):
@@ -954,8 +961,7 @@ class KeyBridge:
             page.ready_sent = view
         self._send_to(client_id, wire.Ready(view))
 
-    def _deliver(self, client_id: int, event: KeyEvent) -> None:
-        cb = self.on_key
+    def _deliver(self, client_id: int, event: KeyEvent, cb: Callable[[int, KeyEvent], None] | None) -> None:
         if cb is None:
             return
         try:

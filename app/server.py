@@ -293,6 +293,7 @@ class ThriftyApp:
             host=cfg.host,
             port=cfg.bridge_port,
             on_key=self._on_key,
+            on_unarmed_key=self._on_unarmed_key,
             on_ui=self._on_ui,
             on_page=self._on_page,
             access_token=self.access_token,
@@ -403,7 +404,20 @@ class ThriftyApp:
             return
         # a teleop key counts only for the robot the page showed when it was pressed, once the
         # page confirmed the current view and its lockout passed (docs/DATA.md, key_dropped)
-        cond = ctrl.activity.condition
+        self._teleop_key(client_id, ev, op, None)
+
+    def _on_unarmed_key(self, client_id: int, ev: Any) -> None:
+        """A teleop key-down the bridge did not deliver because this page was disarmed (it was
+        pressed before the disarm reached the page, e.g. between a hand-back and a take-over
+        that waits for the robot's step): recorded, never applied, and the page is told."""
+        op = self._operator(client_id)
+        if ev.repeat or op is None or self.controller is None:
+            return
+        self._teleop_key(client_id, ev, op, "not armed")
+
+    def _teleop_key(self, client_id: int, ev: Any, op: int, hold: str | None) -> None:
+        ctrl = self.controller
+        cond = ctrl.activity.condition if ctrl is not None else None
         bridge = self.bridge
         if cond is None or cond.finished or bridge is None:
             return
@@ -414,7 +428,7 @@ class ThriftyApp:
         cond.shown_key(
             ev.key,
             ev.shown_robot,
-            hold=bridge.key_hold(client_id, ev),
+            hold=hold or bridge.key_hold(client_id, ev),
             view=ev.view,
             on_dropped=dropped,
             operator=op,

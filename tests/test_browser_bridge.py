@@ -163,6 +163,8 @@ def test_static_assets_served_and_nothing_else(bare_bridge: tuple[KeyBridge, Rec
 
 def test_keys_junk_and_arming(bare_bridge: tuple[KeyBridge, Recorder]) -> None:
     bridge, rec = bare_bridge
+    unarmed: list[KeyEvent] = []
+    bridge.on_unarmed_key = lambda cid, ev: unarmed.append(ev)
     tok = bridge.issue_token(7)
     ws = _connect(bridge, tok)
     hello = json.loads(ws.recv(timeout=5))
@@ -174,6 +176,8 @@ def test_keys_junk_and_arming(bare_bridge: tuple[KeyBridge, Recorder]) -> None:
     ws.send(_key("4", True, 2))
     assert [e.key for e in rec.wait_count(7, 1)] == ["4"]
     assert bridge.stats.dropped_unarmed == 1
+    # ... and handed to on_unarmed_key instead (the app records it as not applied)
+    assert [(e.key, e.down) for e in unarmed] == [("w", True)]
     # Arm: the page is told, keys flow.
     assert bridge.arm(7, True) is True
     assert json.loads(ws.recv(timeout=5)) == {"t": "arm", "armed": True}

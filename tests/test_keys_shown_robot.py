@@ -568,15 +568,25 @@ def test_human_gated_digits_hand_back_and_a_large_view_of_the_robots(app, page):
     n2 = cond.fleet.robots[2].human_actions
     drops0 = len(events(app, "key_dropped"))
     presses0 = len(events(app, "key_press"))
+    unarmed0 = int(page.evaluate("window.__thriftyBridge.state.unarmedKeys"))
     page.keyboard.press("3")  # take robot 3 (robot 2 is handed back) ...
     page.keyboard.press("r")  # ... and press at once: the page still shows robot 2
     wait_pg(page, lambda: cond.snapshot().serving == 2, 15, "take-over of robot 3")
 
-    def settled() -> bool:  # the key was dropped, refused (nothing served yet) or applied to robot 3
+    def settled() -> bool:
+        # the key was dropped, refused (nothing served yet), applied to robot 3, or never sent:
+        # robot 3 busy with a step, the take-over waits for it and robot 2 is already handed
+        # back, so the page can be disarmed for that moment (on a loaded machine, often)
         refused = [e for e in events(app, "key_press")[presses0:] if e.data.get("key") == "r"]
-        return bool(events(app, "key_dropped")[drops0:] or refused or cond.fleet.robots[2].human_actions > n2)
+        unarmed = int(page.evaluate("window.__thriftyBridge.state.unarmedKeys")) > unarmed0
+        return bool(
+            events(app, "key_dropped")[drops0:]
+            or refused
+            or unarmed
+            or cond.fleet.robots[2].human_actions > n2
+        )
 
-    wait_pg(page, settled, 30, "the key to be dropped, refused or applied to robot 3")
+    wait_pg(page, settled, 30, "the key to be dropped, refused, applied to robot 3 or not sent")
     page.wait_for_timeout(1000 * 0.5)
     assert cond.fleet.robots[1].human_actions == n1  # never applied to the robot handed back
     for d in events(app, "key_dropped")[drops0:]:
@@ -586,6 +596,23 @@ def test_human_gated_digits_hand_back_and_a_large_view_of_the_robots(app, page):
         assert d.data["served"] is None or d.data["shown"] != 2 or d.data["why"] == "lockout"
     _ready_for(app, page, 2)
     shot(page, "app_human_gated_large")
+    # a key-down the bridge dropped because it had disarmed the page before the page heard of
+    # it (the moment between the hand-back of robot 2 and the take-over of robot 3 above): the
+    # app records it as not applied and tells the page; it never moves a robot
+    cid = int(page.evaluate("window.__thriftyBridge.state.clientId"))
+    n2, drops0 = cond.fleet.robots[2].human_actions, len(events(app, "key_dropped"))
+    flashed0 = int(page.evaluate("window.__thriftyBridge.state.dropped"))
+    now = time.time()
+    late = KeyEvent(cid, "r", True, False, False, 999, now * 1000, now, shown_robot=2, view=None)
+    app._on_unarmed_key(cid, late)
+    wait_pg(page, lambda: len(events(app, "key_dropped")) > drops0, 15, "the unarmed key's key_dropped")
+    d = events(app, "key_dropped")[-1].data
+    assert (d["key"], d["why"], d["shown"], d["served"]) == ("r", "not armed", 2, 2), d
+    wait_pg(
+        page, lambda: page.evaluate("window.__thriftyBridge.state.dropped") > flashed0, 15, "the page told"
+    )
+    page.wait_for_timeout(300)
+    assert cond.fleet.robots[2].human_actions == n2
     page.get_by_role("button", name="Hand back Robot 3").click()
     wait_pg(page, lambda: cond.snapshot().serving is None, 15, "hand-back")
     hb = [e for e in cond.emitter.sink.events if e.type == "handback"]

@@ -96,6 +96,7 @@
     shownRobot: null, // the robot of that view (null: none)
     keysReady: false, // the server's lockout for that view is over
     dropped: 0, // "dropped" notices received
+    unarmedKeys: 0, // teleop keys pressed while this page was not armed (never sent)
   };
   var viewToken = 0; // the latest view message (older pending renders are abandoned)
   var nowEl = null;
@@ -293,6 +294,7 @@
       state.stopped += 1;
     }
     if (name === null) return;
+    if (teleop && !state.armed && !DIGITS[name] && !event.repeat) state.unarmedKeys += 1;
     if (!DIGITS[name] && !(state.armed && teleop)) return; // disarmed: only digits are sent
     held[name] = true;
     sendKey(name, true, event.repeat, false);
