@@ -267,7 +267,10 @@ class KeyDropped(Event):
     none); data `key`, `shown`, `served` (the robot under human control when the key arrived;
     null: none), `why` (`robot not shown`: the page showed another robot; `view not confirmed`:
     the served robot changed and the page had not yet confirmed it shows the new one;
-    `lockout`: confirmed less than `key_lockout_s` ago, default 0.3 s; `no teleop view`),
+    `lockout`: confirmed less than `key_lockout_s` ago, default 0.3 s; `no teleop view`;
+    `not armed`: the server had already disarmed the page's teleop keys, e.g. between a
+    hand-back and a take-over that waits for the robot's step, and the page sent the key before
+    it heard of it),
     `view` (the page's view number). The page then says "Now: Robot N". Take-over digits and
     Hand back are never held or dropped"""
 
