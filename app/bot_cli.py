@@ -17,7 +17,9 @@ class Bot(BotConfig):
     --experimenter-url and the bot also plays the experimenter (starts each next part)."""
 
     report: Path | None = None
-    """Write what the bot saw and did here (JSON)."""
+    """Write what the bot saw and did here (JSON; a new file ending in .json)."""
+    overwrite: bool = False
+    """Replace an existing --report file."""
 
     def config(self) -> BotConfig:
         return BotConfig(**{f.name: getattr(self, f.name) for f in fields(BotConfig)})
@@ -28,7 +30,7 @@ class Bot(BotConfig):
         if self.report is not None:  # checked before the browser starts; missing folders are made
             from thrifty_core.outpaths import check_output_file
 
-            check_output_file(self.report, flag="--report", overwrite=True)
+            check_output_file(self.report, flag="--report", overwrite=self.overwrite, suffixes=(".json",))
         bot = BrowserBot(cfg)
         try:
             bot.open()

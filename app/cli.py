@@ -205,11 +205,13 @@ class StudyAbort:
     """The participant whose active (or next) step is aborted."""
     reason: str
     """Why (stored with the step; must not be empty)."""
+    force: bool = False
+    """Abort an active step although the program that runs it seems alive (started on another machine, where it cannot be checked, or a process ID in use): only once that program is closed. Without it such a step is refused: abort it in that program (its experimenter page), or close it, first."""
 
     def run(self) -> int:
         from study.api import abort_step
 
-        print(abort_step(self.study, self.participant, self.reason))
+        print(abort_step(self.study, self.participant, self.reason, force=self.force))
         return 0
 
 
@@ -223,11 +225,13 @@ class StudyWithdraw:
     """The participant who withdrew."""
     reason: str
     """Why (stored; must not be empty)."""
+    force: bool = False
+    """As for `study abort`: withdraw although the program running the active step seems alive (only once it is closed)."""
 
     def run(self) -> int:
         from study.withdrawal import withdraw
 
-        print(withdraw(self.study, self.participant, self.reason))
+        print(withdraw(self.study, self.participant, self.reason, force=self.force))
         return 0
 
 
@@ -555,7 +559,9 @@ class Table:
     dirs: tyro.conf.Positional[list[Path]]
     """Experiment folders (each with a summary.json)."""
     csv: Path | None = None
-    """Also write the table as CSV here."""
+    """Also write the table as CSV here (a new file ending in .csv; never a file inside one of the folders)."""
+    overwrite: bool = False
+    """Replace an existing --csv file."""
     paper: bool = False
     """Print the appendix's row (Table 4 for peg, Table 5 for stack) in italics under each of ours."""
     paired: bool = False
@@ -568,7 +574,13 @@ class Table:
         if not self.dirs:
             raise ThriftyError("give at least one experiment folder")
         if self.csv is not None:
-            check_output_file(self.csv, flag="--csv", overwrite=True)
+            check_output_file(self.csv, flag="--csv", overwrite=self.overwrite, suffixes=(".csv",))
+            target = Path(os.path.realpath(self.csv))
+            for d in self.dirs:  # a run's own files (episodes.csv, steps/*.csv) are never replaced
+                if Path(os.path.realpath(d)) in target.parents:
+                    raise ThriftyError(
+                        f"--csv {self.csv}: is inside the experiment folder {d}; choose another output"
+                    )
         summaries = load_summaries(self.dirs)
         rows = aggregate(summaries)
         paired = None

@@ -161,6 +161,11 @@ def fleet_bench(
         what = "not a folder (a checkpoint is a folder)" if checkpoint.exists() else "no such folder"
         raise ThriftyError(f"--checkpoint {checkpoint}: {what}")
     check_out(out, overwrite)
+    if checkpoint is None and task != "fake":  # the policy is prepared into the cache
+        from app.prepare import default_cache_dir
+        from thrifty_core.outpaths import check_output_dir
+
+        check_output_dir(cache if cache is not None else default_cache_dir(), flag="--cache")
     controller, opts = _robot_policy(task, checkpoint, cache, seed, log)
     config = BenchConfig(**{**asdict(config), "policies": config.policies, "task_options": opts})
     make_sup, constraints = _supervisor_and_constraints(task, float(opts.get("action_scale", 1.0)))

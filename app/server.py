@@ -160,9 +160,17 @@ class ServeConfig:
                 from study.protocol import Study
 
                 check_study_file(self.study)
-                Study.open(self.study, readonly=True).close()  # a thrifty-study file, or refused
+                with Study.open(self.study, readonly=True) as st:  # a thrifty-study file, or refused
+                    if self.participant is not None:
+                        st.participant(self.participant)  # in the study, or refused now
             else:
                 check_new_study_file(self.study)
+                if self.participant is not None:
+                    raise ThriftyError(
+                        f"--participant {self.participant}: the study {self.study} does not exist yet, "
+                        "so it has no participants; create it and add one with `thrifty-study study "
+                        "add`, or start without --participant"
+                    )
         check_output_dir(self.cache or default_cache_dir(), flag="--cache")
 
     def check_ports(self, experimenter_host: str) -> None:

@@ -176,7 +176,7 @@ def simulate_study(
     threshold_overrides: dict[str, dict[str, float]] | None = None,
 ) -> SimulateResult:
     from study.api import check_new_study_file, check_study_file, remove_new_study
-    from study.protocol import Study
+    from study.protocol import SIMULATED_NOTE, Study
     from thrifty_core.fleet.workers import start_robots
     from thrifty_core.outpaths import check_number, check_output_dir, created_parents
 
@@ -207,6 +207,14 @@ def simulate_study(
             study = Study.create(study_path, clock=vclock)
     else:
         study = Study.open(study_path, vclock)
+        real = [p.participant_id for p in study.participants() if not p.simulated]
+        if real:  # a dry run never mixes simulated participants in with real ones
+            study.close()
+            raise ThriftyError(
+                f"--study {study_path}: holds {len(real)} participant(s) not added by simulate "
+                f"(e.g. {real[0]}); simulated participants go into a new study file or one that "
+                "holds only simulated ones"
+            )
     t0 = time.monotonic()
     done: list[str] = []
     params: dict[str, PersonParams] = {}
@@ -242,8 +250,11 @@ def simulate_study(
         first_index = len(study.participants())
         try:
             for k in range(participants):
-                pid = study.add_participant()
                 person = person_for(model, first_index + k, study.config.seed, speed, clock)
+                pid = study.add_participant(
+                    note=f"{SIMULATED_NOTE}: person draw {first_index + k}, clock {clock}, speed {speed:g}"
+                    + (f", {steps} fleet steps per condition" if steps is not None else "")
+                )
                 params[pid] = person
                 # the other operator seats' people (drawn apart from every participant's)
                 helpers = [

@@ -103,13 +103,14 @@ def show_progress(db_path: str | Path, participant_id: str | None = None) -> str
         return "\n".join([head] + [p.format() for p in parts])
 
 
-def abort_step(db_path: str | Path, participant_id: str, reason: str) -> str:
-    """Abort a participant's active step (or mark the next one not run)."""
+def abort_step(db_path: str | Path, participant_id: str, reason: str, force: bool = False) -> str:
+    """Abort a participant's active step (or mark the next one not run); refused while another
+    live process runs that step (unless ``force``, for a step started on another machine)."""
     if not isinstance(reason, str) or not reason.strip():
         raise ProtocolError("--reason must say why the step is aborted (it is stored with it)")
     check_study_file(db_path)
     with Study.open(db_path) as study:
-        step = study.abort(participant_id, reason.strip())
+        step = study.abort(participant_id, reason.strip(), force=force)
         return f"aborted step {step.index + 1} ({step.title}) of {participant_id}"
 
 

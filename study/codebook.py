@@ -57,7 +57,11 @@ CODEBOOK: tuple[tuple[str, str, str], ...] = (
         "0-based order in which participants were added (selects the Latin square row)",
     ),
     ("participants.csv", "id_source", "`random` or `typed`"),
-    ("participants.csv", "condition_order", "the participant's condition names in order, `;`-separated"),
+    (
+        "participants.csv",
+        "condition_order",
+        "the participant's condition names in order, `;`-separated (condition names may not contain `;`; a study created before that rule whose names do gets a JSON list here)",
+    ),
     ("participants.csv", "state", "`not_started`, `in_progress` or `finished` (no step pending or active)"),
     ("participants.csv", "steps_done", "steps completed, ended early or aborted"),
     ("participants.csv", "steps_total", "steps in the session"),
@@ -68,7 +72,11 @@ CODEBOOK: tuple[tuple[str, str, str], ...] = (
         "created_iso",
         "`created_wall` as ISO 8601 in UTC, with milliseconds (e.g. `2026-12-16T13:07:09.123+00:00`)",
     ),
-    ("participants.csv", "note", "free text from the experimenter"),
+    (
+        "participants.csv",
+        "note",
+        "free text from the experimenter; a participant `simulate` added has `simulated participant (thrifty-study simulate): person draw K, clock C, speed S[, N fleet steps per condition]`",
+    ),
     (
         "participants.csv",
         "withdrawn",
@@ -133,7 +141,11 @@ CODEBOOK: tuple[tuple[str, str, str], ...] = (
     ("conditions.csv", "pairs_found", "`game_match` events"),
     ("conditions.csv", "episodes", "`episode_end` events"),
     ("conditions.csv", "help_requests", "`help_request` events"),
-    ("conditions.csv", "interventions", "`help_served` + `takeover` events"),
+    (
+        "conditions.csv",
+        "interventions",
+        "control periods begun: a `help_served` or `takeover` event of a robot not already under human control",
+    ),
     ("conditions.csv", "human_actions", "`human_action` events"),
     ("conditions.csv", "robot_actions", "`robot_action` events"),
     ("conditions.csv", "human_teleop_s", 'human teleop time, s (Table 7 "human wall clock")'),
@@ -360,8 +372,7 @@ CODEBOOK: tuple[tuple[str, str, str], ...] = (
     (
         "operators.csv",
         "pairs_found",
-        "Concentration pairs in this operator's game (`game_match`; operator 0: the participant's, "
-        "seats 2..M: their own games, `operator` set)",
+        "Concentration pairs in this operator's game (`game_match`; operator 0: the participant's, seats 2..M: their own games, `operator` set)",
     ),
     ("operators.csv", "withdrawn", "1 when the participant withdrew"),
     (

@@ -175,6 +175,7 @@ class _Reader:
 
     def __init__(self, source: str) -> None:
         self.source = source
+        self.stored = False
 
     def fail(self, field: str, problem: str) -> ConfigError:
         return ConfigError(f"{self.source}: field {field}: {problem}")
@@ -258,9 +259,11 @@ def _fleet_keys(r: _Reader, d: dict[str, Any], defaults: dict[str, Any], prefix:
     }
 
 
-def config_from_dict(raw: dict[str, Any], source: str = "<dict>") -> StudyConfig:
-    """Validate a parsed config (TOML/JSON structure) and fill in defaults."""
+def config_from_dict(raw: dict[str, Any], source: str = "<dict>", *, stored: bool = False) -> StudyConfig:
+    """Validate a parsed config (TOML/JSON structure) and fill in defaults. ``stored``: a study
+    file's own config, read back (rules added since it was created are not applied to it)."""
     r = _Reader(source)
+    r.stored = stored
     if not isinstance(raw, dict):
         raise ConfigError(f"{source}: the top level must be a table/object")
     r.check_keys(
@@ -397,6 +400,8 @@ def config_from_dict(raw: dict[str, Any], source: str = "<dict>") -> StudyConfig
         cname = r.get(c, "name", str, alg, pre)
         if not cname.strip() or len(cname) > 64:
             raise r.fail(pre + "name", "must be 1-64 characters")
+        if ";" in cname and not r.stored:  # participants.csv's condition_order is ;-separated
+            raise r.fail(pre + "name", f"must not contain ';' (got {cname!r})")
         if cname in seen:
             raise r.fail(pre + "name", f"duplicate condition name {cname!r}")
         seen.add(cname)

@@ -196,6 +196,14 @@ def _cell(v: Any) -> Any:
     return v
 
 
+def condition_order_cell(order: Sequence[str]) -> str:
+    """participants.csv's ``condition_order``: the names ;-separated; a JSON list if a name has
+    a ';' itself (a study created before such names were refused), so that it is never ambiguous."""
+    if any(";" in n for n in order):
+        return json.dumps(list(order))
+    return ";".join(order)
+
+
 def _seconds(v: float | None) -> float | None:
     return None if v is None else round(float(v), 6)
 
@@ -670,7 +678,7 @@ def export_study(
                     "participant_id": p.participant_id,
                     "participant_index": p.index,
                     "id_source": p.id_source,
-                    "condition_order": ";".join(p.order),
+                    "condition_order": condition_order_cell(p.order),
                     "state": pr.state,
                     "steps_done": pr.done,
                     "steps_total": pr.total,

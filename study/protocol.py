@@ -286,6 +286,11 @@ _TITLES: dict[StepKind, Callable[[Step], str]] = {
 }
 
 
+SIMULATED_NOTE = "simulated participant (thrifty-study simulate)"
+"""How ``simulate`` marks the participants it adds (the start of their note): a study file never
+mixes them with real ones (``simulate`` refuses a study that holds any other participant)."""
+
+
 @dataclass(frozen=True)
 class Participant:
     row_id: int
@@ -295,6 +300,11 @@ class Participant:
     order: tuple[str, ...]  # condition names in the participant's order
     created_wall: float
     note: str = ""
+
+    @property
+    def simulated(self) -> bool:
+        """Added by ``thrifty-study simulate`` (its note starts with :data:`SIMULATED_NOTE`)."""
+        return self.note.startswith(SIMULATED_NOTE)
 
 
 @dataclass(frozen=True)
@@ -377,7 +387,7 @@ class Study:
         row = store.study_row()
         self.name: str = row["name"]
         self.config: StudyConfig = config_from_dict(
-            json.loads(row["config_json"]), source=f"{store.path} (stored config)"
+            json.loads(row["config_json"]), source=f"{store.path} (stored config)", stored=True
         )
         self.owner = f"{socket.gethostname()}:{os.getpid()}:{uuid.uuid4().hex[:8]}"
         self._active: dict[int, int] = {}  # participant row id -> run row id activated here
@@ -605,12 +615,12 @@ class Study:
         if alive and not force:
             raise ProtocolError(
                 f"participant {pid!r}'s step {r['step_index'] + 1} is being run by another "
-                f"process ({r['owner']}); close it first"
+                f"process ({r['owner']}); abort it in that program (its experimenter page), or close it first"
             )
         if alive is None and not force:
             raise ProtocolError(
                 f"participant {pid!r}'s step {r['step_index'] + 1} was started on another "
-                f"machine ({r['owner']}); pass force=True if that program is closed"
+                f"machine ({r['owner']}); pass --force (force=True) if that program is closed"
             )
 
     @staticmethod
@@ -691,13 +701,24 @@ class Study:
         self._deactivate(p.row_id, r["id"])
         return self._step(r, p.participant_id)
 
-    def abort(self, participant_id: str, reason: str = "", by: str | None = None) -> Step:
+    def abort(
+        self, participant_id: str, reason: str = "", by: str | None = None, *, force: bool = False
+    ) -> Step:
         """Abort the active step, or (none active) mark the next step aborted without running
-        it (flag ``not_run``). Either way the session can go on with :meth:`next`."""
-        return self._abort(participant_id, reason, (), by)
+        it (flag ``not_run``). Either way the session can go on with :meth:`next`. An active
+        step that another live process runs (the ``serve`` of that participant) is refused, as is
+        one started on another machine, unless ``force`` (that program is closed): that program is
+        what ends it."""
+        return self._abort(participant_id, reason, (), by, force=force)
 
     def _abort(
-        self, participant_id: str, reason: str, more_flags: tuple[str, ...], by: str | None = None
+        self,
+        participant_id: str,
+        reason: str,
+        more_flags: tuple[str, ...],
+        by: str | None = None,
+        *,
+        force: bool = False,
     ) -> Step:
         p = self.participant(participant_id)
         wall, mono = self._now()
@@ -710,6 +731,8 @@ class Study:
                 extra = ("aborted", "not_run")
             if r is None:
                 raise ProtocolError(f"participant {participant_id!r}'s session is finished: nothing to abort")
+            if r["status"] == "active":
+                self._check_owner(r, force, participant_id)
             flags = _add_flags(r["flags"], *extra, *more_flags)
             planned = ran = None
             if r["kind"] == StepKind.CONDITION and r["status"] == "active":
@@ -732,14 +755,16 @@ class Study:
         self._deactivate(p.row_id, r["id"])
         return self._step(r, p.participant_id)
 
-    def withdraw(self, participant_id: str, reason: str = "withdrawn") -> int:
-        """Abort the active step and every remaining one (flag ``withdrawn``); return how many."""
+    def withdraw(self, participant_id: str, reason: str = "withdrawn", *, force: bool = False) -> int:
+        """Abort the active step and every remaining one (flag ``withdrawn``); return how many.
+        Refused, changing nothing, while another live process runs the active step (see
+        :meth:`abort`)."""
         n = 0
         while True:
             steps = self.steps(participant_id)
             if not any(s.status in ("active", "pending") for s in steps):
                 return n
-            self._abort(participant_id, reason, ("withdrawn",))
+            self._abort(participant_id, reason, ("withdrawn",), force=force)
             n += 1
 
     def resume(

@@ -238,6 +238,17 @@ def write_report(
                 if gone
                 else ""
             )
+            + (
+                (
+                    " All of them are simulated participants (`thrifty-study simulate`): a dry run,"
+                    " not people."
+                    if all(p.participant.simulated for p in parts)
+                    else f" {sum(p.participant.simulated for p in parts)} of them are simulated"
+                    " participants (`thrifty-study simulate`; their note in participants.csv says so)."
+                )
+                if any(p.participant.simulated for p in parts)
+                else ""
+            )
         )
         ran = [r for r in rows if r.metrics is not None and r.status != "pending"]
         slow = [

@@ -423,6 +423,24 @@ class StudyStore:
         _fsync_dir(path.parent)
         return cls.open(path, busy_timeout_s=busy_timeout_s)
 
+    @staticmethod
+    def _checked_version(conn: sqlite3.Connection, path: Path, check: bool) -> int:
+        """The file's schema version, or StoreError: corrupt, not ours, or from a newer version."""
+        if check:
+            res = conn.execute("PRAGMA quick_check").fetchone()[0]
+            if res != "ok":
+                raise StoreError(f"{path}: the study database is corrupt ({res})")
+        tables = {r[0] for r in conn.execute("SELECT name FROM sqlite_master WHERE type = 'table'")}
+        if "schema_version" not in tables or "study" not in tables:
+            raise StoreError(f"{path}: not a thrifty-study database (no schema_version or study table)")
+        version = int(conn.execute("SELECT MAX(version) FROM schema_version").fetchone()[0] or 0)
+        if version > SCHEMA_VERSION:
+            raise StoreError(
+                f"{path}: written by a newer thrifty-study (schema version {version}; this "
+                f"version reads up to {SCHEMA_VERSION}); upgrade thrifty-study to open it"
+            )
+        return version
+
     @classmethod
     def open(
         cls,
@@ -432,31 +450,32 @@ class StudyStore:
         check: bool = True,
         busy_timeout_s: float = DEFAULT_BUSY_TIMEOUT_S,
     ) -> StudyStore:
-        """Open an existing study file, migrating an older schema (read-write only)."""
+        """Open an existing study file, migrating an older schema (read-write only).
+
+        Every check (integrity, the tables, the schema version) is made on a read-only
+        connection first: a file that is refused — foreign, corrupt, from a newer version — is
+        never written to (a read-write open would switch it to WAL mode)."""
         path = Path(path)
         if not path.is_file():
             raise StoreError(f"{path}: no study database there (create one first)")
+        probe = cls._connect(path, True, busy_timeout_s)
+        try:
+            version = cls._checked_version(probe, path, check)
+        except sqlite3.Error as e:
+            raise _describe(e, path, "opening") from None
+        finally:
+            probe.close()
+        if version < SCHEMA_VERSION and readonly:
+            raise StoreError(
+                f"{path}: schema version {version} is older than {SCHEMA_VERSION}; migrate it "
+                f"once with `thrifty-study study progress --study {path}` (it keeps a backup "
+                f"{path.name}.schema-v{version}.bak), then start again"
+            )
         conn = cls._connect(path, readonly, busy_timeout_s)
         try:
-            if check:
-                res = conn.execute("PRAGMA quick_check").fetchone()[0]
-                if res != "ok":
-                    raise StoreError(f"{path}: the study database is corrupt ({res})")
-            tables = {r[0] for r in conn.execute("SELECT name FROM sqlite_master WHERE type = 'table'")}
-            if "schema_version" not in tables or "study" not in tables:
-                raise StoreError(f"{path}: not a thrifty-study database (no schema_version or study table)")
-            version = conn.execute("SELECT MAX(version) FROM schema_version").fetchone()[0] or 0
-            if version > SCHEMA_VERSION:
-                raise StoreError(
-                    f"{path}: written by a newer thrifty-study (schema version {version}; this "
-                    f"version reads up to {SCHEMA_VERSION}); upgrade thrifty-study to open it"
-                )
+            if not readonly:
+                version = cls._checked_version(conn, path, False)  # it may have changed meanwhile
             if version < SCHEMA_VERSION:
-                if readonly:
-                    raise StoreError(
-                        f"{path}: schema version {version} is older than "
-                        f"{SCHEMA_VERSION}; open it read-write once to migrate"
-                    )
                 backup = path.with_name(f"{path.name}.schema-v{version}.bak")
                 if not backup.exists():
                     dst = sqlite3.connect(str(backup))

@@ -52,7 +52,7 @@ def withdrawn_participants(study: Study) -> dict[str, Withdrawal]:
     return out
 
 
-def withdraw(db_path: str | Path, participant_id: str, reason: str) -> str:
+def withdraw(db_path: str | Path, participant_id: str, reason: str, force: bool = False) -> str:
     """Withdraw a participant (see the module docstring); return what the CLI prints."""
     from study.api import check_study_file
 
@@ -64,7 +64,7 @@ def withdraw(db_path: str | Path, participant_id: str, reason: str) -> str:
         pid = study.participant(participant_id).participant_id  # unknown: ProtocolError
         if pid in withdrawn_participants(study):
             raise ProtocolError(f"participant {pid!r} has already withdrawn")
-        n = study.withdraw(pid, reason)
+        n = study.withdraw(pid, reason, force=force)
         study.emitter(pid)(Note(text=NOTE_PREFIX + reason))
         steps = f"{n} remaining step(s) aborted" if n else "no step was left to abort"
         return f"withdrew {pid} ({steps}); their data stay in the study file, the report leaves them out"

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import hashlib
 import os
+import shutil
 import socket
 import stat
 import subprocess
@@ -382,6 +383,51 @@ def test_table_and_bot_outputs(tmp_path, afile, capsys):
     assert sorted(p.name for p in tmp_path.iterdir()) == ["afile"]
 
 
+def test_table_csv_never_replaces_a_file_it_was_not_told_to(tmp_path, capsys):
+    """`table --csv` once replaced any file it was given, a run's own summary.json or a study
+    file included: now a new .csv only, an existing one with --overwrite, never inside a run."""
+    run_dir = tmp_path / "run"
+    shutil.copytree(
+        ROOT / "bench/results/protocol/peg-bc-seed1", run_dir, ignore=shutil.ignore_patterns("*.tar.gz")
+    )
+    (run_dir / "episodes.csv").write_text("stage\n")
+    (run_dir / "steps").mkdir()
+    (run_dir / "steps" / "iter1.csv").write_text("t\n")
+    study = tmp_path / "study.db"
+    study.write_bytes(b"SQLite format 3\x00" + bytes(100))
+    old = tmp_path / "old.csv"
+    old.write_text("mine\n")
+    before = {p: sha(p) for p in tmp_path.rglob("*") if p.is_file()}
+    refused(["table", run_dir, "--csv", run_dir / "summary.json"], capsys, "must end in .csv")
+    refused(["table", run_dir, "--csv", run_dir / "summary.json", "--overwrite"], capsys, "must end in .csv")
+    refused(["table", run_dir, "--csv", study, "--overwrite"], capsys, "must end in .csv")
+    refused(["table", run_dir, "--csv", old], capsys, "exists; pass --overwrite")
+    refused(
+        ["table", run_dir, "--csv", run_dir / "episodes.csv", "--overwrite"],
+        capsys,
+        "inside the experiment folder",
+    )
+    refused(
+        ["table", run_dir, "--csv", run_dir / "steps" / "iter1.csv", "--overwrite"],
+        capsys,
+        "inside the experiment folder",
+    )
+    refused(["table", run_dir, "--csv", run_dir / "new.csv"], capsys, "inside the experiment folder")
+    refused(["bot", "--url", "http://127.0.0.1:1", "--report", old], capsys, "must end in .json")
+    refused(
+        ["bot", "--url", "http://127.0.0.1:1", "--report", run_dir / "summary.json"],
+        capsys,
+        "exists; pass --overwrite",
+    )
+    assert {p: sha(p) for p in tmp_path.rglob("*") if p.is_file()} == before
+    rc, out, err = run(["table", run_dir, "--csv", old, "--overwrite"], capsys)
+    assert rc == 0, err
+    assert old.read_text().splitlines()[1].startswith("bc,peg,1,")
+    rc, out, err = run(["table", run_dir, "--csv", tmp_path / "t" / "t.csv"], capsys)
+    assert rc == 0 and (tmp_path / "t" / "t.csv").read_text() == old.read_text(), err
+    assert all(sha(p) == h for p, h in before.items() if p != old)
+
+
 # ----------------------------------------------------------------------------- serve
 def test_serve_refuses_bad_input_before_preparing(tmp_path, afile, capsys):
     notes = tmp_path / "notes.txt"
@@ -389,6 +435,18 @@ def test_serve_refuses_bad_input_before_preparing(tmp_path, afile, capsys):
     new = tmp_path / "runs" / "s.db"
     refused(["serve", "--study", new, "--participant", "bad id!"], capsys, "participant ID")
     refused(["serve", "--demo", "--participant", "P1"], capsys, "--participant needs --study")
+    refused(
+        ["serve", "--study", new, "--participant", "P1"],
+        capsys,
+        "does not exist yet, so it has no participants",
+    )
+    assert main(["study", "create", "--study", str(tmp_path / "real.db")]) == 0
+    assert main(["study", "add", "--study", str(tmp_path / "real.db"), "--id", "P1"]) == 0
+    real = (tmp_path / "real.db").read_bytes()
+    refused(["serve", "--study", tmp_path / "real.db", "--participant", "P2"], capsys, "no participant 'P2'")
+    assert (tmp_path / "real.db").read_bytes() == real
+    for side in ("", "-wal", "-shm"):  # a read-only check leaves SQLite's WAL side files
+        (tmp_path / f"real.db{side}").unlink(missing_ok=True)
     refused(["serve", "--study", notes], capsys, "not a thrifty-study")
     refused(["serve", "--study", new, "--cache", afile / "c"], capsys, "--cache")
     refused(["serve", "--study", new, "--cache", afile], capsys, "--cache")

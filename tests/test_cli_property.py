@@ -19,6 +19,7 @@ from __future__ import annotations
 import hashlib
 import math
 import os
+import shutil
 from pathlib import Path
 
 import pytest
@@ -28,6 +29,8 @@ from hypothesis import HealthCheck, given, settings  # noqa: E402 - after the sy
 from hypothesis import strategies as st  # noqa: E402 - after the sys.path set-up above
 
 from app.cli import main  # noqa: E402 - after the sys.path set-up above
+
+ROOT = Path(__file__).resolve().parents[1]
 
 SETTINGS = settings(
     max_examples=40,
@@ -71,6 +74,13 @@ class Workspace:
         }
         for p, text in self.sentinels.items():
             p.write_text(text)
+        # a real experiment folder: `table` succeeds on it, and may never replace its files
+        self.run = root / "exp-run"
+        shutil.copytree(
+            ROOT / "bench/results/protocol/peg-bc-seed1", self.run, ignore=shutil.ignore_patterns("*.tar.gz")
+        )
+        (self.run / "episodes.csv").write_text("stage\n")
+        self.run_sha = {p: sha(p) for p in self.run.iterdir()}
         self.study_sha = sha(self.study)
         # relative paths are taken from the study's own folder: "." and ".." hold the study
         self.paths = [
@@ -95,12 +105,17 @@ class Workspace:
             "\u00fcn\u00efcode",
             "-",
             str(self.cache),
+            str(self.run),
+            str(self.run / "summary.json"),
+            str(self.run / "episodes.csv"),
+            "t.csv",
         ]
 
     def check(self) -> None:
         for p, text in self.sentinels.items():
             assert p.read_text() == text, f"{p} changed"
         assert sha(self.study) == self.study_sha, "the study file changed"
+        assert {p: sha(p) for p in self.run_sha} == self.run_sha, "a run's file changed"
 
 
 @pytest.fixture(scope="module")
@@ -207,18 +222,31 @@ def test_study_subcommands(ws, capsys, data):
 
 @SETTINGS
 @given(data=st.data())
-def test_table_and_convert_demos(ws, capsys, data):
+def test_table(ws, capsys, data):
+    """Mostly a table that can be printed (the real run folder), so that only --csv decides:
+    a run's own files, the study and other files must never be replaced."""
+    good = st.just([str(ws.run)])
+    argv = ["table"] + data.draw(
+        st.one_of(good, good, st.lists(st.one_of(st.just(str(ws.run)), path_of(ws)), max_size=3))
+    )
+    if data.draw(st.integers(0, 4)) > 0:  # often a file that must never be replaced
+        protected = [str(ws.run / "summary.json"), str(ws.run / "episodes.csv"), str(ws.notes), str(ws.study)]
+        argv += ["--csv", data.draw(st.one_of(st.sampled_from(protected), path_of(ws)))]
+    if data.draw(st.integers(0, 3)) == 0:
+        argv.append("--overwrite")
+    invoke(ws, capsys, argv)
+
+
+@SETTINGS
+@given(data=st.data())
+def test_convert_demos(ws, capsys, data):
+    # no source in the pool is the paper's .npz: conversion never gets to write
+    argv = ["convert-demos"]
+    for flag in ("--src", "--out"):
+        if data.draw(st.integers(0, 9)) > 0:
+            argv += [flag, data.draw(path_of(ws))]
     if data.draw(st.booleans()):
-        argv = ["table"] + data.draw(st.lists(path_of(ws), max_size=3))
-        if data.draw(st.booleans()):
-            argv += ["--csv", data.draw(path_of(ws))]
-    else:  # no source in the pool is the paper's .npz: conversion never gets to write
-        argv = ["convert-demos"]
-        for flag in ("--src", "--out"):
-            if data.draw(st.integers(0, 9)) > 0:
-                argv += [flag, data.draw(path_of(ws))]
-        if data.draw(st.booleans()):
-            argv.append(data.draw(st.sampled_from(["--overwrite", "--force"])))
+        argv.append(data.draw(st.sampled_from(["--overwrite", "--force"])))
     invoke(ws, capsys, argv)
 
 

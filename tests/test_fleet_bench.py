@@ -106,6 +106,9 @@ def test_the_policies_differ_and_fifo_never_preempts(bench):
         (["--robots", "3", "--operators", "1", "--task", "cube"], "--task"),
         (["--robots", "3", "--operators", "1", "--checkpoint", "/nonexistent/ckpt"], "no such folder"),
         (["--robots", "3", "--operators", "1", "--checkpoint", __file__], "not a folder"),
+        # the cache the peg policy would be prepared into: checked before the preparation
+        (["--robots", "3", "--operators", "1", "--task", "peg", "--cache", "/proc/thrifty-c"], "--cache"),
+        (["--robots", "3", "--operators", "1", "--task", "peg", "--cache", __file__], "--cache"),
     ],
 )
 def test_bad_input_is_one_line_exit_2_and_nothing_is_created(tmp_path, capsys, args, match):

@@ -66,6 +66,8 @@ BASE = '[study]\nname = "t"\n'
             "practice.robot_gated_algorithm",
         ),
         ("", "conditions"),
+        # participants.csv separates the condition order with ';'
+        ('[[conditions]]\nalgorithm = "thrifty"\nname = "A;B"\n', "conditions[0].name"),
     ],
 )
 def test_malformed_field_is_named(tmp_path, body, field):
@@ -114,3 +116,28 @@ def test_json_config_and_defaults(tmp_path):
     bad.write_text("{")
     with pytest.raises(ConfigError, match="not valid JSON"):
         load_config(bad)
+
+
+def test_a_stored_name_with_a_semicolon_still_opens_and_exports_unambiguously(tmp_path):
+    """A study created before ';' was refused in condition names: its stored config still
+    loads, and participants.csv's condition_order is then a JSON list (never ambiguous)."""
+    import csv
+
+    from study.export import condition_order_cell, export_study
+    from study.protocol import Study
+
+    d = load_config().to_dict()
+    d["conditions"][0]["name"] = "A, B;C"
+    d["conditions"][1]["name"] = "A/B"
+    with pytest.raises(ConfigError, match=r"conditions\[0\]\.name: must not contain ';'"):
+        config_from_dict(d)
+    cfg = config_from_dict(d, stored=True)
+    db = tmp_path / "s.db"
+    Study.create(db, cfg).close()
+    with Study.open(db) as st:  # the stored config is read back with stored=True
+        pid = st.add_participant("P1")
+        order = st.participant(pid).order
+    out = export_study(db, tmp_path / "x")
+    row = next(csv.DictReader((out / "participants.csv").open()))
+    assert json.loads(row["condition_order"]) == list(order) and "A, B;C" in order
+    assert condition_order_cell(["A", "B"]) == "A;B"

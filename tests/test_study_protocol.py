@@ -311,3 +311,63 @@ def test_progress_text(study):
     assert "active      Practice: Concentration (12 cards)" in text
     data = json.loads(study.store.study_row()["config_json"])
     assert data["study"]["name"] == study.name
+
+
+def test_abort_and_withdraw_refused_while_another_live_process_runs_the_step(tmp_path, capsys):
+    """`study abort`/`study withdraw` from a second terminal once marked the live condition of a
+    running `serve` aborted underneath it: now refused, changing nothing, while the owner lives
+    (or ran on another machine, unless --force); allowed once it is gone."""
+    from app.cli import main
+
+    path = tmp_path / "s.sqlite"
+    with Study.create(path, small_config(5), FakeClock()) as s:
+        pid = s.add_participant("A")
+        s.start(pid)
+        run = s.current_step(pid).run_id
+    child = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(60)"])
+    try:
+        with Study.open(path) as s:
+            s.store._conn.execute(
+                "UPDATE condition_run SET owner = ? WHERE id = ?",
+                (f"{os.uname().nodename}:{child.pid}:abc", run),
+            )
+
+        def refused(argv, why):
+            capsys.readouterr()
+            assert main(argv) == 2
+            err = capsys.readouterr().err.strip()
+            assert "\n" not in err and why in err, err
+
+        refused(
+            ["study", "abort", "--study", str(path), "--participant", pid, "--reason", "x"], "another process"
+        )
+        refused(
+            ["study", "withdraw", "--study", str(path), "--participant", pid, "--reason", "x"],
+            "another process",
+        )
+        with Study.open(path) as s:
+            assert [st.status for st in s.steps(pid)][:2] == ["active", "pending"]
+            assert s.store.query("SELECT COUNT(*) AS n FROM events WHERE type = 'note'")[0]["n"] == 0
+            s.store._conn.execute("UPDATE condition_run SET owner = 'elsewhere:1:abc' WHERE id = ?", (run,))
+        refused(["study", "abort", "--study", str(path), "--participant", pid, "--reason", "x"], "--force")
+        assert (
+            main(["study", "abort", "--study", str(path), "--participant", pid, "--reason", "x", "--force"])
+            == 0
+        )
+        with Study.open(path) as s:
+            assert s.steps(pid)[0].status == "aborted"
+    finally:
+        child.kill()
+        child.wait()
+    # the owner gone: allowed without --force
+    with Study.open(path) as s:
+        s.next(pid)
+        run2 = s.current_step(pid).run_id
+        s.store._conn.execute(
+            "UPDATE condition_run SET owner = ? WHERE id = ?",
+            (f"{os.uname().nodename}:{child.pid}:abc", run2),
+        )
+    capsys.readouterr()
+    assert main(["study", "withdraw", "--study", str(path), "--participant", pid, "--reason", "left"]) == 0
+    with Study.open(path) as s:
+        assert all(st.status == "aborted" for st in s.steps(pid)[1:])

@@ -138,6 +138,31 @@ def test_newer_schema_refused(path):
         Study.open(path)
 
 
+def test_a_refused_file_is_never_written(tmp_path, path):
+    """A foreign SQLite file, or one from a newer version, is refused before any read-write
+    connection exists: not switched to WAL, not a byte changed, no -wal/-shm left beside it."""
+    other = tmp_path / "other.sqlite"
+    c = sqlite3.connect(other)
+    c.execute("CREATE TABLE t (x)")
+    c.commit()
+    c.close()
+    c = sqlite3.connect(path)
+    c.execute("PRAGMA journal_mode=DELETE")
+    c.execute("INSERT INTO schema_version VALUES (99, 'future', 0)")
+    c.commit()
+    c.close()
+    for f, why in ((other, "not a thrifty-study database"), (path, "newer thrifty-study")):
+        before = f.read_bytes()
+        for readonly in (False, True):
+            with pytest.raises(StoreError, match=why):
+                Study.open(f, readonly=readonly)
+        assert f.read_bytes() == before
+        c = sqlite3.connect(f)
+        assert c.execute("PRAGMA journal_mode").fetchone()[0] == "delete"
+        c.close()
+    assert sorted(p.name for p in tmp_path.iterdir() if p.name.startswith("other")) == ["other.sqlite"]
+
+
 def test_corrupt_and_foreign_files(tmp_path, path):
     junk = tmp_path / "junk.sqlite"
     junk.write_bytes(b"this is not a database at all" * 200)
@@ -226,6 +251,12 @@ def test_migration_from_version_1(tmp_path):
         "value, t_wall) VALUES (1, 'SafeDAgger', NULL, 1, 'paper', 'frustration', 4, 0)"
     )
     c.close()
+    before = p.read_bytes()
+    with pytest.raises(
+        StoreError, match=r"older than 3; migrate it once with `thrifty-study study progress --study "
+    ):
+        Study.open(p, readonly=True)  # read-only (serve's and replay's checks): told how to migrate
+    assert p.read_bytes() == before and not (tmp_path / "old.sqlite.schema-v1.bak").exists()
     with StudyStore.open(p) as st:
         assert st.schema_version() == SCHEMA_VERSION
         assert [r["version"] for r in st.query("SELECT version FROM schema_version")] == list(

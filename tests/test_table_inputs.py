@@ -13,7 +13,7 @@ from app.cli import main
 from thrifty_core.tables import COUNT_KEYS, MEAN_KEYS
 
 PROTOCOL = Path(__file__).resolve().parents[1] / "bench" / "results" / "protocol"
-KEYS = ["algo", "task", "timings", *MEAN_KEYS, *COUNT_KEYS]
+KEYS = ["algo", "task", "seed", "timings", *MEAN_KEYS, *COUNT_KEYS]
 VALUES = st.one_of(
     st.none(),
     st.booleans(),
@@ -45,7 +45,7 @@ def _valid(key: str, v: object) -> bool:
         )
     if v is None:
         return True
-    if key in COUNT_KEYS:
+    if key in COUNT_KEYS or key == "seed":  # a seed of "0" or [1] once slipped past the copy check
         return type(v) is int and 0 <= v < 2**53
     if not isinstance(v, (int, float)) or isinstance(v, bool):
         return False

@@ -79,11 +79,11 @@ def check_output_file(
     suffixes = tuple(suffixes)
     if not p.name or p.name in (".", "..") or str(path).endswith(os.sep):
         raise ThriftyError(f"{what}: give a file name, not a folder")
+    if os.path.lexists(p) and p.is_dir():
+        raise ThriftyError(f"{what}: is a folder; give a file name")
     if suffixes and p.suffix not in suffixes:
         raise ThriftyError(f"{what}: the file name must end in {' or '.join(suffixes)}")
     if os.path.lexists(p):
-        if p.is_dir():
-            raise ThriftyError(f"{what}: is a folder; give a file name")
         if not p.is_file():
             raise ThriftyError(f"{what}: exists and is not a regular file")
         for src in inputs:

@@ -121,6 +121,9 @@ def _check_summary(p: Path, s: Any) -> None:
     for key in ("algo", "task"):
         if not isinstance(s.get(key), str):
             raise ThriftyError(f"{p}: {key} is not a name ({s.get(key)!r})")
+    seed = s.get("seed")
+    if seed is not None and (type(seed) is not int or not 0 <= seed < 2**53):
+        raise ThriftyError(f"{p}: seed is not a run seed ({seed!r})")
     for key in MEAN_KEYS:
         if s.get(key) is not None and not finite_number(s[key]):
             raise ThriftyError(f"{p}: {key} is not a number ({s[key]!r})")
