@@ -413,7 +413,8 @@ class SessionController(_Base):
                     )
                 )
                 return
-            emitter = self.study.emitter(self.pid)
+            # pinned to this attempt: a late event of its fleet is never filed in the next step
+            emitter = self.study.emitter(self.pid, step.run_id)
             self.recorder = None
             p = step.params
             self._seed_counter += 1

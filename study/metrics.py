@@ -14,7 +14,14 @@ from collections.abc import Iterable, Sequence
 from dataclasses import asdict, dataclass
 from typing import Any
 
-from thrifty_core.counters import CONTROL_END, CONTROL_START, SLOW_REALTIME_FACTOR, Counters, HasEvent
+from thrifty_core.counters import (
+    CONTROL_END,
+    CONTROL_START,
+    GAME_EVENTS,
+    SLOW_REALTIME_FACTOR,
+    Counters,
+    HasEvent,
+)
 from thrifty_core.events import ConditionEnd, Event, GameMatch, HumanAction
 
 # the events of a run: typed events, or stored rows (study.store.StoredEvent: read as .event)
@@ -25,7 +32,7 @@ _Ev = Event | HasEvent
 class ConditionMetrics:
     fleet_steps: int
     robot_successes: int
-    pairs_found: int
+    pairs_found: int | None  # None: the run had no Concentration game (human-gated conditions)
     episodes: int
     help_requests: int
     interventions: int
@@ -89,7 +96,7 @@ def condition_metrics(events: Sequence[_Ev]) -> ConditionMetrics:
     return ConditionMetrics(
         fleet_steps=c.fleet_steps,
         robot_successes=c.robot_successes,
-        pairs_found=c.pairs_found,
+        pairs_found=c.pairs_found if c.game_played else None,
         episodes=c.episodes,
         help_requests=c.help_requests,
         interventions=c.interventions,
@@ -118,7 +125,9 @@ class OperatorMetrics:
     human_actions: int  # ``human_action`` events with this operator
     human_seconds: float  # the length of this operator's control periods
     robots_served: int  # distinct robots this operator held
-    pairs_found: int = 0  # Concentration pairs in this operator's own game (seat 0: the participant's)
+    pairs_found: int | None = (
+        0  # pairs in this operator's own game (seat 0: the participant's); None: no game
+    )
 
     def as_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -133,6 +142,7 @@ def operator_metrics(events: Sequence[_Ev], operators: int = 1) -> list[Operator
     begun: dict[int, int] = {}
     actions: dict[int, int] = {}
     pairs: dict[int, int] = {}
+    played: set[int] = set()  # operators whose own game ran
     spans: dict[int, list[tuple[float, float]]] = {}
     robots: dict[int, set[Any]] = {}
     open_: dict[Any, tuple[int, float]] = {}  # robot -> (operator, start)
@@ -154,7 +164,9 @@ def operator_metrics(events: Sequence[_Ev], operators: int = 1) -> list[Operator
                 spans.setdefault(op, []).append((t0, t))
         elif isinstance(e, HumanAction):
             actions[int(e.operator)] = actions.get(int(e.operator), 0) + 1
-        elif isinstance(e, GameMatch):
+        if isinstance(e, GAME_EVENTS):
+            played.add(int(e.operator or 0))
+        if isinstance(e, GameMatch):
             pairs[int(e.operator or 0)] = pairs.get(int(e.operator or 0), 0) + 1
         elif isinstance(e, ConditionEnd):
             end = t
@@ -169,7 +181,7 @@ def operator_metrics(events: Sequence[_Ev], operators: int = 1) -> list[Operator
             human_actions=actions.get(op, 0),
             human_seconds=union_length(spans.get(op, [])),
             robots_served=len(robots.get(op, ())),
-            pairs_found=pairs.get(op, 0),
+            pairs_found=pairs.get(op, 0) if op in played else None,
         )
         for op in ids
     ]

@@ -627,7 +627,8 @@ class Study:
     def _steps_of_run(conn: Any, r: dict[str, Any]) -> tuple[int | None, int | None]:
         """(planned, run) fleet steps of a condition attempt, from its events: the first
         ``condition_start``'s planned steps (else the step's configured ``fleet_steps``) and the
-        last ``condition_end``'s steps (else the largest fleet_step + 1; None: no events)."""
+        last ``condition_end``'s steps (else the largest fleet_step: steps are numbered from 1;
+        0 when the attempt has no event at all: it never ran)."""
         planned = run = None
         for typ, data in conn.execute(
             "SELECT type, data FROM events WHERE condition_run = ? AND type IN "
@@ -654,7 +655,13 @@ class Study:
             m = conn.execute(
                 "SELECT MAX(fleet_step) FROM events WHERE condition_run = ?", (r["id"],)
             ).fetchone()[0]
-            run = None if m is None else int(m) + 1
+            if m is not None:
+                run = int(m)
+            elif (
+                conn.execute("SELECT 1 FROM events WHERE condition_run = ? LIMIT 1", (r["id"],)).fetchone()
+                is None
+            ):
+                run = 0  # no event at all: the condition never ran (it failed to start, say)
         return planned, run
 
     def complete(
@@ -664,8 +671,8 @@ class Study:
 
         A ``condition`` whose events show it ran fewer fleet steps than planned becomes
         ``ended_early`` (not ``completed``), with ``steps_planned``, ``steps_run``, ``ended_by``
-        (``by``) and ``note`` as its reason; a condition that ran them all, or whose events do
-        not say, is ``completed``. Either way the session can go on with :meth:`next`."""
+        (``by``) and ``note`` as its reason — one without any event ran 0; a condition that ran
+        them all, or whose events do not say, is ``completed``. Either way the session can go on with :meth:`next`."""
         p = self.participant(participant_id)
         wall, mono = self._now()
         with self.store.transaction("completing a step") as conn:
@@ -1103,10 +1110,21 @@ class Study:
         return [self.progress(p.participant_id) for p in self.participants()]
 
     # -- events -----------------------------------------------------------------------------
-    def sink(self, participant_id: str) -> RunSink:
+    def sink(self, participant_id: str, run_id: int | None = None) -> RunSink:
         """An EventSink for this participant: records into whichever of their steps is active
-        in this process at emit time (between steps: the participant, no run)."""
+        in this process at emit time (between steps: the participant, no run) — or, with
+        ``run_id``, always into that attempt of theirs: a step's own activity (its fleet, its
+        game) is pinned to its attempt, so an event its fleet emits after the step ended
+        (a fleet that stopped late) is filed there, never in the step that came next."""
         pk = self.participant(participant_id).row_id
+        if run_id is not None:
+            own = self.store.query(
+                "SELECT 1 FROM condition_run WHERE id = ? AND participant = ?", [run_id, pk]
+            )
+            if not own:
+                raise ProtocolError(f"run {run_id} is not one of participant {participant_id!r}'s steps")
+            pinned = int(run_id)
+            return RunSink(self.store, lambda: (pk, pinned))
 
         def target() -> tuple[int, int | None]:
             run = self._active.get(pk)
@@ -1126,7 +1144,7 @@ class Study:
 
         return RunSink(self.store, target)
 
-    def emitter(self, participant_id: str | None = None) -> Emitter:
+    def emitter(self, participant_id: str | None = None, run_id: int | None = None) -> Emitter:
         """An Emitter stamped with this study's clock, into :meth:`sink` (or the store)."""
-        target = self.sink(participant_id) if participant_id is not None else self.store
+        target = self.sink(participant_id, run_id) if participant_id is not None else self.store
         return Emitter(target, self.clock)

@@ -80,9 +80,13 @@ def _bars(ax: Any, labels: list[str], series: list[tuple[str, list[list[float]]]
         means, sds = [], []
         for vals in per_label:
             m, sd = mean_sd(vals)
-            means.append(0.0 if m is None else m)
+            means.append(np.nan if m is None else m)  # no value: no bar (never a bar at 0)
             sds.append(0.0 if sd is None else sd)
-        ax.bar(x + (i - (n - 1) / 2) * width, means, width, yerr=sds, capsize=3, label=name)
+        pos = x + (i - (n - 1) / 2) * width
+        ax.bar(pos, means, width, yerr=sds, capsize=3, label=name)
+        for px, m in zip(pos, means):
+            if np.isnan(m):
+                ax.text(px, 0, "n/a", ha="center", va="bottom", fontsize=8, color="0.4")
     ax.set_xticks(x)
     ax.set_xticklabels(labels, rotation=15, ha="right")
     ax.set_ylabel(ylabel)
@@ -216,7 +220,13 @@ def write_report(
             for s in scales + score_keys_tlx
         ]
         n_stat = len({r.participant_id for r in done})
-        results = [measure_stats(k, lab, per_p.get(k, {}), names) for k, lab in tested]
+        # pairs found are compared only between conditions with a Concentration game (a
+        # human-gated condition has none: its pairs are empty, not 0)
+        with_game = [c.name for c in cfg.conditions if c.gating != "human" and c.cards]
+        results = [
+            measure_stats(k, lab, per_p.get(k, {}), with_game if k == "pairs_found" else names)
+            for k, lab in tested
+        ]
 
         lines = [f"# Study report: {study.name}", ""]
         lines.append(

@@ -73,9 +73,11 @@ class MeasureStats:
 
 
 def holm(pvalues: Sequence[float | None]) -> list[float | None]:
-    """Holm-Bonferroni adjusted p values (None stays None and is not counted in the family)."""
+    """Holm-Bonferroni adjusted p values. None (a pair with no differences at all: nothing to
+    test) stays None but counts in the family, as a p of 1 would: leaving it out would make
+    the correction of the other pairs smaller than the comparisons made."""
     given = sorted((float(p), i) for i, p in enumerate(pvalues) if p is not None)
-    m = len(given)
+    m = len(pvalues)
     out: list[float | None] = [None] * len(pvalues)
     running = 0.0
     for rank, (p, i) in enumerate(given):
@@ -118,9 +120,17 @@ def wilcoxon_pair(
 
 
 def _fmt_p(p: float | None) -> str:
+    """Three decimals, more where rounding would put p on the other side of α (0.0496 reads
+    0.0496, never "0.050" beside a significance mark)."""
     if p is None:
         return "n/a"
-    return "< 0.001" if p < 0.001 else f"{p:.3f}"
+    if p < 0.001:
+        return "< 0.001"
+    for places in range(3, 12):
+        text = f"{p:.{places}f}"
+        if (float(text) < ALPHA) == (p < ALPHA):
+            return text
+    return repr(p)
 
 
 def _p_is(name: str, p: float | None) -> str:

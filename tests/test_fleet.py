@@ -121,6 +121,10 @@ def test_condition_ends_after_the_configured_number_of_fleet_steps():
     # nobody asked for help: every robot stepped once per fleet time step
     assert fleet.counters.robot_actions == 3 * 350
     assert len(sink.of_type("robot_action")) == 3 * 350
+    # steps are numbered from 1: step k's events carry fleet_step k (the export's fallback for
+    # a run without condition_end, the largest fleet_step, relies on it)
+    steps = [e.fleet_step for e in sink.of_type("robot_action")]
+    assert min(steps) == 1 and max(steps) == 350
     end = sink.of_type("condition_end")
     assert len(end) == 1 and end[0].data["reason"] == "done" and end[0].data["steps"] == 350
     # x grows 0.02 per step: success after 50 steps, then a reset

@@ -1,5 +1,7 @@
 """Derived metrics from a hand-made event sequence with known answers."""
 
+import dataclasses
+
 import pytest
 
 from study.metrics import condition_metrics, mean_sd, union_length
@@ -76,7 +78,7 @@ def test_known_numbers():
 def test_without_end_events():
     evs = [e for e in _run() if e.type not in ("condition_end", "condition_start")]
     m = condition_metrics(evs)
-    assert m.fleet_steps == 8  # max fleet_step + 1
+    assert m.fleet_steps == 7  # the largest fleet_step (the fleet numbers its steps from 1)
     assert m.total_s == pytest.approx(14.0 - 1.0)
     assert m.human_teleop_s == pytest.approx(3 + 2 + 3)  # takeover closes at the last event
     assert m.context_switches == 5 and m.interventions == 3
@@ -108,3 +110,26 @@ def test_repeated_takeover_counts_once():
     m = condition_metrics(sink.events)
     assert m.interventions == 1 and m.context_switches == 2
     assert m.human_teleop_s == pytest.approx(3.0) and m.total_s == pytest.approx(4.0)
+
+
+def test_pairs_found_are_empty_without_a_game_and_zero_with_one():
+    """A human-gated condition has no Concentration game: its pairs found are None (empty in
+    the export, left out of the report's means and tests), not a 0 that a test would compare."""
+    from study.metrics import condition_metrics, operator_metrics
+    from thrifty_core import events as E
+
+    def at(e, t):
+        return dataclasses.replace(e, t_mono=t, t_wall=t)
+
+    no_game = [at(E.ConditionStart(planned_steps=2), 0.0), at(E.ConditionEnd(reason="done", steps=2), 1.0)]
+    m = condition_metrics(no_game)
+    assert m.pairs_found is None and m.fleet_steps == 2
+    assert operator_metrics(no_game)[0].pairs_found is None
+    game = no_game[:1] + [at(E.GameNew(cards=12, game=1), 0.5)] + no_game[1:]
+    assert condition_metrics(game).pairs_found == 0 and operator_metrics(game)[0].pairs_found == 0
+    found = game[:2] + [at(E.GameMatch(face=1, pairs=1, total_pairs=1, game=1), 0.7)] + game[2:]
+    assert condition_metrics(found).pairs_found == 1
+    # a seat's own game does not make the participant's game exist
+    seat = no_game[:1] + [at(E.GameNew(cards=12, game=1, operator=2), 0.5)] + no_game[1:]
+    assert condition_metrics(seat).pairs_found is None
+    assert [o.pairs_found for o in operator_metrics(seat, operators=3)] == [None, None, 0]

@@ -255,6 +255,7 @@ def test_full_tlx_with_weights(tmp_path):
     with Study.create(tmp_path / "s.sqlite", cfg, FakeClock()) as s:
         pid = s.add_participant("A")
         cond = s.start(pid)
+        s.emitter(pid)(ev.ConditionEnd(reason="done", steps=5))  # it ran its 5 fleet steps
         s.complete(pid)
         s.next(pid)
         r = {
@@ -371,3 +372,60 @@ def test_abort_and_withdraw_refused_while_another_live_process_runs_the_step(tmp
     assert main(["study", "withdraw", "--study", str(path), "--participant", pid, "--reason", "left"]) == 0
     with Study.open(path) as s:
         assert all(st.status == "aborted" for st in s.steps(pid)[1:])
+
+
+def test_a_step_s_late_event_is_never_filed_in_the_next_step(tmp_path):
+    """A condition's fleet that stops late (after the experimenter completed the step and
+    started the next) once had its last events filed in the next step: the session's emitter
+    is now pinned to its step's attempt, and the store refuses an event for an ended attempt."""
+    path = tmp_path / "s.sqlite"
+    with Study.create(path, small_config(5), FakeClock()) as s:
+        pid = s.add_participant("A")
+        first = s.start(pid)
+        old = s.emitter(pid, first.run_id)
+        old(ev.Note(text="during"))
+        s.complete(pid)
+        second = s.next(pid)
+        assert second is not None and second.run_id != first.run_id
+        with pytest.raises(StoreError, match="arrived after its step"):
+            old(ev.Note(text="late"))
+        s.emitter(pid, second.run_id)(ev.Note(text="next"))
+        rows = s.store.query("SELECT condition_run, data FROM events WHERE type = 'note' ORDER BY id")
+        assert [(r["condition_run"], json.loads(r["data"])["text"]) for r in rows] == [
+            (first.run_id, "during"),
+            (second.run_id, "next"),
+        ]
+        other = s.add_participant("B")
+        with pytest.raises(ProtocolError, match="is not one of participant"):
+            s.emitter(other, first.run_id)
+
+
+def test_steps_run_without_a_condition_end_and_a_condition_that_never_ran(tmp_path):
+    """Fleet steps are numbered from 1: a run whose program stopped after step 4 of 5 (no
+    condition_end) ran 4, and is ended early (the old "largest fleet_step + 1" called it 5 of 5,
+    completed); a condition without any event (it failed to start) ran 0, never `completed`."""
+    cfg = small_config(
+        5, operator_demo=False, concentration=False, robot_gated_episode=False, human_gated_exploration=False
+    )
+    with Study.create(tmp_path / "s.sqlite", cfg, FakeClock()) as s:
+        pid = s.add_participant("A")
+        s.start(pid)
+        em = s.emitter(pid)
+        em(ev.ConditionStart(algorithm="x", name="x", planned_steps=5, robots=1, human_gated=False))
+        for k in range(1, 5):
+            em(ev.RobotAction(robot=0, fleet_step=k))
+        done = s.complete(pid)
+        assert (done.status, done.steps_run, done.steps_planned) == ("ended_early", 4, 5)
+        s.next(pid)
+        empty = s.complete(pid)  # nothing was recorded for it at all
+        assert (empty.status, empty.steps_run, empty.steps_planned) == ("ended_early", 0, 5)
+        s.next(pid)
+        em(ev.ConditionStart(algorithm="x", name="x", planned_steps=5, robots=1, human_gated=False))
+        for k in range(1, 6):
+            em(ev.RobotAction(robot=0, fleet_step=k))
+        full = s.complete(pid)
+        assert (full.status, full.steps_run) == ("completed", 5)
+    from thrifty_core.counters import Counters
+
+    c = Counters.fold([ev.RobotAction(robot=0, fleet_step=k, t_mono=k, t_wall=k) for k in (0, 1, 2, 3)])
+    assert c.fleet_steps == 3 and Counters().fleet_steps == 0

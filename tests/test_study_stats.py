@@ -68,6 +68,15 @@ def test_holm_by_hand():
     # sorted 0.005, 0.01, 0.03, 0.04 -> 4*0.005=0.02, 3*0.01=0.03, 2*0.03=0.06, max(0.06, 0.04)
     assert holm([0.01, 0.04, 0.03, 0.005]) == pytest.approx([0.03, 0.06, 0.06, 0.02])
     assert holm([0.9, None, 0.5]) == [pytest.approx(1.0), None, pytest.approx(1.0)]
+    # a pair without differences counts in the family (as p = 1): 0.02 x 3, not x 2
+    assert holm([0.02, 0.03, None]) == [pytest.approx(0.06), pytest.approx(0.06), None]
+
+
+def test_a_p_value_is_never_rounded_across_alpha():
+    from study.stats import _fmt_p
+
+    assert _fmt_p(0.0496) == "0.0496" and _fmt_p(0.04996) == "0.04996"
+    assert _fmt_p(0.0504) == "0.050" and _fmt_p(0.031) == "0.031" and _fmt_p(0.0004) == "< 0.001"
 
 
 def test_incomplete_cases_dropped_and_too_few():
@@ -115,7 +124,14 @@ def test_report_statistics_and_withdrawal(three_participants, tmp_path):
     measures = {r["measure"] for r in rows}
     assert {"human_teleop_s", "total_s", "robot_successes", "pairs_found", "interventions"} <= measures
     assert any(m.startswith("tlx_") for m in measures)
-    assert len(wil) == len(measures) * k * (k - 1) // 2 and all(r["n"] == "3" for r in wil)
+    # pairs found: only between the conditions with a Concentration game (not the human-gated one)
+    with Study.open(db) as s:
+        g = sum(c.gating != "human" and c.cards > 0 for c in s.config.conditions)
+    assert g == k - 1 and {r["conditions"] for r in wil if r["measure"] == "pairs_found"} == {
+        f"{a};{b}" for i, a in enumerate(names[:-1]) for b in names[i + 1 : -1]
+    }
+    assert len(wil) == (len(measures) - 1) * k * (k - 1) // 2 + g * (g - 1) // 2
+    assert all(r["n"] == "3" for r in wil)
     if k >= 3:
         assert len(fried) == len(measures)
     # each measure's sentence is in the report

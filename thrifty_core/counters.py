@@ -38,7 +38,10 @@ from thrifty_core.events import (
     ConditionStart,
     EpisodeEnd,
     Event,
+    GameFlip,
     GameMatch,
+    GameMiss,
+    GameNew,
     Handback,
     HelpEnded,
     HelpRequest,
@@ -109,6 +112,11 @@ def _int(v: Any) -> int | None:
     return v if isinstance(v, int) and not isinstance(v, bool) else None
 
 
+GAME_EVENTS = (GameNew, GameFlip, GameMatch, GameMiss)
+"""A Concentration game's events: a run without any of them for a game had no game there (a
+human-gated condition has none), so its pairs found are empty, not 0."""
+
+
 class Counters:
     """The fold. Thread-safe (the fleet thread and the UI thread may both feed it)."""
 
@@ -122,6 +130,7 @@ class Counters:
         self.robot_successes = 0
         self.episodes = 0
         self.pairs_found = 0
+        self.game_played = False  # the participant's Concentration game ran (any game event of it)
         self.handed_back = 0  # control periods ended by hand-back / cede / episode end
         # for the durations
         self.start_t: float | None = None  # first condition_start
@@ -153,6 +162,8 @@ class Counters:
             name = _SIMPLE.get(type(e))
             if isinstance(e, GameMatch) and e.operator:  # pairs_found: the participant's game only
                 name = None
+            if isinstance(e, GAME_EVENTS) and not e.operator:
+                self.game_played = True
             if name is not None:
                 setattr(self, name, getattr(self, name) + 1)
             if isinstance(e, HelpRequest):
@@ -203,8 +214,9 @@ class Counters:
 
     @property
     def fleet_steps(self) -> int:
-        """``condition_end``'s fleet steps; without it the largest fleet_step + 1."""
-        return self.end_steps if self.end_steps is not None else self.max_fleet_step + 1
+        """``condition_end``'s fleet steps; without it the largest fleet_step (steps are numbered
+        from 1: an event of step k has fleet_step k, the events before the first step 0)."""
+        return self.end_steps if self.end_steps is not None else max(self.max_fleet_step, 0)
 
     @property
     def end_time(self) -> float | None:
