@@ -58,7 +58,7 @@ class ConditionSnapshot:
     serving: int | None
     queue: list[int]
     robots: list[RobotView]
-    counters: dict[str, int]  # thrifty_core.counters.Counters.as_dict(): the export's names
+    counters: dict[str, int | None]  # Counters.as_dict(): the export's names (pairs_found None: no game)
     policy_version: int = 0
     retraining: bool = False
     error: str | None = None

@@ -148,7 +148,7 @@ def robot_label(i: int, mode: str, successes: int, queue_position: int | None) -
     return f"Robot {i + 1} · {text} · ✓{successes}"
 
 
-def counters_md(counters: dict[str, int], fleet_step: int, steps: int) -> str:
+def counters_md(counters: dict[str, int | None], fleet_step: int, steps: int) -> str:
     """The live counters (thrifty_core.counters: the one definition the export uses), labelled
     with the export's column names. In human-gated mode take-overs are interventions, not help
     requests (help requests stay 0, as in conditions.csv)."""
@@ -165,7 +165,9 @@ def counters_md(counters: dict[str, int], fleet_step: int, steps: int) -> str:
         "robot_successes",
         "pairs_found",
     )
-    return f"**{step}** · " + " · ".join(f"{COUNTER_LABELS[k]} {c.get(k, 0)}" for k in shown)
+    return f"**{step}** · " + " · ".join(
+        f"{COUNTER_LABELS[k]} {'—' if c.get(k, 0) is None else c.get(k, 0)}" for k in shown
+    )
 
 
 def operators_md(holding: list[int | None], away: list[int], allocation: str) -> str:

@@ -110,7 +110,11 @@ CODEBOOK: tuple[tuple[str, str, str], ...] = (
         "ended_iso",
         "`ended_wall` as ISO 8601 in UTC, with milliseconds (e.g. `2026-12-16T13:07:09.123+00:00`)",
     ),
-    ("steps.csv", "duration_s", "`ended_mono - started_mono` (empty for interrupted attempts)"),
+    (
+        "steps.csv",
+        "duration_s",
+        "`ended_mono - started_mono` (empty for interrupted attempts); for an attempt continued by another process after its program stopped (flag `continued`), `ended_wall - started_wall`, the interruption included (two processes' monotonic clocks do not compare)",
+    ),
     ("steps.csv", "events", "number of events recorded in the attempt"),
     ("steps.csv", "run_id", "the attempt's `condition_run.id`"),
     ("conditions.csv", "participant_id", "the participant"),
@@ -138,7 +142,11 @@ CODEBOOK: tuple[tuple[str, str, str], ...] = (
     ("conditions.csv", "fleet_steps", "fleet steps run (see metric definitions)"),
     ("conditions.csv", "robots", "robots in the fleet"),
     ("conditions.csv", "robot_successes", "`success` events"),
-    ("conditions.csv", "pairs_found", "`game_match` events"),
+    (
+        "conditions.csv",
+        "pairs_found",
+        "`game_match` events; empty when the run had no Concentration game (human-gated)",
+    ),
     ("conditions.csv", "episodes", "`episode_end` events"),
     ("conditions.csv", "help_requests", "`help_request` events"),
     (
@@ -372,7 +380,7 @@ CODEBOOK: tuple[tuple[str, str, str], ...] = (
     (
         "operators.csv",
         "pairs_found",
-        "Concentration pairs in this operator's game (`game_match`; operator 0: the participant's, seats 2..M: their own games, `operator` set)",
+        "Concentration pairs in this operator's game (`game_match`; operator 0: the participant's, seats 2..M: their own games, `operator` set); empty when that operator had no game",
     ),
     ("operators.csv", "withdrawn", "1 when the participant withdrew"),
     (

@@ -704,7 +704,13 @@ def export_study(
             if not kept(r["pid"]):
                 continue
             dur = None
-            if r["started_mono"] is not None and r["ended_mono"] is not None and r["status"] != "interrupted":
+            continued = "continued" in str(r.get("flags") or "").split(",")
+            if continued and r["started_wall"] is not None and r["ended_wall"] is not None:
+                # resumed by another process: its monotonic clock does not compare with the first
+                dur = _seconds(r["ended_wall"] - r["started_wall"])
+            elif (
+                r["started_mono"] is not None and r["ended_mono"] is not None and r["status"] != "interrupted"
+            ):
                 dur = _seconds(r["ended_mono"] - r["started_mono"])
             srows.append(
                 {

@@ -205,4 +205,9 @@ def test_an_old_study_file_loads_and_exports_the_same(tmp_path):
         shared = [c for c in before[0] if c in after[0]]
         assert shared == list(before[0]), (name, set(before[0]) - set(after[0]))  # no column lost
         for b, a in zip(before, after):
+            if name == "conditions.csv" and b["gating"] == "human" and b["pairs_found"] == "0":
+                # since 2026-12-18 a condition without a Concentration game has no pairs found
+                # (empty), where that version wrote 0: the one intended difference
+                assert a["pairs_found"] == "", a
+                b = {**b, "pairs_found": ""}
             assert {c: a[c] for c in shared} == {c: b[c] for c in shared}, name

@@ -117,12 +117,15 @@ def test_conditions_csv(exported):
         assert int(r["robot_actions"]) == by_run[(run, "robot_action")] > 0
         assert int(r["human_actions"]) == by_run[(run, "human_action")]
         assert int(r["robot_successes"]) == by_run[(run, "success")]
-        assert int(r["pairs_found"]) == by_run[(run, "game_match")]
+        if r["gating"] == "human":  # no Concentration game there: empty, not 0
+            assert r["pairs_found"] == "" and by_run[(run, "game_match")] == 0
+        else:
+            assert int(r["pairs_found"]) == by_run[(run, "game_match")]
         assert int(r["interventions"]) == by_run[(run, "help_served")] + by_run[(run, "takeover")]
         assert float(r["total_s"]) == pytest.approx(12 * 0.25)
         assert r["fleet_steps"] == "12" and r["robots"] == "3"
         if r["gating"] == "human":
-            assert r["pairs_found"] == "0" and r["help_requests"] == "0"
+            assert r["help_requests"] == "0"
         assert float(r["human_teleop_s"]) <= float(r["total_s"])
 
 
@@ -267,3 +270,30 @@ def test_report_with_one_participant(tmp_path):
     Study.create(db2, small_config(6)).close()
     md2 = (write_report(db2, tmp_path / "rep2") / "report.md").read_text()
     assert "| HG-DAgger (hgdagger) | n/a | n/a |" in md2
+
+
+def test_duration_of_a_step_continued_by_another_process_uses_wall_time(tmp_path):
+    """A practice step resumed (continued) by a second program: its started_mono is the first
+    process's clock, so steps.csv's duration_s is the wall-clock span, not a mono difference."""
+    db = tmp_path / "s.db"
+    clock = FakeClock(1000.0)
+    with Study.create(db, small_config(5), clock) as s:
+        pid = s.add_participant("A")
+        first = s.start(pid)
+        assert first.kind != "condition"
+        # another process, after a reboot: monotonic time started again near 0
+        s.store._conn.execute(
+            "UPDATE condition_run SET started_mono = 5e6, owner = 'gone:1:x', started_wall = 100.0 WHERE id = ?",
+            (first.run_id,),
+        )
+    with Study.open(db, FakeClock(7.0)) as s:
+        s.store._conn.execute("UPDATE condition_run SET owner = NULL WHERE id = ?", (first.run_id,))
+        s.resume(pid)
+        s.complete(pid)
+        wall = s.store.query("SELECT ended_wall FROM condition_run WHERE id = ?", [first.run_id])[0][
+            "ended_wall"
+        ]
+    out = export_study(db, tmp_path / "x")
+    row = next(r for r in csv.DictReader((out / "steps.csv").open()) if r["run_id"] == str(first.run_id))
+    assert "continued" in row["flags"]
+    assert float(row["duration_s"]) == pytest.approx(wall - 100.0)

@@ -75,7 +75,14 @@ def test_two_parts_are_the_study_run_at_once(runs, capsys) -> None:
     # the report's within-subject tests over the two participants, 4 measures x (Friedman + 6 pairs)
     assert "## Statistics (within-subject)" in text and text.count("n = 2.") == 4
     stats = list(csv.DictReader((parts / "stats.csv").open()))
-    assert [r["test"] for r in stats].count("friedman") == 4 and len(stats) == 4 * 7
+    # per measure a Friedman test and 6 pairs of the 4 conditions; pairs found only among the 3
+    # conditions with a Concentration game (not the human-gated one): 1 + 3
+    assert [r["test"] for r in stats].count("friedman") == 4 and len(stats) == 3 * 7 + 4
+    assert {r["conditions"] for r in stats if r["measure"] == "pairs_found" and r["test"] == "wilcoxon"} == {
+        "SafeDAgger;LazyDAgger",
+        "SafeDAgger;ThriftyDAgger",
+        "LazyDAgger;ThriftyDAgger",
+    }
     assert {r["n"] for r in stats} == {"2"}
 
 

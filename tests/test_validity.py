@@ -56,7 +56,8 @@ def test_live_counters_are_the_export_fold(gated):
     assert set(live) == set(COUNTER_NAMES)
     assert {k: m[k] for k in COUNTER_NAMES} == live
     end = sink.of_type("condition_end")[-1].data
-    assert {k: end[f"total_{k}"] for k in COUNTER_NAMES} == live  # the end event says the same
+    assert {k: end.get(f"total_{k}") for k in COUNTER_NAMES} == live  # the end event says the same
+    assert live["pairs_found"] is None  # these fleets run no Concentration game
     n = lambda t: len(sink.of_type(t))  # noqa: E731 - a one-line local helper
     if gated == "robot":
         assert live["help_requests"] == n("help_request") > 0
@@ -383,7 +384,8 @@ def test_live_snapshot_at_the_end_equals_the_exported_row(tmp_path):
         row = rows[name]
         assert row["status"] == "completed"
         for k in COUNTER_NAMES:  # field by field
-            assert int(row[k]) == snap.counters[k], (name, k, row[k], snap.counters)
+            got = None if row[k] == "" else int(row[k])  # pairs found: empty without a game
+            assert got == snap.counters[k], (name, k, row[k], snap.counters)
         assert int(row["fleet_steps"]) == snap.fleet_step == snap.steps
         assert row["speed"] == "0.0" and row["realtime_factor"] == "" and row["pace"] == "unpaced"
         assert snap.realtime_factor is None
@@ -391,6 +393,9 @@ def test_live_snapshot_at_the_end_equals_the_exported_row(tmp_path):
     assert snaps["ThriftyDAgger"].counters["interventions"] > 0
     hg = snaps["HG-DAgger"].counters
     assert hg["help_requests"] == 0  # take-overs are interventions, as the export says
+    assert (
+        hg["pairs_found"] is None
+    )  # no Concentration game in a human-gated condition: "—" live, empty exported
 
 
 def test_practice_rule_needs_a_served_and_handed_back_request():
@@ -434,11 +439,13 @@ def test_practice_rule_needs_a_served_and_handed_back_request():
     assert not practice_progress(SimpleNamespace(fleet=SimpleNamespace(counters=c2)), {})["met"]
 
 
-def test_a_condition_without_events_completes(study):
+def test_a_condition_without_events_never_ran(study):
+    """Once stored as `completed` with zero counts that entered Table 7 and the tests: a
+    condition without any event (it failed to start, say) ran 0 fleet steps: ended early."""
     pid = study.add_participant("P1")
     _to_condition(study, pid)
     s = study.complete(pid)
-    assert s.status == "completed" and s.steps_run is None and s.steps_planned == 20
+    assert s.status == "ended_early" and s.steps_run == 0 and s.steps_planned == 20
 
 
 def test_the_live_pace_warning_looks_at_the_latest_fleet_steps():

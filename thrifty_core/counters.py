@@ -207,10 +207,14 @@ class Counters:
         return c
 
     # ------------------------------------------------------------------ reading
-    def as_dict(self) -> dict[str, int]:
-        """The counters by their export names (COUNTER_NAMES)."""
+    def as_dict(self) -> dict[str, int | None]:
+        """The counters by their export names (COUNTER_NAMES); ``pairs_found`` is None while
+        no game of the participant's has run (a human-gated condition: none, as exported)."""
         with self._lock:
-            return {k: getattr(self, k) for k in COUNTER_NAMES}
+            out: dict[str, int | None] = {k: getattr(self, k) for k in COUNTER_NAMES}
+            if not self.game_played:
+                out["pairs_found"] = None
+            return out
 
     @property
     def fleet_steps(self) -> int:

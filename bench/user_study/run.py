@@ -140,7 +140,7 @@ def main(argv: list[str] | None = None) -> int:
     from app.prepare import PrepareConfig
     from app.simulate import simulate_study
     from study.export import export_study
-    from study.protocol import Study
+    from study.protocol import SIMULATED_NOTE, Study
     from study.report import write_report
 
     prep = (
@@ -166,7 +166,8 @@ def main(argv: list[str] | None = None) -> int:
     if first:  # the indices before this part: placeholders, never simulated, left out below
         with Study.open(db) as st:
             for _ in range(first):
-                st.add_participant(note="placeholder: simulated in another part")
+                # marked as simulate's own: a study file never mixes simulated and real people
+                st.add_participant(note=f"{SIMULATED_NOTE}: placeholder, simulated in another part")
     t0, c0 = time.monotonic(), cpu_seconds()
     res = simulate_study(
         db,

@@ -161,13 +161,16 @@ def within_subject_tests(done: list[dict], names: list[str]) -> list:
     """The report's within-subject tests over the completed conditions (participant_id ->
     condition -> value; a participant missing a condition is left out of that measure)."""
     results = []
+    # pairs found only between conditions with a Concentration game (a human-gated one has
+    # none: its cell is empty, not 0), as the report does
+    with_game = [n for n in names if any(r["condition"] == n and r.get("gating") != "human" for r in done)]
     for col, label in TESTED:
         values: dict[str, dict[str, float]] = {}
         for r in done:
             x = num(r.get(col, ""))
             if x is not None:
                 values.setdefault(r["participant_id"], {})[r["condition"]] = x
-        results.append(measure_stats(col, label, values, names))
+        results.append(measure_stats(col, label, values, with_game if col == "pairs_found" else names))
     return results
 
 
