@@ -40,9 +40,13 @@ def _without_operator_or_none(events):
 @pytest.mark.parametrize("kind", ["robot-gated", "human-gated"])
 def test_fifo_with_one_operator_gives_the_events_of_before(kind):
     """The same seeded run as at b16baf9 (tests/data/fleet_golden.json): every event, its
-    order, robot, fleet step, times, data and arrays; the only difference is the new
-    ``operator`` field, 0 wherever a person acts."""
+    order, robot, fleet step, times, data and arrays; the only differences are the new
+    ``operator`` field, 0 wherever a person acts, and condition_end's ``total_pairs_found``,
+    absent since 2026-12-18 for a run without a Concentration game (this one: it was 0)."""
     before = json.loads(GOLDEN.read_text(encoding="utf-8"))[kind]
+    for e in before:
+        if e["type"] == "condition_end":
+            assert e["data"].pop("total_pairs_found") == 0
     now = runs()[kind]
     assert len(now) == len(before)
     assert _without_operator(now) == before
