@@ -21,7 +21,9 @@ Definitions (docs/DATA.md "Metric definitions"):
 * ``human_actions`` / ``robot_actions`` / ``robot_successes`` / ``episodes`` /
   ``pairs_found``: ``human_action`` / ``robot_action`` / ``success`` / ``episode_end`` /
   ``game_match`` events (``pairs_found``: the participant's game only; the games of operator
-  seats 2..M carry ``operator`` and are counted per operator in ``operators.csv``).
+  seats 2..M carry ``operator`` and are counted per operator in ``operators.csv``; while no
+  event of the participant's game has come — a human-gated condition has no game —
+  ``as_dict`` gives None for it, as the export leaves it empty).
 
 The fold also keeps what the durations need (control periods, queue waits, start and end
 times, the fleet steps and the pace): see :meth:`Counters.control_intervals`.
