@@ -174,19 +174,29 @@ def test_resume_continues_practice_and_condition_on_request(study):
     assert set(again.flags) == {"interrupted", "continued"}
 
 
-def test_resume_refused_while_owner_alive(tmp_path):
-    path = tmp_path / "s.sqlite"
+def _a_started_study(path):
+    """A study whose participant A has started step 1; returns (participant ID, run id)."""
     with Study.create(path, small_config(5), FakeClock()) as s:
         pid = s.add_participant("A")
         s.start(pid)
-        run = s.current_step(pid).run_id
+        return pid, s.current_step(pid).run_id
+
+
+def _own(path, run, child_pid):
+    """Make ``run`` look owned by process ``child_pid`` on this machine."""
+    with Study.open(path) as s:
+        s.store._conn.execute(
+            "UPDATE condition_run SET owner = ? WHERE id = ?", (f"{os.uname().nodename}:{child_pid}:abc", run)
+        )
+
+
+def test_resume_refused_while_owner_alive(tmp_path):
+    path = tmp_path / "s.sqlite"
+    pid, run = _a_started_study(path)
     child = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(30)"])
     try:
+        _own(path, run, child.pid)
         with Study.open(path) as s:
-            s.store._conn.execute(
-                "UPDATE condition_run SET owner = ? WHERE id = ?",
-                (f"{os.uname().nodename}:{child.pid}:abc", run),
-            )
             with pytest.raises(ProtocolError, match="being run by another process"):
                 s.resume(pid)
             s.store._conn.execute("UPDATE condition_run SET owner = 'elsewhere:1:abc'")
@@ -321,17 +331,10 @@ def test_abort_and_withdraw_refused_while_another_live_process_runs_the_step(tmp
     from app.cli import main
 
     path = tmp_path / "s.sqlite"
-    with Study.create(path, small_config(5), FakeClock()) as s:
-        pid = s.add_participant("A")
-        s.start(pid)
-        run = s.current_step(pid).run_id
+    pid, run = _a_started_study(path)
     child = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(60)"])
     try:
-        with Study.open(path) as s:
-            s.store._conn.execute(
-                "UPDATE condition_run SET owner = ? WHERE id = ?",
-                (f"{os.uname().nodename}:{child.pid}:abc", run),
-            )
+        _own(path, run, child.pid)
 
         def refused(argv, why):
             capsys.readouterr()
@@ -364,10 +367,7 @@ def test_abort_and_withdraw_refused_while_another_live_process_runs_the_step(tmp
     with Study.open(path) as s:
         s.next(pid)
         run2 = s.current_step(pid).run_id
-        s.store._conn.execute(
-            "UPDATE condition_run SET owner = ? WHERE id = ?",
-            (f"{os.uname().nodename}:{child.pid}:abc", run2),
-        )
+    _own(path, run2, child.pid)
     capsys.readouterr()
     assert main(["study", "withdraw", "--study", str(path), "--participant", pid, "--reason", "left"]) == 0
     with Study.open(path) as s:
